@@ -1,0 +1,27 @@
+"""hapjax: differentiable, batched forward-kinematics analysis of parallel haptic interfaces.
+
+Analysis should run in float64: ``jax.config.update("jax_enable_x64", True)`` before use
+(the command line does this). Units are millimetres, radians and seconds.
+"""
+
+from ._geometry import Geometry as Geometry
+from ._geometry import centre_direction as centre_direction
+from ._geometry import default_geometry as default_geometry
+from ._geometry import geometry_from_dict as geometry_from_dict
+from ._geometry import geometry_to_dict as geometry_to_dict
+from ._geometry import hexagonal_geometry as hexagonal_geometry
+from ._geometry import load_geometry as load_geometry
+from ._geometry import nominal_pose as nominal_pose
+from ._geometry import pose_from_centre as pose_from_centre
+from ._geometry import save_geometry as save_geometry
+from ._geometry import validate_geometry as validate_geometry
+from ._kinematics import rod_jacobian as rod_jacobian
+from ._kinematics import rod_lengths as rod_lengths
+from ._solvers import Solution as Solution
+from ._solvers import fk_closed_form as fk_closed_form
+from ._solvers import fk_fixed_jacobian as fk_fixed_jacobian
+from ._solvers import fk_newton as fk_newton
+from ._status import Status as Status
+from ._status import status_counts as status_counts
+
+__version__ = "0.1.0"

@@ -1,0 +1,46 @@
+"""Argument checks shared by the public functions: run before tracing, raise ``ValueError``."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+FLOAT_DTYPES = (jnp.float32, jnp.float64)
+
+
+def float_dtype(*arrays) -> np.dtype:
+    """The floating dtype that results follow: that of the first array, ints promoted."""
+    dtype = jnp.result_type(arrays[0])
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    if dtype not in FLOAT_DTYPES:
+        raise ValueError(f"hapjax computes in float32 or float64, got {dtype}")
+    return np.dtype(dtype)
+
+
+def as_poses(name: str, x, dtype=None, width: int = 6) -> jax.Array:
+    """``x`` as a ``(..., width)`` floating array, or a ``ValueError`` naming ``name``."""
+    if dtype is None:
+        dtype = float_dtype(x)
+    try:
+        x = jnp.asarray(x, dtype)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a numeric array, got {type(x).__name__}") from err
+    if x.ndim == 0 or x.shape[-1] != width:
+        raise ValueError(f"{name} must have shape (..., {width}), got {tuple(x.shape)}")
+    return x
+
+
+def is_concrete(*arrays) -> bool:
+    """True when none of ``arrays`` is traced, so their values can be checked."""
+    return not any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(arrays))
+
+
+def batch_shape(*named: tuple[str, tuple[int, ...]]) -> tuple[int, ...]:
+    """Broadcast the leading shapes ``(name, shape)``; a ``ValueError`` names the clash."""
+    try:
+        return tuple(np.broadcast_shapes(*(s for _, s in named)))
+    except ValueError as err:
+        desc = ", ".join(f"{n} {s}" for n, s in named)
+        raise ValueError(f"batch shapes do not broadcast: {desc}") from err

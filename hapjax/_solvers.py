@@ -1,0 +1,288 @@
+"""Forward kinematics: the paper's fixed-Jacobian estimator, full Newton, and the closed form.
+
+All three take any leading batch shape, follow the dtype of the lengths, and return a
+:class:`Solution` whose ``status`` uses the one :class:`~hapjax.Status` table. Bad
+arguments raise ``ValueError`` before tracing; bad samples get a status code and never
+disturb the other samples of a batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import numbers
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _closed_form, _kernel
+from ._checks import as_poses, batch_shape, float_dtype, is_concrete
+from ._geometry import MAX_NOMINAL_CONDITION, Geometry, validate_geometry
+from ._status import STATUS_DTYPE, Status
+
+#: Default length tolerance ``tol`` (mm) of the iterative solvers, by dtype.
+DEFAULT_TOL_MM = {np.dtype(np.float32): 1e-3, np.dtype(np.float64): 1e-6}
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Solution:
+    """Result of a forward-kinematics solve.
+
+    Attributes:
+        x: ``(..., 6)`` estimated pose ``(p, q)``, mm.
+        status: ``(...)`` ``int8`` codes of :class:`~hapjax.Status`.
+        residual: ``(...)`` final length residual ``max_i |l_i - l_i(x)|``, mm.
+        history: ``(..., iters + 1, 6)`` iterates ``x̂_0 ... x̂_N`` when asked for with
+            ``return_history=True``, else ``None``.
+    """
+
+    x: jax.Array
+    status: jax.Array
+    residual: jax.Array
+    history: Optional[jax.Array] = None
+
+
+def _check_iters(iters) -> int:
+    if isinstance(iters, bool) or not isinstance(iters, numbers.Integral) or iters < 0:
+        raise ValueError(f"iters must be a non-negative integer, got {iters!r}")
+    return int(iters)
+
+
+def _check_alpha(alpha):
+    if is_concrete(alpha):
+        a = np.asarray(alpha)
+        if a.shape != () or not np.isfinite(a) or not a > 0:
+            raise ValueError(f"alpha must be a finite positive scalar, got {alpha!r}")
+    return alpha
+
+
+def _default_tol(tol, dtype) -> float:
+    if tol is None:
+        return DEFAULT_TOL_MM[np.dtype(dtype)]
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be a finite positive length in mm, got {tol!r}")
+    return float(tol)
+
+
+def _check_nominal_jacobian(geometry, nominal) -> None:
+    """``ValueError`` if a concrete nominal has a singular or badly conditioned Jacobian."""
+    if not is_concrete(geometry, nominal):
+        return
+    nom = np.asarray(nominal, np.float64).reshape(-1, 6)
+    nom = nom[np.all(np.isfinite(nom), axis=-1)]
+    if nom.size == 0:
+        return
+    nom = np.unique(nom, axis=0)
+    cond = np.linalg.cond(np.asarray(geometry.jacobian(jnp.asarray(nom)), np.float64))
+    worst = int(np.argmax(np.where(np.isfinite(cond), cond, np.inf)))
+    if not np.isfinite(cond[worst]) or cond[worst] > MAX_NOMINAL_CONDITION:
+        raise ValueError(
+            f"the Jacobian at nominal pose {nom[worst].tolist()} is singular or badly conditioned "
+            f"(condition number {cond[worst]:.3g} > {MAX_NOMINAL_CONDITION:.3g})"
+        )
+
+
+def _prepare(geometry, lengths, x_init, nominal=None, *, need_nominal=False):
+    """Shared argument handling: dtype, shapes, casting, validation before tracing."""
+    if isinstance(geometry, Geometry):
+        validate_geometry(geometry)
+    dtype = float_dtype(lengths)
+    lengths = as_poses("lengths", lengths, dtype)
+    x_init = as_poses("x_init", x_init, dtype)
+    named = [("lengths", lengths.shape[:-1]), ("x_init", x_init.shape[:-1])]
+    if need_nominal:
+        nominal = geometry.nominal if nominal is None else nominal
+        nominal = as_poses("nominal", nominal, dtype)
+        if nominal.ndim > 1:
+            named.append(("nominal", nominal.shape[:-1]))
+        _check_nominal_jacobian(geometry, nominal)
+    shape = batch_shape(*named)
+    return geometry.astype(dtype), lengths, x_init, nominal, shape, dtype
+
+
+def _finite_rows(a):
+    return jnp.all(jnp.isfinite(a), axis=-1)
+
+
+def _iterative_status(finite_input, residual0, residual, finite_iterates, feasible, tol):
+    """The status table for iterative solvers, in priority order."""
+    status = jnp.where(residual > residual0, Status.DIVERGED, Status.NOT_CONVERGED)
+    status = jnp.where(finite_iterates, status, Status.DIVERGED)
+    status = jnp.where(feasible, status, Status.INFEASIBLE)
+    status = jnp.where(finite_iterates & (residual <= tol), Status.OK, status)
+    status = jnp.where(finite_input, status, Status.NONFINITE_INPUT)
+    return status.astype(STATUS_DTYPE)
+
+
+def _feasible(geometry, lengths, reference):
+    if not isinstance(geometry, Geometry):
+        return jnp.ones(lengths.shape[:-1], bool)  # other mechanisms: no closed form here
+    _, ok, deg = _closed_form.closed_form(geometry.base_points, lengths, reference)
+    return ok | deg
+
+
+def fk_fixed_jacobian(
+    geometry,
+    lengths,
+    x_init,
+    nominal=None,
+    alpha=1.0,
+    iters: int = 8,
+    *,
+    tol: Optional[float] = None,
+    return_history: bool = False,
+) -> Solution:
+    """The paper's estimator (its eq. 2; MATH.md §3): Newton-Raphson with a fixed Jacobian,
+
+        x̂_{k+1} = x̂_k + α J_0^{-1} (l_m - l(x̂_k)),   J_0 = J(x_0) at the nominal pose x_0.
+
+    ``J_0^{-1}`` is formed once per call (once per sample for per-sample nominals) and
+    reused by every iteration. The iterations run in the structure-of-arrays kernel of
+    :mod:`hapjax._kernel`, in blocks, sharded over ``jax.devices()`` for large batches.
+
+    Args:
+        geometry: a :class:`~hapjax.Geometry`; its leaves are cast to the lengths' dtype.
+        lengths: ``(..., 6)`` measured lengths ``l_m`` (stylus, rods 2..6), mm. float32 or
+            float64 (analysis should enable x64: ``jax.config.update("jax_enable_x64", True)``).
+        x_init: ``(..., 6)`` initial estimates ``x̂_0``, mm.
+        nominal: ``(6,)`` or ``(..., 6)`` (broadcasting against the batch) nominal poses;
+            ``None`` for the geometry's nominal.
+        alpha: step size ``α > 0``.
+        iters: number of iterations ``N``.
+        tol: residual tolerance (mm) for ``Status.OK``; default 1e-3 (float32), 1e-6 (float64).
+        return_history: also return the iterates in ``Solution.history``.
+
+    Returns:
+        A :class:`Solution`; ``status`` follows :class:`~hapjax.Status`.
+
+    Raises:
+        ValueError: trailing dimension other than 6, shapes that do not broadcast, a bad
+            ``alpha``/``iters``/``tol``, an invalid geometry or a singular nominal Jacobian.
+    """
+    iters = _check_iters(iters)
+    alpha = _check_alpha(alpha)
+    geometry, lengths, x_init, nominal, shape, dtype = _prepare(geometry, lengths, x_init, nominal, need_nominal=True)
+    tol = _default_tol(tol, dtype)
+    return _fixed_jacobian_jit(geometry, lengths, x_init, nominal, jnp.asarray(alpha, dtype), iters, tol, return_history, shape)
+
+
+@functools.partial(jax.jit, static_argnums=(5, 6, 7, 8))
+def _fixed_jacobian_jit(geometry, lengths, x_init, nominal, alpha, iters, tol, return_history, shape):
+    n = int(np.prod(shape, dtype=np.int64))
+    lm = jnp.broadcast_to(lengths, shape + (6,)).reshape(n, 6)
+    x = jnp.broadcast_to(x_init, shape + (6,)).reshape(n, 6)
+    finite_input = _finite_rows(lm) & _finite_rows(x)
+    jinv = jnp.linalg.inv(geometry.jacobian(nominal))
+    if nominal.ndim == 1:
+        finite_input &= jnp.all(jnp.isfinite(nominal))
+        jinv_soa = jinv
+        reference = nominal
+    else:
+        nom = jnp.broadcast_to(nominal, shape + (6,)).reshape(n, 6)
+        finite_input &= _finite_rows(nom)
+        jinv_soa = jnp.moveaxis(jnp.broadcast_to(jinv, shape + (6, 6)).reshape(n, 6, 6), 0, -1)
+        reference = nom
+    if return_history:
+        hist, res0, res, finite_it = _history(geometry, lm.T, x.T, jinv_soa, alpha, iters)
+        x_n = hist[-1]
+        history = jnp.moveaxis(hist, -1, 0).reshape(shape + (iters + 1, 6))
+    else:
+        x_n, res0, res, finite_it = _kernel.fixed_jacobian(geometry.lengths_soa, lm.T, x.T, jinv_soa, alpha, iters)
+        history = None
+    feasible = _feasible(geometry, lm, reference)
+    status = _iterative_status(finite_input, res0, res, finite_it, feasible, tol)
+    return Solution(x=x_n.T.reshape(shape + (6,)), status=status.reshape(shape), residual=res.reshape(shape), history=history)
+
+
+def _history(geometry, lm, x, jinv, alpha, iters):
+    """Like :func:`_kernel.fixed_jacobian` but keeps every iterate: ``(iters + 1, 6, n)``."""
+
+    def body(carry, _):
+        x_k, finite = carry
+        x_next, res = _kernel.soa_step(geometry.lengths_soa, lm, x_k, jinv, alpha)
+        finite = finite & jnp.all(jnp.isfinite(x_next), axis=0)
+        return (x_next, finite), (x_next, res)
+
+    (x_n, finite), (xs, residuals) = jax.lax.scan(body, (x, jnp.ones(x.shape[-1], bool)), length=iters)
+    res0 = residuals[0] if iters else _kernel.soa_residual(geometry.lengths_soa, lm, x)
+    res = _kernel.soa_residual(geometry.lengths_soa, lm, x_n)
+    return jnp.concatenate([x[None], xs]), res0, res, finite
+
+
+def fk_newton(geometry, lengths, x_init, iters: int = 8, *, tol: Optional[float] = None, return_history: bool = False) -> Solution:
+    """Full Newton-Raphson: ``x̂_{k+1} = x̂_k + J(x̂_k)^{-1} (l_m - l(x̂_k))``.
+
+    The Jacobian is re-evaluated (and a 6x6 system solved) at every iteration; converges
+    quadratically near a solution, at several times the cost of :func:`fk_fixed_jacobian`
+    per iteration. Arguments, shapes, dtypes and status as for :func:`fk_fixed_jacobian`.
+    """
+    iters = _check_iters(iters)
+    geometry, lengths, x_init, _, shape, dtype = _prepare(geometry, lengths, x_init)
+    tol = _default_tol(tol, dtype)
+    return _newton_jit(geometry, lengths, x_init, iters, tol, return_history, shape)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4, 5, 6))
+def _newton_jit(geometry, lengths, x_init, iters, tol, return_history, shape):
+    lm = jnp.broadcast_to(lengths, shape + (6,))
+    x0 = jnp.broadcast_to(x_init, shape + (6,))
+    finite_input = _finite_rows(lm) & _finite_rows(x0)
+
+    def residual(x):
+        return jnp.max(jnp.abs(lm - geometry.lengths(x)), axis=-1)
+
+    def body(carry, _):
+        x, finite = carry
+        r = lm - geometry.lengths(x)
+        x_next = x + jnp.linalg.solve(geometry.jacobian(x), r[..., None])[..., 0]
+        finite = finite & _finite_rows(x_next)
+        return (x_next, finite), (x_next if return_history else None)
+
+    (x_n, finite_it), xs = jax.lax.scan(body, (x0, jnp.ones(shape, bool)), length=iters)
+    res = residual(x_n)
+    status = _iterative_status(finite_input, residual(x0), res, finite_it, _feasible(geometry, lm, x0), tol)
+    history = jnp.moveaxis(jnp.concatenate([x0[None], xs]), 0, -2) if return_history else None
+    return Solution(x=x_n, status=status, residual=res, history=history)
+
+
+def fk_closed_form(geometry, lengths, reference=None) -> Solution:
+    """Exact forward kinematics by two trilaterations (MATH.md §3).
+
+    ``q`` is the intersection of the spheres about ``c_4, c_5, c_6`` with radii ``l_4, l_5,
+    l_6``; ``p`` that of the spheres about ``c_2, c_3, q`` with radii ``l_2, l_3, l_1``. Of the
+    two mirror roots of each, the one nearest ``reference`` is taken: nearest the nominal
+    pose is correct over the whole default workspace; nearest a previous estimate is correct
+    while its ``p`` is within about 44 mm of the true ``p``.
+
+    Args:
+        geometry: a :class:`~hapjax.Geometry`.
+        lengths: ``(..., 6)`` measured lengths, mm.
+        reference: ``(6,)`` or ``(..., 6)`` pose choosing the roots; ``None``: the nominal.
+
+    Returns:
+        A :class:`Solution`: ``OK`` where real roots exist, ``INFEASIBLE`` where they do not
+        (``x`` is then the nearest real point of the degenerate intersection),
+        ``NOT_CONVERGED`` for a degenerate (collinear) trilateration, ``NONFINITE_INPUT``.
+    """
+    dtype = float_dtype(lengths)
+    lengths = as_poses("lengths", lengths, dtype)
+    reference = as_poses("reference", geometry.nominal if reference is None else reference, dtype)
+    shape = batch_shape(("lengths", lengths.shape[:-1]), ("reference", reference.shape[:-1]))
+    validate_geometry(geometry)
+    return _closed_form_jit(geometry.astype(dtype), lengths, reference, shape)
+
+
+@functools.partial(jax.jit, static_argnums=(3,))
+def _closed_form_jit(geometry, lengths, reference, shape):
+    lm = jnp.broadcast_to(lengths, shape + (6,))
+    ref = jnp.broadcast_to(reference, shape + (6,))
+    finite_input = _finite_rows(lm) & _finite_rows(ref)
+    x, ok, degenerate = _closed_form.closed_form(geometry.base_points, lm, ref)
+    res = jnp.max(jnp.abs(lm - geometry.lengths(x)), axis=-1)
+    status = jnp.where(ok, Status.OK, Status.INFEASIBLE)
+    status = jnp.where(degenerate, Status.NOT_CONVERGED, status)
+    status = jnp.where(finite_input, status, Status.NONFINITE_INPUT).astype(STATUS_DTYPE)
+    return Solution(x=x, status=status, residual=res)

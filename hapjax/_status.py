@@ -1,0 +1,42 @@
+"""Per-sample status codes, one table shared by every solver and by the maps."""
+
+from __future__ import annotations
+
+import enum
+
+import jax.numpy as jnp
+import numpy as np
+
+
+class Status(enum.IntEnum):
+    """Outcome of one sample. Stored as ``int8`` arrays; compare with ``Status.OK`` etc.
+
+    ====  =================  ==========================================================
+    code  name               meaning
+    ====  =================  ==========================================================
+    0     OK                 iterative solvers: final length residual
+                             ``max_i |l_i - l_i(x̂)| <= tol``; closed form: real roots found
+    1     NOT_CONVERGED      finite, but the residual is above ``tol`` (closed form: the
+                             trilateration is degenerate, its sphere centres collinear)
+    2     DIVERGED           the residual grew above its starting value, or an iterate
+                             became non-finite from finite input (maps: the error against
+                             the true pose grew over the iterations)
+    3     NONFINITE_INPUT    a length, initial estimate or nominal of this sample is NaN/inf
+    4     INFEASIBLE         no pose has these lengths (a trilateration has no real root)
+    ====  =================  ==========================================================
+    """
+
+    OK = 0
+    NOT_CONVERGED = 1
+    DIVERGED = 2
+    NONFINITE_INPUT = 3
+    INFEASIBLE = 4
+
+
+STATUS_DTYPE = jnp.int8
+
+
+def status_counts(status) -> dict[str, int]:
+    """``{name: count}`` over every status code (zeros included) of an array of codes."""
+    status = np.asarray(status).ravel()
+    return {s.name: int(np.count_nonzero(status == s.value)) for s in Status}
