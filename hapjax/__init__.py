@@ -15,13 +15,33 @@ from ._geometry import nominal_pose as nominal_pose
 from ._geometry import pose_from_centre as pose_from_centre
 from ._geometry import save_geometry as save_geometry
 from ._geometry import validate_geometry as validate_geometry
+from ._contraction import Contraction as Contraction
+from ._contraction import measure_contraction as measure_contraction
+from ._contraction import roundoff_floor as roundoff_floor
 from ._kinematics import rod_jacobian as rod_jacobian
 from ._kinematics import rod_lengths as rod_lengths
+from ._pose import Workspace as Workspace
+from ._pose import default_workspace as default_workspace
+from ._pose import grid_workspace as grid_workspace
+from ._pose import nearest_nominal as nearest_nominal
+from ._pose import random_directions as random_directions
+from ._pose import sample_ball as sample_ball
+from ._pose import sample_workspace as sample_workspace
+from ._pose import theorem_distance as theorem_distance
+from ._pose import workspace_coordinates as workspace_coordinates
 from ._solvers import Solution as Solution
 from ._solvers import fk_closed_form as fk_closed_form
 from ._solvers import fk_fixed_jacobian as fk_fixed_jacobian
 from ._solvers import fk_newton as fk_newton
 from ._status import Status as Status
 from ._status import status_counts as status_counts
+
+from . import bounds as bounds
+
+# --- theory (bounds, tracking, reproduce) ---
+
+# --- maps ---
+
+# --- design ---
 
 __version__ = "0.1.0"

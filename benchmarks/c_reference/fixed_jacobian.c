@@ -1,0 +1,115 @@
+/* C reference of the fixed-Jacobian estimator (MATH.md eq. 2), for benchmarking hapjax.
+ *
+ *   x_{k+1} = x_k + alpha * Jinv * (l_m - l(x_k)),   k = 0 .. ITERS-1,
+ *   l(x) = (|p - q|, |p - c_2|, |p - c_3|, |q - c_4|, |q - c_5|, |q - c_6|),   x = (p, q).
+ *
+ * Build (REAL float or double, ITERS a compile-time constant):
+ *   cc -O3 -march=native -fno-math-errno -fopenmp -DREAL=float -DITERS=8 fixed_jacobian.c -o fj
+ * Run:
+ *   fj INPUT OUTPUT REPEATS
+ * INPUT (native-endian REAL values): n as one int64, then base points c_2..c_6 (5x3),
+ * Jinv (6x6, row-major), alpha, lengths (n x 6, AoS, mm), initial estimates (n x 6, mm).
+ * OUTPUT: x_N (n x 6) then the final residual max_i |l_m - l(x_N)|_i (n).
+ * Prints one JSON line: {"n": ..., "iters": ..., "threads": ..., "seconds": [per repeat]}.
+ * The batch loop is an OpenMP "parallel for simd" over all cores; each sample's
+ * iterations run in registers. */
+#include <math.h>
+#include <omp.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+
+#ifndef REAL
+#define REAL float
+#endif
+#ifndef ITERS
+#define ITERS 8
+#endif
+#define SQRT(a) _Generic((a), float: sqrtf, default: sqrt)(a)
+#define FABS(a) _Generic((a), float: fabsf, default: fabs)(a)
+#define FMAX(a, b) ((a) > (b) ? (a) : (b))
+
+/* The residuals r0..r5 = l_m - l(x) of one sample, from its pose v0..v5 (p, q). */
+#define RESIDUAL()                                                                       \
+    do {                                                                                 \
+        r0 = L0 - SQRT(SQ(v0 - v3) + SQ(v1 - v4) + SQ(v2 - v5));                         \
+        r1 = L1 - SQRT(SQ(v0 - c[0]) + SQ(v1 - c[1]) + SQ(v2 - c[2]));                   \
+        r2 = L2 - SQRT(SQ(v0 - c[3]) + SQ(v1 - c[4]) + SQ(v2 - c[5]));                   \
+        r3 = L3 - SQRT(SQ(v3 - c[6]) + SQ(v4 - c[7]) + SQ(v5 - c[8]));                   \
+        r4 = L4 - SQRT(SQ(v3 - c[9]) + SQ(v4 - c[10]) + SQ(v5 - c[11]));                 \
+        r5 = L5 - SQRT(SQ(v3 - c[12]) + SQ(v4 - c[13]) + SQ(v5 - c[14]));                \
+    } while (0)
+#define ROW(i) (J[6 * i] * r0 + J[6 * i + 1] * r1 + J[6 * i + 2] * r2 + J[6 * i + 3] * r3 + \
+                J[6 * i + 4] * r4 + J[6 * i + 5] * r5)
+#define SQ(a) ((a) * (a))
+
+static void solve(int64_t n, const REAL *restrict c, const REAL *restrict J, REAL alpha,
+                  const REAL *restrict lm, const REAL *restrict x0, REAL *restrict x,
+                  REAL *restrict res) {
+#pragma omp parallel for simd schedule(static)
+    for (int64_t s = 0; s < n; s++) {
+        const REAL L0 = lm[6 * s], L1 = lm[6 * s + 1], L2 = lm[6 * s + 2], L3 = lm[6 * s + 3],
+                   L4 = lm[6 * s + 4], L5 = lm[6 * s + 5];
+        REAL v0 = x0[6 * s], v1 = x0[6 * s + 1], v2 = x0[6 * s + 2], v3 = x0[6 * s + 3],
+             v4 = x0[6 * s + 4], v5 = x0[6 * s + 5];
+        REAL r0, r1, r2, r3, r4, r5;
+#pragma GCC unroll 64
+        for (int k = 0; k < ITERS; k++) {
+            RESIDUAL();
+            REAL d0 = ROW(0), d1 = ROW(1), d2 = ROW(2), d3 = ROW(3), d4 = ROW(4), d5 = ROW(5);
+            v0 += alpha * d0; v1 += alpha * d1; v2 += alpha * d2;
+            v3 += alpha * d3; v4 += alpha * d4; v5 += alpha * d5;
+        }
+        RESIDUAL();
+        x[6 * s] = v0; x[6 * s + 1] = v1; x[6 * s + 2] = v2;
+        x[6 * s + 3] = v3; x[6 * s + 4] = v4; x[6 * s + 5] = v5;
+        REAL m = FABS(r0);
+        m = FMAX(m, FABS(r1)); m = FMAX(m, FABS(r2)); m = FMAX(m, FABS(r3));
+        m = FMAX(m, FABS(r4)); m = FMAX(m, FABS(r5));
+        res[s] = m;
+    }
+}
+
+static void *read_exact(FILE *f, size_t count, size_t size) {
+    void *p = malloc(count * size + 64);
+    if (!p || fread(p, size, count, f) != count) {
+        fprintf(stderr, "short read\n");
+        exit(1);
+    }
+    return p;
+}
+
+int main(int argc, char **argv) {
+    if (argc != 4) {
+        fprintf(stderr, "usage: %s INPUT OUTPUT REPEATS\n", argv[0]);
+        return 2;
+    }
+    FILE *f = fopen(argv[1], "rb");
+    if (!f) { perror(argv[1]); return 1; }
+    int64_t n;
+    if (fread(&n, sizeof n, 1, f) != 1) { fprintf(stderr, "short read\n"); return 1; }
+    REAL *c = read_exact(f, 15, sizeof(REAL));
+    REAL *J = read_exact(f, 36, sizeof(REAL));
+    REAL *alpha = read_exact(f, 1, sizeof(REAL));
+    REAL *lm = read_exact(f, 6 * (size_t)n, sizeof(REAL));
+    REAL *x0 = read_exact(f, 6 * (size_t)n, sizeof(REAL));
+    fclose(f);
+    REAL *x = malloc(6 * (size_t)n * sizeof(REAL));
+    REAL *res = malloc((size_t)n * sizeof(REAL));
+    int repeats = atoi(argv[3]);
+    solve(n, c, J, *alpha, lm, x0, x, res); /* warm-up: page faults, thread start */
+    printf("{\"n\": %lld, \"iters\": %d, \"threads\": %d, \"seconds\": [", (long long)n, ITERS,
+           omp_get_max_threads());
+    for (int rep = 0; rep < repeats; rep++) {
+        double t = omp_get_wtime();
+        solve(n, c, J, *alpha, lm, x0, x, res);
+        printf("%s%.9g", rep ? ", " : "", omp_get_wtime() - t);
+    }
+    printf("]}\n");
+    FILE *o = fopen(argv[2], "wb");
+    if (!o) { perror(argv[2]); return 1; }
+    fwrite(x, sizeof(REAL), 6 * (size_t)n, o);
+    fwrite(res, sizeof(REAL), (size_t)n, o);
+    fclose(o);
+    return 0;
+}

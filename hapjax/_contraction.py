@@ -1,0 +1,130 @@
+"""Measured contraction of the fixed-Jacobian estimator (MATH.md §7).
+
+For a true pose ``x`` and an initial estimate ``x̂_0 = x + e_0``, run ``N`` iterations and
+track ``|e_k| = |x̂_k - x|``. A per-step ratio ``ρ_k = |e_{k+1}| / |e_k|`` is *counted* only
+while ``|e_k|`` is above the round-off floor ``1e3 · eps · max|x|`` (about 1e-10 mm in
+float64, 5e-2 mm in float32): below it the ratio measures round-off, not the estimator.
+The metrics are computed inside the iteration loop (nothing per-step is stored), in the
+structure-of-arrays layout of :mod:`hapjax._kernel`, elementwise per sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from . import _kernel
+
+#: The round-off floor is ``FLOOR_FACTOR * eps * max|x|``.
+FLOOR_FACTOR = 1e3
+
+
+def roundoff_floor(x_true_soa: jax.Array) -> jax.Array:
+    """``(n,)`` mm: ``1e3 · eps · max_i |x_i|`` for SoA poses ``(6, n)``."""
+    eps = jnp.finfo(x_true_soa.dtype).eps
+    return FLOOR_FACTOR * eps * jnp.max(jnp.abs(x_true_soa), axis=0)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Contraction:
+    """Per-sample contraction metrics, each ``(n,)``.
+
+    Attributes:
+        rho_max: ``ρ̂ = max_k ρ_k`` over counted steps (the quantity the Theorem bounds);
+            0 where no step was counted (check ``counted``).
+        rho_geo: geometric mean ``(Π_k ρ_k)^{1/counted}`` over counted steps; 0 likewise.
+        counted: number of counted steps.
+        e0: ``|e_0|``, mm.
+        e_final: ``|e_N|``, mm.
+        iters_to_tol: first ``k`` with ``|e_k| <= tol`` (``N + 1`` if never reached).
+        diverged: the error grew over the iterations (``|e_N| > |e_0|``) or became non-finite.
+    """
+
+    rho_max: jax.Array
+    rho_geo: jax.Array
+    counted: jax.Array
+    e0: jax.Array
+    e_final: jax.Array
+    iters_to_tol: jax.Array
+    diverged: jax.Array
+
+
+def _norm_soa(a: jax.Array) -> jax.Array:
+    return jnp.sqrt(sum(a[i] * a[i] for i in range(a.shape[0])))
+
+
+def contraction_soa(
+    lengths_soa: Callable, x_true, x_init, jinv, alpha, iters: int, *, tol=1e-6, block: int = _kernel.BLOCK
+) -> Contraction:
+    """Run the estimator on exact lengths of ``x_true`` and measure its contraction.
+
+    Args:
+        lengths_soa: the mechanism's SoA inverse kinematics (``Geometry.lengths_soa``).
+        x_true: ``(6, n)`` true poses, mm.
+        x_init: ``(6, n)`` initial estimates, mm.
+        jinv: ``(6, 6)`` or ``(6, 6, n)`` inverse nominal Jacobian(s).
+        alpha: step size.
+        iters: ``N`` (static).
+        tol: error (mm) for ``iters_to_tol``.
+
+    Returns:
+        A :class:`Contraction`.
+    """
+    per_sample = jinv.ndim == 3
+
+    def run(xt, xi, *maybe_jinv):
+        j = maybe_jinv[0] if per_sample else jinv
+        lm = jnp.stack(lengths_soa(xt))
+        floor = roundoff_floor(xt)
+        n = xt.shape[-1]
+        e0 = _norm_soa(xi - xt)
+        zeros = jnp.zeros(n, xt.dtype)
+
+        def body(k, carry):
+            x, e_prev, rmax, logsum, count, first = carry
+            x_next, _ = _kernel.soa_step(lengths_soa, lm, x, j, alpha)
+            e_next = _norm_soa(x_next - xt)
+            use = (e_prev > floor) & jnp.isfinite(e_next)
+            # Guard the division and the log on uncounted steps so they never make NaNs.
+            ratio = jnp.where(use, e_next / jnp.where(use, e_prev, 1.0), 0.0)
+            rmax = jnp.maximum(rmax, ratio)
+            logsum = logsum + jnp.where(use & (ratio > 0), jnp.log(jnp.where(ratio > 0, ratio, 1.0)), 0.0)
+            count = count + use.astype(jnp.int32)
+            first = jnp.where((first > iters) & (e_next <= tol), k + 1, first)
+            return x_next, e_next, rmax, logsum, count, first
+
+        first0 = jnp.where(e0 <= tol, 0, iters + 1).astype(jnp.int32)
+        init = (xi, e0, zeros, zeros, jnp.zeros(n, jnp.int32), first0)
+        _, e_n, rmax, logsum, count, first = jax.lax.fori_loop(0, iters, body, init)
+        geo = jnp.where(count > 0, jnp.exp(logsum / jnp.maximum(count, 1).astype(logsum.dtype)), 0.0)
+        diverged = ~jnp.isfinite(e_n) | (e_n > e0)
+        return Contraction(rmax, geo, count, e0, e_n, first, diverged)
+
+    args = (x_true, x_init, jinv) if per_sample else (x_true, x_init)
+    return _kernel.blocked(run, *args, block=block)
+
+
+def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: int = 8, *, tol=1e-6) -> Contraction:
+    """Measured contraction for poses ``x_true (..., 6)`` and initial errors ``e0 (..., 6)``.
+
+    Convenience wrapper over :func:`contraction_soa` (which maps and design call directly):
+    flattens the batch, forms ``J_0^{-1}`` at ``nominal`` (``(6,)`` or one per sample) and
+    returns metrics of shape ``(...)``. Follows the dtype of ``x_true``.
+    """
+    x_true = jnp.asarray(x_true)
+    dtype = x_true.dtype
+    g = geometry.astype(dtype)
+    e0 = jnp.asarray(e0, dtype)
+    shape = jnp.broadcast_shapes(x_true.shape, e0.shape)[:-1]
+    nominal = g.nominal if nominal is None else jnp.asarray(nominal, dtype)
+    xt = jnp.broadcast_to(x_true, shape + (6,)).reshape(-1, 6)
+    xi = xt + jnp.broadcast_to(e0, shape + (6,)).reshape(-1, 6)
+    jinv = jnp.linalg.inv(g.jacobian(nominal))
+    if nominal.ndim > 1:
+        jinv = jnp.moveaxis(jnp.broadcast_to(jinv, shape + (6, 6)).reshape(-1, 6, 6), 0, -1)
+    out = contraction_soa(g.lengths_soa, xt.T, xi.T, jinv, jnp.asarray(alpha, dtype), iters, tol=tol)
+    return jax.tree_util.tree_map(lambda a: a.reshape(shape), out)

@@ -1,0 +1,197 @@
+"""Workspaces and pose sampling from explicit keys (MATH.md §2, §7).
+
+A **workspace** is a box of stylus centres times ranges of azimuth and elevation. Random
+samples derive their randomness from ``fold_in(key, global_index)``, so sample ``i`` is the
+same whatever the batch it is drawn in (the maps rely on this for reproducibility).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._geometry import DEFAULT_NOMINAL_CENTRE_MM, centre_direction, pose_from_centre
+
+#: Names and units of the five workspace coordinates, in order.
+WORKSPACE_AXES = ("x", "y", "z", "azimuth", "elevation")
+WORKSPACE_UNITS = ("mm", "mm", "mm", "deg", "deg")
+
+
+@dataclasses.dataclass(frozen=True)
+class Workspace:
+    """A box of stylus poses in (centre, direction) coordinates.
+
+    Attributes:
+        centre: ``(3,)`` mm, centre of the box of stylus midpoints ``m``.
+        half_widths: ``(3,)`` mm, half extent of the box on each axis.
+        azimuth_deg: ``(lo, hi)`` degrees, range of the azimuth ``φ``.
+        elevation_deg: ``(lo, hi)`` degrees, range of the elevation ``θ`` (within ±90).
+    """
+
+    centre: tuple = DEFAULT_NOMINAL_CENTRE_MM
+    half_widths: tuple = (40.0, 40.0, 40.0)
+    azimuth_deg: tuple = (-30.0, 30.0)
+    elevation_deg: tuple = (-30.0, 30.0)
+
+    def __post_init__(self):
+        for name, n in (("centre", 3), ("half_widths", 3), ("azimuth_deg", 2), ("elevation_deg", 2)):
+            v = np.asarray(getattr(self, name), np.float64)
+            if v.shape != (n,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"Workspace.{name} must be {n} finite numbers, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, tuple(float(a) for a in v))
+        if min(self.half_widths) < 0:
+            raise ValueError(f"Workspace.half_widths must be non-negative, got {self.half_widths}")
+        for name in ("azimuth_deg", "elevation_deg"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"Workspace.{name} must be (lo, hi) with lo <= hi, got {(lo, hi)}")
+        if self.elevation_deg[0] < -90 or self.elevation_deg[1] > 90:
+            raise ValueError(f"Workspace.elevation_deg must lie within [-90, 90], got {self.elevation_deg}")
+
+    @property
+    def lower(self) -> np.ndarray:
+        """``(5,)`` lower corner in (x, y, z mm, azimuth, elevation deg)."""
+        c, h = np.asarray(self.centre), np.asarray(self.half_widths)
+        return np.concatenate([c - h, [self.azimuth_deg[0], self.elevation_deg[0]]])
+
+    @property
+    def upper(self) -> np.ndarray:
+        """``(5,)`` upper corner in (x, y, z mm, azimuth, elevation deg)."""
+        c, h = np.asarray(self.centre), np.asarray(self.half_widths)
+        return np.concatenate([c + h, [self.azimuth_deg[1], self.elevation_deg[1]]])
+
+
+def default_workspace() -> Workspace:
+    """MATH.md §2: centre within ±40 mm of (0, 0, 400) per axis, azimuth and elevation ±30°."""
+    return Workspace()
+
+
+def poses_from_coordinates(coords, stylus_length) -> jax.Array:
+    """``(..., 5)`` workspace coordinates (mm, mm, mm, deg, deg) -> ``(..., 6)`` poses."""
+    coords = jnp.asarray(coords)
+    return pose_from_centre(coords[..., :3], jnp.deg2rad(coords[..., 3]), jnp.deg2rad(coords[..., 4]), stylus_length)
+
+
+def workspace_coordinates(x) -> jax.Array:
+    """``(..., 6)`` poses -> ``(..., 5)`` (centre x, y, z mm; azimuth, elevation deg)."""
+    m, az, el = centre_direction(x)
+    return jnp.concatenate([m, jnp.rad2deg(az)[..., None], jnp.rad2deg(el)[..., None]], axis=-1)
+
+
+def _uniform_rows(key, indices, width, dtype):
+    """``(n, width)`` uniforms in [0, 1), row ``i`` a function of ``(key, indices[i])`` only."""
+    return jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(key, i), (width,), dtype))(indices)
+
+
+def sample_workspace(key, workspace: Workspace, n: int, stylus_length=145.0, *, start: int = 0, dtype=None) -> jax.Array:
+    """Uniform poses in (centre, azimuth, elevation) over ``workspace``.
+
+    Args:
+        key: a ``jax.random`` key.
+        workspace: the :class:`Workspace`.
+        n: number of poses.
+        stylus_length: mm, ``L`` of the geometry.
+        start: global index of the first pose; pose ``i`` depends only on ``(key, start + i)``.
+        dtype: float dtype of the result (default: the default float dtype).
+
+    Returns:
+        ``(n, 6)`` poses ``(p, q)``, mm.
+    """
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    idx = jnp.arange(n, dtype=jnp.uint32) + jnp.uint32(start)
+    u = _uniform_rows(key, idx, 5, dtype)
+    lo, hi = jnp.asarray(workspace.lower, dtype), jnp.asarray(workspace.upper, dtype)
+    return poses_from_coordinates(lo + u * (hi - lo), jnp.asarray(stylus_length, dtype))
+
+
+def grid_workspace(workspace: Workspace, shape, stylus_length=145.0, dtype=None) -> jax.Array:
+    """A regular grid of cell-centred poses over ``workspace``.
+
+    ``shape`` is 5 counts (x, y, z, azimuth, elevation); the result is
+    ``(prod(shape), 6)`` poses, last axis fastest.
+    """
+    shape = tuple(int(s) for s in shape)
+    if len(shape) != 5 or min(shape) < 1:
+        raise ValueError(f"grid shape must be 5 positive counts, got {shape}")
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    lo, hi = workspace.lower, workspace.upper
+    axes = [lo[i] + (np.arange(s) + 0.5) / s * (hi[i] - lo[i]) for i, s in enumerate(shape)]
+    coords = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 5)
+    return poses_from_coordinates(jnp.asarray(coords, dtype), jnp.asarray(stylus_length, dtype))
+
+
+def theorem_distance(x, nominal) -> jax.Array:
+    """The Theorem's metric ``max(|p - p0|, |q - q0|)``, mm; broadcasts ``(..., 6)``."""
+    x, nominal = jnp.asarray(x), jnp.asarray(nominal)
+    dp = jnp.linalg.norm(x[..., :3] - nominal[..., :3], axis=-1)
+    dq = jnp.linalg.norm(x[..., 3:] - nominal[..., 3:], axis=-1)
+    return jnp.maximum(dp, dq)
+
+
+def nearest_nominal(x, nominals) -> tuple[jax.Array, jax.Array]:
+    """Index of the nominal nearest each pose in the Theorem's metric, and that distance.
+
+    Args:
+        x: ``(..., 6)`` poses; nominals: ``(M, 6)``.
+
+    Returns:
+        ``(index (...) int32, r (...) mm)``; ties go to the lowest index.
+    """
+    r = theorem_distance(jnp.asarray(x)[..., None, :], jnp.asarray(nominals))
+    idx = jnp.argmin(r, axis=-1).astype(jnp.int32)
+    return idx, jnp.take_along_axis(r, idx[..., None], axis=-1)[..., 0]
+
+
+def random_directions(key, shape, d=1.0, dtype=None) -> jax.Array:
+    """``shape + (6,)`` vectors uniform on the sphere of radius ``d`` (mm) in R^6."""
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    z = jax.random.normal(key, tuple(shape) + (6,), dtype)
+    return d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)
+
+
+def sample_ball(key, nominal, r, n: int, *, start: int = 0, tries: int = 16) -> jax.Array:
+    """Poses with both end points within ``r`` of the nominal's: ``|p - p0| <= r``, ``|q - q0| <= r``
+    and ``|p - q| = |p0 - q0|`` (the Theorem's ball).
+
+    ``p`` is uniform in its ball; ``q`` is a point uniform in the ball about ``q0`` projected
+    radially onto the sphere ``|q - p| = L``, accepted if it stays within ``r`` of ``q0``
+    (``tries`` candidates; if all fail, the projection of ``q0`` itself, always within
+    ``|p - p0| <= r``). Pose ``i`` depends only on ``(key, start + i)``.
+
+    Args:
+        key: a ``jax.random`` key.
+        nominal: ``(6,)`` nominal pose, mm.
+        r: radius, mm.
+        n: number of poses.
+
+    Returns:
+        ``(n, 6)`` poses, mm, in the nominal's dtype.
+    """
+    nominal = jnp.asarray(nominal)
+    dtype = nominal.dtype
+    p0, q0 = nominal[:3], nominal[3:]
+    L = jnp.linalg.norm(p0 - q0)
+    r = jnp.asarray(r, dtype)
+
+    def in_ball(k, centre):
+        z = jax.random.normal(k, (3,), dtype)
+        u = jax.random.uniform(jax.random.fold_in(k, 1), (), dtype)
+        return centre + r * jnp.cbrt(u) * z / jnp.linalg.norm(z)
+
+    def one(i):
+        k = jax.random.fold_in(key, i)
+        p = in_ball(jax.random.fold_in(k, 0), p0)
+
+        def project(c):
+            v = c - p
+            return p + L * v / jnp.linalg.norm(v)
+
+        cands = jax.vmap(lambda t: project(in_ball(jax.random.fold_in(k, t + 1), q0)))(jnp.arange(tries))
+        ok = jnp.linalg.norm(cands - q0, axis=-1) <= r
+        q = jnp.where(jnp.any(ok), cands[jnp.argmax(ok)], project(q0))
+        return jnp.concatenate([p, q])
+
+    idx = jnp.arange(n, dtype=jnp.uint32) + jnp.uint32(start)
+    return jax.vmap(one)(idx)
