@@ -153,8 +153,8 @@ def hexagonal_geometry(
         )
     g = Geometry(
         base_points=jnp.asarray(base),
-        stylus_length=jnp.asarray(stylus_length, dtype=base.dtype),
-        nominal=jnp.asarray(nominal, dtype=base.dtype),
+        stylus_length=jnp.asarray(np.asarray(stylus_length, np.float64)),
+        nominal=jnp.asarray(np.asarray(nominal, np.float64)),
     )
     return validate_geometry(g) if validate else g
 

@@ -11,8 +11,8 @@
  * Jinv (6x6, row-major), alpha, lengths (n x 6, AoS, mm), initial estimates (n x 6, mm).
  * OUTPUT: x_N (n x 6) then the final residual max_i |l_m - l(x_N)|_i (n).
  * Prints one JSON line: {"n": ..., "iters": ..., "threads": ..., "seconds": [per repeat]}.
- * The batch loop is an OpenMP "parallel for simd" over all cores; each sample's
- * iterations run in registers. */
+ * The batch runs in blocks, an OpenMP "parallel for" over all cores and "simd" across the
+ * samples of a block; each sample's iterations run in registers. */
 #include <math.h>
 #include <omp.h>
 #include <stdint.h>
@@ -43,30 +43,54 @@
                 J[6 * i + 4] * r4 + J[6 * i + 5] * r5)
 #define SQ(a) ((a) * (a))
 
+#ifndef BLOCK
+#define BLOCK 512
+#endif
+
+/* Blocks of BLOCK samples over the threads; in each, the (n, 6) rows are transposed into
+ * per-coordinate arrays so that the iterations vectorise across samples. */
 static void solve(int64_t n, const REAL *restrict c, const REAL *restrict J, REAL alpha,
                   const REAL *restrict lm, const REAL *restrict x0, REAL *restrict x,
                   REAL *restrict res) {
-#pragma omp parallel for simd schedule(static)
-    for (int64_t s = 0; s < n; s++) {
-        const REAL L0 = lm[6 * s], L1 = lm[6 * s + 1], L2 = lm[6 * s + 2], L3 = lm[6 * s + 3],
-                   L4 = lm[6 * s + 4], L5 = lm[6 * s + 5];
-        REAL v0 = x0[6 * s], v1 = x0[6 * s + 1], v2 = x0[6 * s + 2], v3 = x0[6 * s + 3],
-             v4 = x0[6 * s + 4], v5 = x0[6 * s + 5];
-        REAL r0, r1, r2, r3, r4, r5;
+    int64_t nblocks = (n + BLOCK - 1) / BLOCK;
+#pragma omp parallel for schedule(static)
+    for (int64_t blk = 0; blk < nblocks; blk++) {
+        REAL tl[6][BLOCK] __attribute__((aligned(64)));
+        REAL tv[6][BLOCK] __attribute__((aligned(64)));
+        REAL tr[BLOCK] __attribute__((aligned(64)));
+        int64_t start = blk * BLOCK;
+        int m = n - start < BLOCK ? (int)(n - start) : BLOCK;
+        for (int s = 0; s < m; s++)
+            for (int i = 0; i < 6; i++) {
+                tl[i][s] = lm[6 * (start + s) + i];
+                tv[i][s] = x0[6 * (start + s) + i];
+            }
+#pragma omp simd
+        for (int s = 0; s < m; s++) {
+            const REAL L0 = tl[0][s], L1 = tl[1][s], L2 = tl[2][s], L3 = tl[3][s], L4 = tl[4][s],
+                       L5 = tl[5][s];
+            REAL v0 = tv[0][s], v1 = tv[1][s], v2 = tv[2][s], v3 = tv[3][s], v4 = tv[4][s],
+                 v5 = tv[5][s];
+            REAL r0, r1, r2, r3, r4, r5;
 #pragma GCC unroll 64
-        for (int k = 0; k < ITERS; k++) {
+            for (int k = 0; k < ITERS; k++) {
+                RESIDUAL();
+                REAL d0 = ROW(0), d1 = ROW(1), d2 = ROW(2), d3 = ROW(3), d4 = ROW(4), d5 = ROW(5);
+                v0 += alpha * d0; v1 += alpha * d1; v2 += alpha * d2;
+                v3 += alpha * d3; v4 += alpha * d4; v5 += alpha * d5;
+            }
             RESIDUAL();
-            REAL d0 = ROW(0), d1 = ROW(1), d2 = ROW(2), d3 = ROW(3), d4 = ROW(4), d5 = ROW(5);
-            v0 += alpha * d0; v1 += alpha * d1; v2 += alpha * d2;
-            v3 += alpha * d3; v4 += alpha * d4; v5 += alpha * d5;
+            tv[0][s] = v0; tv[1][s] = v1; tv[2][s] = v2;
+            tv[3][s] = v3; tv[4][s] = v4; tv[5][s] = v5;
+            REAL a = FABS(r0);
+            a = FMAX(a, FABS(r1)); a = FMAX(a, FABS(r2)); a = FMAX(a, FABS(r3));
+            a = FMAX(a, FABS(r4)); a = FMAX(a, FABS(r5));
+            tr[s] = a;
         }
-        RESIDUAL();
-        x[6 * s] = v0; x[6 * s + 1] = v1; x[6 * s + 2] = v2;
-        x[6 * s + 3] = v3; x[6 * s + 4] = v4; x[6 * s + 5] = v5;
-        REAL m = FABS(r0);
-        m = FMAX(m, FABS(r1)); m = FMAX(m, FABS(r2)); m = FMAX(m, FABS(r3));
-        m = FMAX(m, FABS(r4)); m = FMAX(m, FABS(r5));
-        res[s] = m;
+        for (int s = 0; s < m; s++) {
+            for (int i = 0; i < 6; i++) x[6 * (start + s) + i] = tv[i][s];
+            res[start + s] = tr[s];
+        }
     }
 }
 
