@@ -213,7 +213,8 @@ def validate_geometry(geometry: Geometry, *, max_condition: float = MAX_NOMINAL_
     rods0 = np.linalg.norm(np.concatenate([x0[None, :3].repeat(2, 0), x0[None, 3:].repeat(3, 0)]) - base, axis=-1)
     if rods0.min() <= 1e-9 * L:
         raise ValueError(f"nominal pose puts an end point on the base point of rod {int(np.argmin(rods0)) + 2}")
-    J0 = np.asarray(_kinematics.jacobian(jnp.asarray(base), jnp.asarray(L), jnp.asarray(x0)))
+    with jax.ensure_compile_time_eval():  # concrete even when called inside a trace
+        J0 = np.asarray(_kinematics.jacobian(jnp.asarray(base), jnp.asarray(L), jnp.asarray(x0)))
     cond = np.linalg.cond(J0)
     if not np.isfinite(cond) or cond > max_condition:
         raise ValueError(

@@ -76,7 +76,8 @@ def _check_nominal_jacobian(geometry, nominal) -> None:
     if nom.size == 0:
         return
     nom = np.unique(nom, axis=0)
-    cond = np.linalg.cond(np.asarray(geometry.jacobian(jnp.asarray(nom)), np.float64))
+    with jax.ensure_compile_time_eval():  # concrete even when called inside a trace
+        cond = np.linalg.cond(np.asarray(geometry.jacobian(jnp.asarray(nom)), np.float64))
     worst = int(np.argmax(np.where(np.isfinite(cond), cond, np.inf)))
     if not np.isfinite(cond[worst]) or cond[worst] > MAX_NOMINAL_CONDITION:
         raise ValueError(
@@ -174,6 +175,9 @@ def _fixed_jacobian_jit(geometry, lengths, x_init, nominal, alpha, iters, tol, r
     n = int(np.prod(shape, dtype=np.int64))
     lm = jnp.broadcast_to(lengths, shape + (6,)).reshape(n, 6)
     x = jnp.broadcast_to(x_init, shape + (6,)).reshape(n, 6)
+    if nominal.ndim == 1 and not return_history:
+        x_n, (status, res) = _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol)
+        return Solution(x=x_n.reshape(shape + (6,)), status=status.reshape(shape), residual=res.reshape(shape))
     finite_input = _finite_rows(lm) & _finite_rows(x)
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
     if nominal.ndim == 1:
@@ -195,6 +199,33 @@ def _fixed_jacobian_jit(geometry, lengths, x_init, nominal, alpha, iters, tol, r
     feasible = _feasible(geometry, lm, reference)
     status = _iterative_status(finite_input, res0, res, finite_it, feasible, tol)
     return Solution(x=x_n.T.reshape(shape + (6,)), status=status.reshape(shape), residual=res.reshape(shape), history=history)
+
+
+def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
+    """Shared nominal, no history: the whole solve, status included, per block of the
+    ``(n, 6)`` rows in :func:`_kernel.fixed_jacobian_aos`, sharded over the devices for
+    large batches. Returns ``(x_N (n, 6), (status (n,), residual (n,)))``.
+
+    The feasibility test (two trilaterations) only decides the status of samples that did
+    not converge, so a block evaluates it only when it holds such a sample.
+    """
+    jinv = jnp.linalg.inv(geometry.jacobian(nominal))
+    nominal_finite = jnp.all(jnp.isfinite(nominal))
+
+    def epilogue(lm_b, x_b, res0, res, finite_it):
+        finite_input = _finite_rows(lm_b) & _finite_rows(x_b) & nominal_finite
+        undecided = finite_input & ~(finite_it & (res <= tol))
+        feasible = jax.lax.cond(
+            jnp.any(undecided),
+            lambda: _feasible(geometry, lm_b, jnp.broadcast_to(nominal, lm_b.shape)),
+            lambda: jnp.ones(lm_b.shape[:1], bool),
+        )
+        return _iterative_status(finite_input, res0, res, finite_it, feasible, tol), res
+
+    def solve(lm_s, x_s):
+        return _kernel.fixed_jacobian_aos(geometry.lengths_soa, lm_s, x_s, jinv, alpha, iters, epilogue)
+
+    return _kernel.sharded(solve, lm, x)
 
 
 def _history(geometry, lm, x, jinv, alpha, iters):

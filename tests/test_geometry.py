@@ -1,0 +1,91 @@
+"""Geometry: default check values, constructor, validation, JSON round trip, pose conversions."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hapjax as hj
+
+
+def test_default_geometry_check_values(geometry):
+    x0 = hj.nominal_pose(geometry)
+    np.testing.assert_allclose(x0, [-72.5, 0, 400, 72.5, 0, 400])
+    np.testing.assert_allclose(hj.rod_lengths(geometry, x0), [145, 544.294, 544.294, 544.294, 516.968, 544.294], atol=5e-4)
+    J0 = np.asarray(hj.rod_jacobian(geometry, x0))
+    assert np.linalg.norm(np.linalg.inv(J0), 2) == pytest.approx(5.0024, abs=1e-4)
+    assert np.linalg.cond(J0) == pytest.approx(8.33, abs=5e-3)
+
+
+def test_geometry_is_a_differentiable_pytree(geometry):
+    leaves = jax.tree_util.tree_leaves(geometry)
+    assert len(leaves) == 3
+    # A function of the geometry can be differentiated with respect to all its leaves.
+    grads = jax.grad(lambda g: jnp.sum(g.lengths(g.nominal)))(geometry)
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(grads))
+    assert float(jnp.abs(grads.base_points).sum()) > 0
+
+
+def test_json_round_trip(geometry, tmp_path):
+    path = tmp_path / "g.json"
+    hj.save_geometry(geometry, path)
+    data = json.loads(path.read_text())
+    assert set(data) == {"base_points_mm", "stylus_length_mm", "nominal_pose_mm"}
+    g2 = hj.load_geometry(path)
+    for a, b in zip(jax.tree_util.tree_leaves(geometry), jax.tree_util.tree_leaves(g2)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_hexagonal_constructor_matches_default(geometry):
+    g = hj.hexagonal_geometry(400.0, (120, 240, 300, 0, 60), 0.0, 145.0)
+    np.testing.assert_allclose(g.base_points, geometry.base_points)
+    tilted = hj.hexagonal_geometry(nominal_elevation_deg=10.0, base_height=-5.0)
+    p, q = tilted.nominal[:3], tilted.nominal[3:]
+    assert float(jnp.linalg.norm(p - q)) == pytest.approx(145.0)
+    assert float(tilted.base_points[0, 2]) == -5.0
+
+
+def _bad(**changes):
+    d = hj.geometry_to_dict(hj.default_geometry())
+    d.update(changes)
+    return d
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"base_points_mm": [[0, 0, 0]] * 4}, "shape"),
+        ({"stylus_length_mm": float("nan")}, "finite"),
+        ({"stylus_length_mm": -145.0}, "stylus length|positive"),
+        ({"base_points_mm": [[400, 0, 0], [400, 0, 0], [0, 400, 0], [-400, 0, 0], [0, -400, 0]]}, "coincide"),
+        ({"nominal_pose_mm": [-70, 0, 400, 70, 0, 400]}, "stylus length"),
+        ({"base_points_mm": [[-100, 0, 0], [100, 0, 0], [200, 0, 0], [300, 0, 0], [400, 0, 0]]}, "singular|conditioned"),
+    ],
+)
+def test_validation_names_the_problem(changes, message):
+    with pytest.raises(ValueError, match=message):
+        hj.geometry_from_dict(_bad(**changes))
+
+
+def test_missing_json_key_is_named(tmp_path):
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps({"base_points_mm": [[0, 0, 0]] * 5}))
+    with pytest.raises(ValueError, match="stylus_length_mm"):
+        hj.load_geometry(path)
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="JSON"):
+        hj.load_geometry(path)
+
+
+def test_centre_direction_round_trip():
+    rng = np.random.default_rng(0)
+    m = rng.uniform(-50, 50, (100, 3)) + [0, 0, 400]
+    az, el = rng.uniform(-3.0, 3.0, 100), rng.uniform(-1.5, 1.5, 100)
+    x = hj.pose_from_centre(m, az, el, 145.0)
+    np.testing.assert_allclose(jnp.linalg.norm(x[:, :3] - x[:, 3:], axis=-1), 145.0)
+    m2, az2, el2 = hj.centre_direction(x)
+    np.testing.assert_allclose(m2, m, atol=1e-12)
+    np.testing.assert_allclose(az2, az, atol=1e-12)
+    np.testing.assert_allclose(el2, el, atol=1e-12)
