@@ -7,6 +7,8 @@ broadcast against its batch shape. Units: mm for ``r`` and ``d``, 1/mm for ``γ`
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -117,3 +119,146 @@ def worst_linear_direction(geometry, x, d=1.0, nominal=None) -> jax.Array:
     ``(..., 6)`` mm: the initial error the linearised iteration shrinks least."""
     _, _, vt = jnp.linalg.svd(jacobian_error(geometry, x, nominal))
     return d * vt[..., 0, :]
+
+
+# --- design rules (MATH.md §5) -------------------------------------------------------------
+
+#: Bisection steps of :func:`r_star`: the bracket ``[0, min l_i0)`` shrinks by 2^-80.
+R_STAR_BISECTIONS = 80
+
+
+def n_step_factor(rho_, iters) -> jax.Array:
+    """The Theorem's factor over one sensor interval, ``ρ^N`` (``|e_N| <= ρ^N |e_0|``).
+
+    Args:
+        rho_: ``(...)`` per-iteration contraction factor, ``0 <= ρ < 1`` for a guarantee.
+        iters: ``N >= 1`` iterations per interval.
+    """
+    if is_concrete(iters) and (np.any(np.asarray(iters) < 1) or not np.all(np.asarray(iters) % 1 == 0)):
+        raise ValueError(f"iters must be a positive integer, got {iters!r}")
+    rho_ = jnp.asarray(rho_)
+    return rho_ ** jnp.asarray(iters, rho_.dtype)
+
+
+def time_constant(rho_, T, iters) -> jax.Array:
+    """The estimator's low-pass time constant ``τ = -T / (N ln ρ)`` (MATH.md §4), seconds.
+
+    The error after ``t = jT`` (``j`` intervals of ``N`` iterations) is at most
+    ``ρ^{jN} |e_0| = exp(-t/τ) |e_0|``. Needs ``0 <= ρ < 1`` (``ρ = 0`` gives ``τ = 0``):
+    with ``ρ >= 1`` nothing contracts and there is no time constant (``ValueError``).
+
+    Args:
+        rho_: ``(...)`` per-iteration factor; T: sensor interval, s; iters: ``N >= 1``.
+    """
+    if is_concrete(rho_):
+        r_np = np.asarray(rho_)
+        if not np.all(np.isfinite(r_np)) or np.any(r_np < 0) or np.any(r_np >= 1):
+            raise ValueError(f"a time constant needs 0 <= rho < 1 (a contraction), got {rho_!r}")
+    if is_concrete(T) and not (np.all(np.isfinite(np.asarray(T))) and np.all(np.asarray(T) > 0)):
+        raise ValueError(f"T must be a positive time in seconds, got {T!r}")
+    rho_ = jnp.asarray(rho_)
+    logn = jnp.log(rho_) * jnp.asarray(iters, rho_.dtype)
+    # ρ = 0 contracts in one step: τ = 0 (guard the division so its gradient stays finite).
+    return jnp.where(rho_ > 0, -jnp.asarray(T, rho_.dtype) / jnp.where(rho_ > 0, logn, -1.0), 0.0)
+
+
+def initial_error(v, T) -> jax.Array:
+    """The design rule's initial error per interval ``d = 2 v T`` (MATH.md §5), mm.
+
+    ``v``: greatest rod (end-point) speed, mm/s; ``T``: sensor interval, s. The paper's
+    ``v = 2000 mm/s``, ``T = 0.25e-3 s`` give ``d = 1 mm``.
+    """
+    for name, val in (("v", v), ("T", T)):
+        if is_concrete(val) and not (np.all(np.isfinite(np.asarray(val))) and np.all(np.asarray(val) > 0)):
+            raise ValueError(f"{name} must be positive and finite, got {val!r}")
+    v = jnp.asarray(v)
+    return 2.0 * v * jnp.asarray(T, v.dtype)
+
+
+def refresh_intervals(r_star_, v, T) -> jax.Array:
+    """``K = floor(r* / (v T))``: sensor intervals between Jacobian refreshes (MATH.md §5).
+
+    An end point moves at most ``v T`` per interval, so after ``K`` intervals it is still
+    within ``r*`` of where the Jacobian was taken. Returns ``int32`` (not differentiable).
+    """
+    initial_error(v, T)  # the same checks on v and T
+    r_star_ = jnp.asarray(r_star_)
+    step = jnp.asarray(v, r_star_.dtype) * jnp.asarray(T, r_star_.dtype)
+    return jnp.floor(r_star_ / step).astype(jnp.int32)
+
+
+def _rate_gap(geometry, nominal, rho_target, d, alpha, r):
+    """``ρ(α; r, d) - ρ*``: increasing in ``r``, its root is ``r*``."""
+    return rho(geometry, r, d, alpha, nominal) - rho_target
+
+
+def _bisect(geometry, nominal, rho_target, d, alpha):
+    lmin = jnp.min(nominal_rod_lengths(geometry, nominal), axis=-1)
+    shape = jnp.broadcast_shapes(jnp.shape(lmin), jnp.shape(rho_target), jnp.shape(d))
+    lo = jnp.zeros(shape, lmin.dtype)
+    hi = jnp.broadcast_to(lmin, shape)  # ε -> ∞ as r -> min l_i0: the root lies below
+
+    def body(_, bracket):
+        lo, hi = bracket
+        mid = 0.5 * (lo + hi)
+        below = _rate_gap(geometry, nominal, rho_target, d, alpha, mid) <= 0
+        return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
+
+    lo, _ = jax.lax.fori_loop(0, R_STAR_BISECTIONS, body, (lo, hi))
+    return lo
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _r_star_root(geometry, nominal, rho_target, d, alpha):
+    return _bisect(geometry, nominal, rho_target, d, alpha)
+
+
+def _r_star_jvp(alpha, primals, tangents):
+    # Implicit function theorem on f(r, θ) = ρ(r; θ) - ρ* = 0:  dr = -(∂f/∂θ · dθ) / (∂f/∂r).
+    geometry, nominal, rho_target, d = primals
+    r = _bisect(geometry, nominal, rho_target, d, alpha)
+    _, df_theta = jax.jvp(lambda g, n, t, dd: _rate_gap(g, n, t, dd, alpha, r), primals, tangents)
+    _, df_r = jax.jvp(lambda rr: _rate_gap(geometry, nominal, rho_target, d, alpha, rr), (r,), (jnp.ones_like(r),))
+    return r, -df_theta / df_r
+
+
+_r_star_root.defjvp(_r_star_jvp)
+_r_star = jax.jit(_r_star_root, static_argnums=4)
+
+
+def r_star(geometry, rho_target, d, alpha=1.0, nominal=None) -> jax.Array:
+    """``r*(ρ*, d)``: the largest radius whose guaranteed rate is ``ρ(α; r, d) <= ρ*`` (MATH.md §5),
+
+        r* = max { r : |1 - α| + α (γ(r) r + ε(r, d)) <= ρ* },   mm.
+
+    ``ρ`` is continuous and strictly increasing in ``r`` on ``[0, min l_i0)`` (and tends to
+    infinity there), so the root is unique and found by bisection to machine precision in
+    jnp (jit-able, vmap-able). Its gradient with respect to the geometry, nominal, ``ρ*``
+    and ``d`` comes from the implicit function theorem (``dr = -f_θ dθ / f_r``), not from
+    differentiating the bisection.
+
+    Args:
+        geometry: a :class:`~hapjax.Geometry`.
+        rho_target: ``ρ*``, the desired per-iteration contraction, ``0 < ρ* < 1``.
+        d: initial error bound, mm (``2 v T`` by the design rule).
+        alpha: step size ``α > 0`` (a Python float, not differentiated).
+        nominal: ``(6,)`` nominal pose; default the geometry's.
+
+    Raises:
+        ValueError: (when concrete) ``ρ*`` outside ``(0, 1)``, ``d < 0``, or ``ρ*`` unattainable,
+            i.e. ``ρ(α; 0, d) = |1 - α| + α ε(0, d) > ρ*`` even at ``r = 0``.
+    """
+    nominal_ = _nominal(geometry, nominal)
+    if is_concrete(rho_target):
+        t = np.asarray(rho_target)
+        if not np.all(np.isfinite(t)) or np.any(t <= 0) or np.any(t >= 1):
+            raise ValueError(f"rho_target must lie in (0, 1), got {rho_target!r}")
+    if is_concrete(rho_target, d, alpha, geometry, nominal_):
+        floor = np.asarray(rho(geometry, 0.0, d, alpha, nominal_))
+        if np.any(floor > np.asarray(rho_target)):
+            raise ValueError(
+                f"rho_target = {rho_target!r} is unattainable: even at r = 0 the guaranteed rate is "
+                f"{np.max(floor):.6g} (linearisation error ε(0, d) at d = {d!r} mm, alpha = {alpha!r})"
+            )
+    dtype = geometry.stylus_length.dtype
+    return _r_star(geometry, nominal_, jnp.asarray(rho_target, dtype), jnp.asarray(d, dtype), float(alpha))

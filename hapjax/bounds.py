@@ -1,15 +1,32 @@
 """Convergence bounds: the paper's Theorem and Lemmas, design rules, tighter bounds.
 
-``hapjax.bounds.gamma``, ``delta``, ``epsilon``, ``rho`` implement MATH.md §4 (restated in
-each docstring); ``sigma_e`` and ``worst_linear_direction`` the measured-side quantities.
+Analytic (MATH.md §4-5; jit-able, differentiable): ``gamma``, ``delta`` (Lemma 1),
+``epsilon`` (Lemma 2), ``rho`` (the Theorem), ``n_step_factor`` (``ρ^N``),
+``time_constant`` (``τ = -T/(N ln ρ)``), ``initial_error`` (``d = 2vT``), ``r_star``
+(largest radius with ``ρ <= ρ*``, implicit-function gradient), ``refresh_intervals``
+(``K = floor(r*/(vT))``). Numerical (MATH.md §6; host loops, seconds): ``delta_sampled``
+(lower estimate), ``delta_certified`` (rigorous upper bound), ``rho_certified``,
+``r_star_certified``. Measured side: ``sigma_e``, ``jacobian_error``,
+``worst_linear_direction``.
 """
 
 from ._bounds import delta as delta
 from ._bounds import epsilon as epsilon
 from ._bounds import gamma as gamma
+from ._bounds import initial_error as initial_error
 from ._bounds import jacobian_error as jacobian_error
+from ._bounds import n_step_factor as n_step_factor
 from ._bounds import nominal_rod_lengths as nominal_rod_lengths
+from ._bounds import r_star as r_star
+from ._bounds import refresh_intervals as refresh_intervals
 from ._bounds import rho as rho
 from ._bounds import sigma_e as sigma_e
 from ._bounds import sigma_jinv as sigma_jinv
+from ._bounds import time_constant as time_constant
 from ._bounds import worst_linear_direction as worst_linear_direction
+from ._numerical_bounds import CertifiedBound as CertifiedBound
+from ._numerical_bounds import delta_certified as delta_certified
+from ._numerical_bounds import delta_sampled as delta_sampled
+from ._numerical_bounds import project_to_ball as project_to_ball
+from ._numerical_bounds import r_star_certified as r_star_certified
+from ._numerical_bounds import rho_certified as rho_certified

@@ -1,0 +1,386 @@
+"""Tighter, numerical bounds on the Jacobian error (MATH.md §6).
+
+Two estimates of ``δ*(r) = sup σ(E(x))`` over the Theorem's ball
+``B(r) = {x : |p - p0| <= r, |q - q0| <= r, |p - q| = L}``:
+
+- :func:`delta_sampled`, ``δ_num(r)``: dense random sampling of ``B(r)`` plus projected
+  gradient ascent (optax) from the best samples. A *lower* estimate of ``δ*``.
+- :func:`delta_certified`, ``δ_cert(r)``: a rigorous *upper* bound from a covering of
+  ``B(r)`` by cells in (centre, direction) coordinates, each cell bounded by ``σ(E)`` at its
+  centre plus a Lipschitz term, refined best-first. Reported as ``min(that, δ(r))``.
+
+So ``δ_num <= δ* <= δ_cert <= δ`` always. Both run host-side loops over jitted batches of
+fixed size (one compilation per geometry dtype), take seconds, and are not differentiated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import _bounds
+from ._checks import is_concrete
+from ._pose import sample_ball, theorem_distance
+
+#: Cells evaluated per jitted batch of the certified covering.
+CHUNK = 8192
+SMALL_CHUNK = 1024
+#: Default number of cell evaluations for one certified bound (about 0.5 s on 2 CPU cores).
+DEFAULT_BUDGET = 131072
+
+
+def _check_r(geometry, r, nominal) -> float:
+    if not is_concrete(r):
+        raise ValueError("numerical bounds need a concrete radius r (they are not traced)")
+    r = float(r)
+    _bounds._check_radius(geometry, r, nominal)
+    L = float(geometry.stylus_length)
+    if r >= L / math.sqrt(2.0):
+        raise ValueError(
+            f"numerical bounds assume r < L/sqrt(2) = {L / math.sqrt(2):.6g} mm (the stylus turns by "
+            f"less than 90 degrees in the ball), got r = {r:.6g}"
+        )
+    return r
+
+
+# --- feasibility: the exact projection onto the ball ---------------------------------------
+
+
+@jax.jit
+def project_to_ball(x, nominal, r):
+    """Project poses onto ``B(r)``: ``p`` onto the ball about ``p0``, then ``q`` onto the cap
+    ``{q : |q - p| = L, |q - q0| <= r}`` (closest point, closed form), ``(..., 6)``.
+
+    The cap is the set of directions ``u = (q - p)/L`` within angle ``β`` of
+    ``a = (q0 - p)/|q0 - p|``, ``cos β = (L² + D² - r²)/(2 L D)`` with ``D = |q0 - p|``;
+    ``|D - L| <= r`` whenever ``|p - p0| <= r``, so the cap is never empty.
+    """
+    p0, q0 = nominal[:3], nominal[3:]
+    L = jnp.linalg.norm(p0 - q0)
+    p, q = x[..., :3], x[..., 3:]
+    dp = p - p0
+    n = jnp.linalg.norm(dp, axis=-1, keepdims=True)
+    p = p0 + dp * jnp.minimum(1.0, r / jnp.maximum(n, 1e-300))
+    axis = q0 - p
+    D = jnp.linalg.norm(axis, axis=-1, keepdims=True)
+    a = axis / D
+    u = q - p
+    u = u / jnp.maximum(jnp.linalg.norm(u, axis=-1, keepdims=True), 1e-300)
+    cos_b = jnp.clip((L**2 + D**2 - r**2) / (2.0 * L * D), -1.0, 1.0)
+    sin_b = jnp.sqrt(1.0 - cos_b**2)
+    ua = jnp.sum(u * a, axis=-1, keepdims=True)
+    perp = u - ua * a
+    pn = jnp.linalg.norm(perp, axis=-1, keepdims=True)
+    # u anti-parallel to a has no preferred side: any perpendicular works; guard the division.
+    perp = jnp.where(pn > 1e-12, perp / jnp.maximum(pn, 1e-300), _any_perpendicular(a))
+    u = jnp.where(ua >= cos_b, u, cos_b * a + sin_b * perp)
+    return jnp.concatenate([p, p + L * u], axis=-1)
+
+
+def _any_perpendicular(a):
+    e = jnp.where(jnp.abs(a[..., :1]) < 0.9, jnp.array([1.0, 0.0, 0.0], a.dtype), jnp.array([0.0, 1.0, 0.0], a.dtype))
+    v = e - jnp.sum(e * a, axis=-1, keepdims=True) * a
+    return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+
+
+# --- sampled lower estimate ----------------------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnames=("samples", "starts", "steps"))
+def _sampled(geometry, nominal, r, key, samples, starts, steps, learning_rate):
+    x = sample_ball(jax.random.fold_in(key, 0), nominal, r, samples)
+    s = _bounds.sigma_e(geometry, x, nominal)
+    best = jnp.argsort(-s)[:starts]
+    x_start = x[best]
+    _, _, vt = jnp.linalg.svd(_bounds.jacobian_error(geometry, x_start, nominal))
+    scale = jnp.maximum(r, 1e-3)
+    # Ascend |E(x) v| jointly over the pose and a unit vector v: its supremum is sup σ(E),
+    # and unlike σ itself it stays differentiable where singular values cross.
+    params = {"z": (x_start - nominal) / scale, "v": vt[:, 0, :]}
+
+    def objective(prm):
+        xx = nominal + scale * prm["z"]
+        ev = jnp.einsum("nij,nj->ni", _bounds.jacobian_error(geometry, xx, nominal), prm["v"])
+        # log: the gradient in r-scaled coordinates is O(1) at every radius.
+        return jnp.sum(jnp.log(jnp.linalg.norm(ev, axis=-1)))
+
+    def project(prm):
+        xx = project_to_ball(nominal + scale * prm["z"], nominal, r)
+        v = prm["v"] / jnp.linalg.norm(prm["v"], axis=-1, keepdims=True)
+        return {"z": (xx - nominal) / scale, "v": v}
+
+    # Plain gradient steps: Adam's per-coordinate scaling fights the projection (it ascends
+    # the constraint's normal and the projection undoes it), SGD's steps project cleanly.
+    opt = optax.sgd(learning_rate, momentum=0.5)
+
+    def step(carry, _):
+        prm, state = carry
+        g = jax.grad(lambda p: -objective(p))(prm)
+        upd, state = opt.update(g, state, prm)
+        prm = project(optax.apply_updates(prm, upd))
+        return (prm, state), None
+
+    params = project(params)
+    (params, _), _ = jax.lax.scan(step, (params, opt.init(params)), length=steps)
+    x_end = nominal + scale * params["z"]
+    x_end = project_to_ball(x_end, nominal, r)
+    s_end = _bounds.sigma_e(geometry, x_end, nominal)
+    x_all = jnp.concatenate([x, x_end])
+    s_all = jnp.concatenate([s, s_end])
+    i = jnp.argmax(s_all)
+    return s_all[i], x_all[i]
+
+
+def delta_sampled(geometry, r, key, *, samples: int = 16384, starts: int = 64, steps: int = 200,
+                  learning_rate: float = 0.05, nominal=None, return_pose: bool = False):
+    """``δ_num(r)``: the largest ``σ(E(x))`` found on ``B(r)`` (MATH.md §6), a lower estimate of the sup.
+
+    ``samples`` poses from :func:`hapjax.sample_ball`; from the ``starts`` best, ``steps`` of
+    gradient ascent (``optax.sgd`` with momentum) on ``|E(x) v|`` over ``(x, |v| = 1)``, each step followed by the exact
+    projection :func:`project_to_ball` (so every iterate has ``|p - q| = L`` and lies in the
+    ball) and ``v / |v|``. Pose coordinates are scaled by ``r`` so one learning rate fits all.
+
+    Args:
+        geometry: a :class:`~hapjax.Geometry`; r: radius, mm; key: a ``jax.random`` key.
+        nominal: ``(6,)``; default the geometry's.
+        return_pose: also return the maximising pose ``(6,)``.
+
+    Returns:
+        ``δ_num`` (a 0-d array), and the pose if asked.
+    """
+    nominal = jnp.asarray(geometry.nominal if nominal is None else nominal)
+    r = _check_r(geometry, r, nominal)
+    for name, val in (("samples", samples), ("starts", starts), ("steps", steps)):
+        if not isinstance(val, int) or val < (0 if name == "steps" else 1):
+            raise ValueError(f"{name} must be a positive integer, got {val!r}")
+    if starts > samples:
+        raise ValueError(f"starts ({starts}) cannot exceed samples ({samples})")
+    dtype = nominal.dtype
+    value, pose = _sampled(geometry.astype(dtype), nominal, jnp.asarray(r, dtype), key, samples, starts, steps,
+                           jnp.asarray(learning_rate, dtype))
+    return (value, pose) if return_pose else value
+
+
+# --- certified upper bound -----------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class CertifiedBound:
+    """Result of :func:`delta_certified` (floats).
+
+    Attributes:
+        value: ``δ_cert = min(max over cells of upper bounds, δ(r))``.
+        covering: the covering's own bound, before the ``min`` with ``δ(r)``.
+        analytic: ``δ(r)`` of Lemma 1.
+        lower: the largest ``σ(E)`` at a cell centre inside the ball (a lower estimate).
+        h_max: the largest per-end-point covering radius among the final cells, mm.
+        cells: number of final cells; evaluations: cells evaluated in all.
+    """
+
+    value: float
+    covering: float
+    analytic: float
+    lower: float
+    h_max: float
+    cells: int
+    evaluations: int
+
+
+def _tangent_basis(w0):
+    e1 = np.cross(w0, [0.0, 0.0, 1.0]) if abs(w0[2]) < 0.9 else np.cross(w0, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(w0, e1)
+
+
+@jax.jit
+def _cell_bounds(geometry, nominal, r, basis, coords, a_m, a_t):
+    """Upper bounds of ``σ(E)`` on cells. ``coords (n, 5)`` = centre offset ``m - m0`` (mm)
+    and tangent-plane coordinates ``t`` of ``w = (w0 + t1 e1 + t2 e2)/|...|``; half-widths
+    ``a_m`` (mm) and ``a_t`` (``(n,)`` each). Returns ``σ(E(y))``, the bound, its slack due
+    to ``a_m`` and to ``a_t`` (which axes to split), ``h`` and the Theorem distance of ``y``."""
+    L = geometry.stylus_length
+    w0, e1, e2 = basis
+    m = 0.5 * (nominal[:3] + nominal[3:]) + coords[:, :3]
+    w = w0 + coords[:, 3:4] * e1 + coords[:, 4:5] * e2
+    w = w / jnp.linalg.norm(w, axis=-1, keepdims=True)
+    y = jnp.concatenate([m - 0.5 * L * w, m + 0.5 * L * w], axis=-1)
+    sig = _bounds.sigma_e(geometry, y, nominal)
+    # Covering radius per end point: |m_x - m_y| <= √3 a_m, |w_x - w_y| <= |t_x - t_y| <= √2 a_t
+    # (the gnomonic map t -> w is 1-Lipschitz), and |p_x - p_y| <= |m_x - m_y| + (L/2)|w_x - w_y|.
+    h_m, h_t = math.sqrt(3.0) * a_m, 0.5 * L * math.sqrt(2.0) * a_t
+    # σ(E(x)) - σ(E(y)) <= σ(J0^-1 D), D = J(x) - J(y) = Σ_i e_i D_i (rows), and
+    # σ(J0^-1 D) <= |J0^-1 e_1| |D_1| + σ(J0^-1[:, 2:6]) ‖D_{2..6}‖_F.  The stylus row is
+    # [u, -u] with u = -w: |D_1| = √2 |w_x - w_y| <= 2 a_t. A rod row (MATH.md §6, the Lemma 1
+    # argument) differs by unit vectors whose arguments differ by at most h: <= 2h/(|a_x| + |a_y|)
+    # <= 2h/(l_i0 - r + |a_y|), with |a_y| the grid point's own rod length (inside the ball or out).
+    jinv = jnp.linalg.inv(geometry.jacobian(nominal))
+    c1 = jnp.linalg.norm(jinv[:, 0])
+    c_rods = jnp.linalg.svd(jinv[:, 1:], compute_uv=False)[0]
+    l0 = _bounds.nominal_rod_lengths(geometry, nominal)
+    ly = geometry.lengths(y)[:, 1:]
+    rods = c_rods * jnp.sqrt(jnp.sum(4.0 / (l0 - r + ly) ** 2, axis=-1))  # per mm of h
+    slack_m = rods * h_m
+    slack_t = c1 * 2.0 * a_t + rods * h_t
+    return sig, sig + slack_m + slack_t, slack_m, slack_t, h_m + h_t, theorem_distance(y, nominal)
+
+
+def _evaluate(geometry, nominal, r, basis, coords, a_m, a_t):
+    n = coords.shape[0]
+    # Two batch shapes only (two compilations): small refinement levels use SMALL_CHUNK.
+    size = SMALL_CHUNK if n <= SMALL_CHUNK else CHUNK
+    pad = (-n) % size
+    coords = np.concatenate([coords, np.repeat(coords[-1:], pad, 0)])
+    a_m = np.concatenate([a_m, np.repeat(a_m[-1:], pad)])
+    a_t = np.concatenate([a_t, np.repeat(a_t[-1:], pad)])
+    outs = [
+        _cell_bounds(geometry, nominal, r, basis, coords[i:i + size], a_m[i:i + size], a_t[i:i + size])
+        for i in range(0, coords.shape[0], size)
+    ]
+    return [np.concatenate([np.asarray(o[k]) for o in outs])[:n] for k in range(6)]
+
+
+def _offsets(k):
+    return np.array(np.meshgrid(*([[-0.5, 0.5]] * k), indexing="ij")).reshape(k, -1).T
+
+
+_SPLIT_M = np.concatenate([_offsets(3), np.zeros((8, 2))], 1)  # halve the 3 centre axes: 8 children
+_SPLIT_T = np.concatenate([np.zeros((4, 3)), _offsets(2)], 1)  # halve the 2 direction axes: 4 children
+
+
+def delta_certified(geometry, r, *, budget: int = DEFAULT_BUDGET, initial: tuple[int, int] = (2, 4),
+                    nominal=None) -> CertifiedBound:
+    """``δ_cert(r)``: a rigorous upper bound of ``σ(E(x))`` over ``B(r)`` (MATH.md §6).
+
+    Covering: every ``x`` in ``B(r)`` has centre ``m`` with ``|m - m0| <= r`` and direction
+    ``w`` within angle ``θ_max = 2 asin(r/L)`` of ``w0`` (``|w - w0| <= 2r/L``), so
+    ``w = (w0 + t)/|w0 + t|`` with ``t`` in the tangent plane, ``|t| <= tan θ_max``. Cells
+    are boxes in ``(m - m0, t)`` with half-widths ``a_m`` (3 axes) and ``a_t`` (2 axes),
+    starting from ``initial = (n_m, n_t)`` cells per axis over ``[-r, r]^3 × [-tan θ_max,
+    tan θ_max]^2``. A cell's covering radius per end point is ``h = √3 a_m + (L/2) √2 a_t``
+    (``|p_x - p_y| <= |m_x - m_y| + (L/2)|w_x - w_y|``, the gnomonic map being 1-Lipschitz),
+    and on it (``y`` the cell centre, ``|a_y,i|`` its rod lengths, ``D = J(x) - J(y)``)
+
+        σ(E(x)) <= σ(E(y)) + |J_0^{-1} e_1| · 2 a_t + σ(J_0^{-1}[:, 2:6]) · h · sqrt(Σ_i 4/(l_i0 - r + |a_y,i|)^2),
+
+    MATH.md §6's Lipschitz term with the stylus row bounded by its direction change alone
+    and the centre's exact rod lengths in place of ``l_i0 - (r + h)``. Cells whose centre is
+    farther than ``r + h`` from the nominal (Theorem metric) hold no ball pose and are
+    dropped. Best-first refinement: the cells whose bound is largest (above the best in-ball
+    centre value) are halved along the centre axes (8 children) or the direction axes (4),
+    whichever contributes more slack, until ``budget`` cells have been evaluated.
+
+    Args:
+        geometry: a :class:`~hapjax.Geometry`; r: radius, mm, ``0 <= r < L/√2``.
+        budget: the most cell evaluations; initial: cells per axis ``(n_m, n_t)``.
+        nominal: ``(6,)``; default the geometry's.
+
+    Returns:
+        A :class:`CertifiedBound`; ``value = min(covering bound, δ(r))``.
+    """
+    nominal = jnp.asarray(geometry.nominal if nominal is None else nominal)
+    r = _check_r(geometry, r, nominal)
+    if not isinstance(budget, int) or budget < 1:
+        raise ValueError(f"budget must be a positive integer, got {budget!r}")
+    analytic = float(_bounds.delta(geometry, r, nominal))
+    if r == 0.0:
+        return CertifiedBound(0.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
+    nom = np.asarray(nominal, np.float64)
+    L = float(geometry.stylus_length)
+    w0 = (nom[3:] - nom[:3]) / np.linalg.norm(nom[3:] - nom[:3])
+    basis = jnp.asarray(np.stack([w0, *_tangent_basis(w0)]), nominal.dtype)
+    t_max = math.tan(2.0 * math.asin(r / L))
+    n_m, n_t = initial
+    cm = (np.arange(n_m) + 0.5) / n_m * 2.0 * r - r
+    ct = (np.arange(n_t) + 0.5) / n_t * 2.0 * t_max - t_max
+    coords = np.stack(np.meshgrid(cm, cm, cm, ct, ct, indexing="ij"), -1).reshape(-1, 5)
+    a_m = np.full(len(coords), r / n_m)
+    a_t = np.full(len(coords), t_max / n_t)
+    g = geometry.astype(nominal.dtype)
+    rr = jnp.asarray(r, nominal.dtype)
+
+    def evaluate(c, am, at):
+        sig, ub, s_m, s_t, h, dist = _evaluate(g, nominal, rr, basis, c, am, at)
+        keep = dist <= r + h
+        return [a[keep] for a in (c, am, at, sig, ub, s_m, s_t, h, dist)]
+
+    cells = evaluate(coords, a_m, a_t)
+    evaluations = len(coords)
+    while True:
+        coords, a_m, a_t, sig, ub, s_m, s_t, h, dist = cells
+        inside = dist <= r
+        lower = float(sig[inside].max()) if inside.any() else 0.0
+        worth = np.flatnonzero(ub > lower)
+        order = worth[np.argsort(-ub[worth])]
+        cost = np.where(s_m[order] >= s_t[order], 8, 4)
+        order = order[np.cumsum(cost) <= budget - evaluations]
+        if len(order) == 0:
+            break
+        rest = np.setdiff1d(np.arange(len(coords)), order)
+        new = [[a[rest] for a in cells]]
+        for offsets, on_m in ((_SPLIT_M, True), (_SPLIT_T, False)):
+            idx = order[(s_m[order] >= s_t[order]) == on_m]
+            if len(idx) == 0:
+                continue
+            scale = np.concatenate([np.repeat(a_m[idx, None], 3, 1), np.repeat(a_t[idx, None], 2, 1)], 1)
+            child = (coords[idx, None, :] + offsets[None] * scale[:, None, :]).reshape(-1, 5)
+            k = len(offsets)
+            am = np.repeat(a_m[idx] / (2 if on_m else 1), k)
+            at = np.repeat(a_t[idx] / (1 if on_m else 2), k)
+            new.append(evaluate(child, am, at))
+            evaluations += len(child)
+        cells = [np.concatenate(parts) for parts in zip(*new)]
+    covering = float(cells[4].max())
+    return CertifiedBound(
+        value=min(covering, analytic), covering=covering, analytic=analytic, lower=lower,
+        h_max=float(cells[7].max()), cells=int(len(cells[0])), evaluations=int(evaluations),
+    )
+
+
+def rho_certified(geometry, r, d, *, budget: int = DEFAULT_BUDGET, nominal=None) -> float:
+    """``ρ_cert(r, d) = δ_cert(r) + ε(r, d)``: the Theorem's rate at ``α = 1`` with the certified
+    ``δ`` (MATH.md §6); rigorous, and never above ``ρ(r, d)`` of the Lemmas."""
+    bound = delta_certified(geometry, r, budget=budget, nominal=nominal)
+    return bound.value + float(_bounds.epsilon(geometry, r, d, nominal))
+
+
+def r_star_certified(geometry, rho_target, d, *, budget: int = DEFAULT_BUDGET, tol: float = 1e-3,
+                     nominal=None) -> float:
+    """``r*_cert``: a radius, mm, whose certified rate is ``ρ_cert(r, d) <= ρ*`` (MATH.md §6), and ``>= r*``.
+
+    Starts from ``r*`` of :func:`hapjax.bounds.r_star` (certified, since ``δ_cert <= δ``),
+    doubles until the certificate fails (or ``r`` nears ``min(min l_i0, L/√2)``), then
+    bisects to ``tol`` mm. The covering differs at every radius, so ``ρ_cert`` need not be
+    exactly monotone: the result is the largest radius certified along the search (each
+    accepted radius is certified on its own), not necessarily the largest of all.
+
+    Raises:
+        ValueError: as :func:`hapjax.bounds.r_star` (``ρ*`` outside ``(0, 1)`` or unattainable).
+    """
+    nominal = jnp.asarray(geometry.nominal if nominal is None else nominal)
+    lo = float(_bounds.r_star(geometry, rho_target, d, nominal=nominal))
+    cap = (1.0 - 1e-9) * min(float(jnp.min(_bounds.nominal_rod_lengths(geometry, nominal))),
+                             float(geometry.stylus_length) / math.sqrt(2.0))
+
+    def ok(r):
+        return rho_certified(geometry, r, d, budget=budget, nominal=nominal) <= rho_target
+
+    hi = None
+    r = lo
+    while hi is None:
+        r = min(2.0 * r if r > 0 else 1.0, cap)
+        if not ok(r):
+            hi = r
+        elif r >= cap:
+            return r
+        else:
+            lo = r
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo

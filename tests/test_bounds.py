@@ -1,0 +1,236 @@
+"""The convergence bounds (MATH.md §4-6): check values, design rules, gradients, and that
+every bound dominates what is measured."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import hapjax as hj
+from hapjax import bounds
+from hapjax import _numerical_bounds as nb
+
+V, T = 2000.0, 0.25e-3  # the paper's rod speed (mm/s) and sensor interval (s)
+
+# Jitted once for the module (called eagerly they re-trace on every call).
+sample_ball = jax.jit(hj.sample_ball, static_argnums=3)
+measure = jax.jit(hj.measure_contraction, static_argnames="iters")
+SAMPLED = dict(samples=4096, starts=16, steps=100)  # one compilation of the ascent
+
+
+def test_check_values(geometry):
+    """MATH.md §4-5 check values for the default geometry."""
+    assert float(bounds.gamma(geometry, 0.0)) == pytest.approx(0.09976, abs=5e-6)
+    assert float(bounds.gamma(geometry, 6.0)) == pytest.approx(0.09979, abs=5e-6)
+    assert float(bounds.delta(geometry, 6.0)) == pytest.approx(0.5987, abs=5e-5)
+    assert float(bounds.epsilon(geometry, 6.0, 1.0)) == pytest.approx(0.03546, abs=5e-6)
+    assert float(bounds.rho(geometry, 6.0, 1.0)) == pytest.approx(0.6342, abs=5e-5)
+    d = bounds.initial_error(V, T)
+    assert float(d) == pytest.approx(1.0, rel=1e-12)
+    r = bounds.r_star(geometry, 0.5, d)
+    assert float(r) == pytest.approx(4.656, abs=5e-4)
+    assert int(bounds.refresh_intervals(r, V, T)) == 9
+
+
+def test_r_star_solves_its_equation(geometry):
+    for target, d in ((0.5, 1.0), (0.2, 0.3), (0.9, 2.0)):
+        r = bounds.r_star(geometry, target, d)
+        assert float(bounds.rho(geometry, r, d)) == pytest.approx(target, abs=1e-12)
+        assert float(bounds.rho(geometry, r * (1 + 1e-9), d)) > target
+    # alpha != 1: |1 - α| + α(δ + ε) = ρ*
+    r = bounds.r_star(geometry, 0.5, 1.0, alpha=0.8)
+    assert float(bounds.rho(geometry, r, 1.0, alpha=0.8)) == pytest.approx(0.5, abs=1e-12)
+
+
+def test_r_star_jit_vmap(geometry):
+    targets = jnp.array([0.2, 0.5, 0.8])
+    batched = jax.jit(jax.vmap(lambda t: bounds.r_star(geometry, t, 1.0)))(targets)
+    loop = np.array([float(bounds.r_star(geometry, float(t), 1.0)) for t in targets])
+    np.testing.assert_allclose(np.asarray(batched), loop, rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(bounds.r_star(geometry, targets, 1.0)), loop, rtol=1e-14)
+
+
+def test_time_constant_and_n_step(geometry):
+    rho_, n = 0.5, 4
+    tau = bounds.time_constant(rho_, T, n)
+    # exp(-N T / τ) = ρ^N: one interval of N iterations shrinks the error by ρ^N.
+    assert math.exp(-T / float(tau)) == pytest.approx(float(bounds.n_step_factor(rho_, n)), rel=1e-12)
+    assert float(bounds.time_constant(0.0, T, n)) == 0.0
+    assert float(jax.grad(lambda r: bounds.time_constant(r, T, n))(0.5)) > 0  # slower contraction, longer lag
+
+
+def test_errors(geometry):
+    lmin = float(jnp.min(bounds.nominal_rod_lengths(geometry)))
+    with pytest.raises(ValueError, match="min nominal rod length"):
+        bounds.delta(geometry, lmin)
+    with pytest.raises(ValueError, match="rho < 1"):
+        bounds.time_constant(1.0, T, 4)
+    with pytest.raises(ValueError, match="rho < 1"):
+        bounds.time_constant(bounds.rho(geometry, 40.0, 1.0), T, 4)
+    with pytest.raises(ValueError, match="unattainable"):
+        bounds.r_star(geometry, 0.5, 100.0)  # ε(0, 100) ≈ 3.5 already
+    with pytest.raises(ValueError, match=r"\(0, 1\)"):
+        bounds.r_star(geometry, 1.0, 1.0)
+    with pytest.raises(ValueError, match="positive"):
+        bounds.initial_error(-1.0, T)
+    with pytest.raises(ValueError, match="alpha > 0"):
+        bounds.rho(geometry, 1.0, 1.0, alpha=0.0)
+    with pytest.raises(ValueError, match="L/sqrt"):
+        nb.delta_certified(geometry, 110.0)
+
+
+def _fd(f, x, h):
+    return (f(x + h) - f(x - h)) / (2 * h)
+
+
+def test_gradients_match_finite_differences(geometry):
+    h = 1e-5
+    for f in (lambda r: bounds.gamma(geometry, r), lambda r: bounds.epsilon(geometry, r, 1.0),
+              lambda r: bounds.delta(geometry, r)):
+        assert float(jax.grad(f)(6.0)) == pytest.approx(float(_fd(f, 6.0, h)), rel=1e-6)
+    f = lambda d: bounds.epsilon(geometry, 6.0, d)  # noqa: E731
+    assert float(jax.grad(f)(1.0)) == pytest.approx(float(_fd(f, 1.0, h)), rel=1e-6)
+    for f, x in ((lambda t: bounds.r_star(geometry, t, 1.0), 0.5), (lambda d: bounds.r_star(geometry, 0.5, d), 1.0)):
+        assert float(jax.grad(f)(x)) == pytest.approx(float(_fd(f, x, 1e-6)), rel=1e-6)
+    # Geometry: move the base points along a fixed random direction.
+    direction = jax.random.normal(jax.random.key(3), (5, 3), jnp.float64)
+
+    def along(fn):
+        return lambda s: fn(dataclasses.replace(geometry, base_points=geometry.base_points + s * direction))
+
+    for fn in (lambda g: bounds.gamma(g, 6.0), lambda g: bounds.epsilon(g, 6.0, 1.0), lambda g: bounds.r_star(g, 0.5, 1.0)):
+        grad = jax.grad(fn)(geometry).base_points
+        assert float(jnp.sum(grad * direction)) == pytest.approx(float(_fd(along(fn), 0.0, 1e-4)), rel=1e-6)
+
+
+def _measured(geometry, r, d, n, key, iters=8):
+    """Per-sample measured contraction on the ball: random directions and the worst linear one."""
+    k1, k2 = jax.random.split(key)
+    x = sample_ball(k1, geometry.nominal, r, n)
+    e_rand = hj.random_directions(k2, (n,), d)
+    e_worst = bounds.worst_linear_direction(geometry, x, d)
+    xs = jnp.concatenate([x, x])
+    c = measure(geometry, xs, jnp.concatenate([e_rand, e_worst]), iters=iters)
+    return xs, c
+
+
+@pytest.mark.parametrize("r", [1.0, 6.0, 15.0])
+def test_measured_ratios_below_bounds(geometry, r):
+    d = 1.0
+    x, c = _measured(geometry, r, d, 256, jax.random.key(7))
+    assert int(jnp.min(c.counted)) > 0
+    rho_a = float(bounds.rho(geometry, r, d))
+    rho_c = nb.rho_certified(geometry, r, d, budget=16384)
+    assert rho_c <= rho_a
+    assert float(jnp.max(c.rho_max)) <= rho_c
+    assert float(jnp.max(c.rho_max)) <= rho_a
+    assert float(jnp.max(bounds.sigma_e(geometry, x))) <= nb.delta_certified(geometry, r, budget=16384).value
+
+
+def test_bound_ordering(geometry):
+    """δ_num <= δ_cert <= δ, and δ_cert strictly below the analytic δ."""
+    r = 6.0
+    num = float(nb.delta_sampled(geometry, r, jax.random.key(0), **SAMPLED))
+    cert = nb.delta_certified(geometry, r, budget=32768)
+    assert num <= cert.value < float(bounds.delta(geometry, r))
+    # The sampled supremum beats an independent random sample of the ball.
+    x = sample_ball(jax.random.key(11), geometry.nominal, r, 512)
+    assert num >= float(jnp.max(bounds.sigma_e(geometry, x)))
+
+
+def test_projection_is_feasible_and_idempotent(geometry):
+    r = 6.0
+    nom = geometry.nominal
+    x = nom + 20.0 * jax.random.normal(jax.random.key(1), (512, 6), jnp.float64)
+    y = nb.project_to_ball(x, nom, r)
+    assert float(jnp.max(hj.theorem_distance(y, nom))) <= r * (1 + 1e-12)
+    np.testing.assert_allclose(np.linalg.norm(y[:, :3] - y[:, 3:], axis=-1), float(geometry.stylus_length), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(nb.project_to_ball(y, nom, r)), np.asarray(y), atol=1e-9)
+    inside = sample_ball(jax.random.key(2), nom, r, 512)
+    np.testing.assert_allclose(np.asarray(nb.project_to_ball(inside, nom, r)), np.asarray(inside), atol=1e-9)
+
+
+def test_cell_bound_dominates_points_in_the_cell(geometry):
+    """The Lipschitz step of δ_cert: σ(E(x)) <= bound(cell) for every ball pose x in the cell."""
+    r, L = 6.0, float(geometry.stylus_length)
+    nom = geometry.nominal
+    w0 = np.asarray((nom[3:] - nom[:3]) / L)
+    basis = jnp.asarray(np.stack([w0, *nb._tangent_basis(w0)]))
+    t_max = math.tan(2 * math.asin(r / L))
+    key = jax.random.key(5)
+    n_cells, per_cell = 64, 64
+    u = jax.random.uniform(key, (n_cells, 5), jnp.float64, -1.0, 1.0)
+    centres = np.asarray(u) * np.array([r, r, r, t_max, t_max])
+    a_m = np.full(n_cells, 1.5)
+    a_t = np.full(n_cells, t_max / 3)
+    sig, ub, _, _, h, _ = nb._cell_bounds(geometry, nom, jnp.asarray(r), basis, jnp.asarray(centres),
+                                          jnp.asarray(a_m), jnp.asarray(a_t))
+    off = np.asarray(jax.random.uniform(jax.random.fold_in(key, 1), (n_cells, per_cell, 5), jnp.float64, -1.0, 1.0))
+    pts = centres[:, None, :] + off * np.stack([a_m, a_m, a_m, a_t, a_t], -1)[:, None, :]
+    m = 0.5 * np.asarray(nom[:3] + nom[3:]) + pts[..., :3]
+    w = w0 + pts[..., 3:4] * np.asarray(basis[1]) + pts[..., 4:5] * np.asarray(basis[2])
+    w /= np.linalg.norm(w, axis=-1, keepdims=True)
+    x = jnp.asarray(np.concatenate([m - 0.5 * L * w, m + 0.5 * L * w], -1))
+    y_m = 0.5 * np.asarray(nom[:3] + nom[3:]) + centres[:, :3]
+    # covering radius claim: both end points within h of the cell centre's
+    wc = w0 + centres[:, 3:4] * np.asarray(basis[1]) + centres[:, 4:5] * np.asarray(basis[2])
+    wc /= np.linalg.norm(wc, axis=-1, keepdims=True)
+    y = np.concatenate([y_m - 0.5 * L * wc, y_m + 0.5 * L * wc], -1)
+    dist_pq = np.maximum(np.linalg.norm(np.asarray(x)[..., :3] - y[:, None, :3], axis=-1),
+                         np.linalg.norm(np.asarray(x)[..., 3:] - y[:, None, 3:], axis=-1))
+    assert np.all(dist_pq <= np.asarray(h)[:, None] * (1 + 1e-12))
+    inside = np.asarray(hj.theorem_distance(x, nom)) <= r
+    s = np.asarray(bounds.sigma_e(geometry, x))
+    assert inside.sum() > 100
+    assert np.all(np.where(inside, s <= np.asarray(ub)[:, None], True))
+    # and the bound is not vacuous: its slack is the Lipschitz term, a fraction of δ(r)
+    assert float(jnp.max(ub - sig)) < float(bounds.delta(geometry, r))
+
+
+def test_certified_design_rule(geometry):
+    d = 1.0
+    r_a = float(bounds.r_star(geometry, 0.5, d))
+    r_c = nb.r_star_certified(geometry, 0.5, d, budget=8192, tol=0.1)
+    assert r_c >= r_a
+    assert nb.rho_certified(geometry, r_c, d, budget=8192) <= 0.5
+
+
+def _random_geometry(base_jitter, stylus_length, tilt_deg):
+    g = hj.default_geometry()
+    base = np.asarray(g.base_points) + np.asarray(base_jitter).reshape(5, 3)
+    nominal = hj.pose_from_centre(np.array([0.0, 0.0, 400.0]), 0.0, math.radians(tilt_deg), stylus_length)
+    return hj.validate_geometry(hj.Geometry(jnp.asarray(base), jnp.asarray(float(stylus_length)), jnp.asarray(nominal)))
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    jitter=st.lists(st.floats(-30.0, 30.0), min_size=15, max_size=15),
+    stylus_length=st.floats(90.0, 220.0),
+    tilt=st.floats(-20.0, 20.0),
+    r=st.floats(0.5, 12.0),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_bounds_dominate_on_random_geometries(jitter, stylus_length, tilt, r, seed):
+    g = _random_geometry(jitter, stylus_length, tilt)
+    d = 1.0
+    key = jax.random.key(seed)
+    x, c = _measured(g, r, d, 256, key, iters=8)
+    s = bounds.sigma_e(g, x)
+    assert float(jnp.max(s)) <= float(bounds.delta(g, r))
+    cert = nb.delta_certified(g, r, budget=4096)
+    assert float(jnp.max(s)) <= cert.value <= float(bounds.delta(g, r))
+    rho_a = float(bounds.rho(g, r, d))
+    if rho_a < 1:  # the Theorem's hypothesis
+        assert float(jnp.max(c.rho_max)) <= rho_a
+    if cert.value + float(bounds.epsilon(g, r, d)) < 1:
+        assert float(jnp.max(c.rho_max)) <= cert.value + float(bounds.epsilon(g, r, d))
+    # Lemma 2 directly: |J0^-1 R(x, e)| <= ε |e| for |e| <= d.
+    e = hj.random_directions(jax.random.fold_in(key, 9), (x.shape[0],), d)
+    jinv = jnp.linalg.inv(g.jacobian(g.nominal))
+    R = g.lengths(x + e) - g.lengths(x) - jnp.einsum("nij,nj->ni", g.jacobian(x), e)
+    assert float(jnp.max(jnp.linalg.norm(R @ jinv.T, axis=-1))) <= float(bounds.epsilon(g, r, d)) * d
