@@ -1,0 +1,273 @@
+"""Convergence maps: per-sample metrics, aggregates against NumPy, invariances, bounds, CLI errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hapjax as hj
+from hapjax import _aggregate, _maps
+from hapjax._status import Status
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+#: Runs ``hapjax map`` through the real front end with only the map subcommand registered,
+#: so that this test does not depend on the other subcommands.
+CLI = (
+    "import sys; from hapjax import cli; cli.SUBCOMMANDS = {'map': 'hapjax._cli_map'}; "
+    "sys.exit(cli.main(['map'] + sys.argv[1:]))"
+)
+
+
+def start_cli(args, devices=None, **kw) -> subprocess.Popen:
+    """Start ``hapjax map ARGS`` in a subprocess with ``devices`` XLA CPU devices."""
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop("XLA_FLAGS", None)
+    if devices is not None:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    return subprocess.Popen([sys.executable, "-c", CLI, *map(str, args)], env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)
+
+
+def finish(proc: subprocess.Popen, timeout=300) -> tuple[int, str]:
+    """Wait for a subprocess; its exit code and stderr."""
+    _, err = proc.communicate(timeout=timeout)
+    return proc.returncode, err
+
+
+def main_code(cli, argv) -> int:
+    """Exit code of ``cli.main`` (argparse's own errors exit through ``SystemExit``)."""
+    try:
+        return cli.main(argv)
+    except SystemExit as e:
+        return e.code
+
+
+def shifted_nominal(g, dx):
+    x0 = np.asarray(g.nominal).copy()
+    x0[[0, 3]] += dx
+    return x0
+
+
+@pytest.fixture(scope="module")
+def small():
+    """A small box map with two nominals and the worst direction: stats and per-sample metrics."""
+    g = hj.default_geometry()
+    noms = np.stack([np.asarray(g.nominal), shifted_nominal(g, 20.0)])
+    spec = _maps.MapSpec(samples=3000, errors_per_pose=2, worst_direction=True, iters=3, axes=("x", "azimuth"),
+                         bins=4, seed=3)
+    stats = _maps.run_map(spec, g, noms, chunk_size=700, block_samples_=300)
+    per = _maps.sample_metrics(spec, g, noms, n_poses=spec.n_poses)
+    return g, noms, spec, stats, per
+
+
+def test_per_sample_metrics_match_library(small):
+    """Poses, errors, nearest nominal, contraction and guaranteed rate agree with the public API."""
+    g, noms, spec, _, s = small
+    x, e0 = s["x_true"].T, s["e0"].T
+    np.testing.assert_allclose(np.linalg.norm(x[:, :3] - x[:, 3:], axis=1), 145.0, rtol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(e0, axis=1), spec.d, rtol=1e-12)
+    lo, hi = spec.workspace.lower, spec.workspace.upper
+    c = np.asarray(hj.workspace_coordinates(x))
+    assert np.all(c >= lo - 1e-9) and np.all(c <= hi + 1e-9)
+    idx, r = hj.nearest_nominal(x, noms)
+    np.testing.assert_array_equal(s["nominal"], np.asarray(idx))
+    np.testing.assert_allclose(s["r"], np.asarray(r), rtol=1e-12)
+    for j in range(2):
+        m = s["nominal"] == j
+        ref = hj.measure_contraction(g, x[m], e0[m], nominal=noms[j], iters=spec.iters)
+        np.testing.assert_allclose(s["rho_max"][m], np.asarray(ref.rho_max), rtol=1e-7)
+        np.testing.assert_allclose(s["e_final"][m], np.asarray(ref.e_final), rtol=1e-6)
+        rate = np.asarray(hj.bounds.rho(g, s["r"][m], spec.d, nominal=noms[j]))
+        np.testing.assert_allclose(s["rho_analytic"][m], rate, rtol=1e-12)
+    status = np.where(s["e_final"] > 1.0, Status.DIVERGED, np.where(s["e_final"] <= spec.tol, Status.OK, Status.NOT_CONVERGED))
+    np.testing.assert_array_equal(s["status"], status)
+
+
+def test_worst_direction_is_top_singular_vector(small):
+    g, noms, spec, _, s = small
+    k = spec.per_pose
+    x, e0, nom = s["x_true"].T[k - 1 :: k], s["e0"].T[k - 1 :: k], s["nominal"][k - 1 :: k]
+    E = np.asarray(hj.bounds.jacobian_error(g, x, nominal=noms[nom]))
+    u, sv, vt = np.linalg.svd(E)
+    gap = sv[:, 0] > 1.05 * sv[:, 1]
+    assert gap.mean() > 0.5
+    dots = np.abs(np.sum(vt[:, 0, :] * e0, axis=1))
+    assert np.all(dots[gap] > 1 - 1e-9)
+
+
+def test_aggregates_equal_numpy(small):
+    g, noms, spec, stats, s = small
+    prob = _maps.make_problem(spec, g, noms)
+    cells = prob.cells
+    # Cells and bins from the coordinates and values, by NumPy's own comparisons.
+    cell = np.zeros(s["rho_max"].shape, np.int64)
+    for a, e in zip(spec.axes, prob.edges):
+        i = np.clip(np.searchsorted(e, s["coords"][hj._pose.WORKSPACE_AXES.index(a)], side="right") - 1, 0, spec.bins - 1)
+        cell = cell * spec.bins + i
+    np.testing.assert_array_equal(cell, s["cell"])
+    b = np.searchsorted(_aggregate.hist_edges(), s["rho_max"], side="right")
+    count = np.bincount(cell, minlength=cells)
+    np.testing.assert_array_equal(stats["count"], count)
+    assert count.sum() == spec.n_samples
+    hist = np.zeros((cells, _aggregate.HIST_BINS + 2), np.int64)
+    np.add.at(hist, (cell, b), 1)
+    np.testing.assert_array_equal(stats["rho_hist"], hist)
+    for name, fn, key in (("rho_max", np.maximum, "rho_max"), ("rho_min", np.minimum, "rho_max"),
+                          ("r_max", np.maximum, "r"), ("rho_analytic_max", np.maximum, "rho_analytic"),
+                          ("e_final_max", np.maximum, "e_final")):
+        ref = np.full(cells, -np.inf if fn is np.maximum else np.inf)
+        fn.at(ref, cell, s[key])
+        np.testing.assert_allclose(stats[name], ref, rtol=1e-12, err_msg=name)
+    mean = np.bincount(cell, s["rho_max"], minlength=cells) / count
+    np.testing.assert_allclose(stats["rho_mean"], mean, atol=2.0**-23)
+    status = np.zeros((cells, 5), np.int64)
+    np.add.at(status, (cell, s["status"]), 1)
+    np.testing.assert_array_equal(stats["status_counts"], status)
+    np.testing.assert_allclose(stats["divergent_fraction"], status[:, Status.DIVERGED] / count)
+    nom = np.zeros((cells, 2), np.int64)
+    np.add.at(nom, (cell, s["nominal"]), 1)
+    np.testing.assert_array_equal(stats["nominal_counts"], nom)
+    np.testing.assert_allclose(stats["iters_to_tol_mean"], np.bincount(cell, s["iters_to_tol"], minlength=cells) / count)
+    for name in ("rho_median", "rho_p99"):
+        assert np.all(np.isfinite(stats[name]))
+
+
+def test_quantiles_bracket_true_quantiles(small):
+    _, _, _, stats, s = small
+    cell = s["cell"]
+    for name, q in (("rho_median", 0.5), ("rho_p99", 0.99)):
+        for c in np.unique(cell):
+            true = np.quantile(s["rho_max"][cell == c], q, method="inverted_cdf")
+            assert stats[f"{name}_lo"][c] <= true <= stats[name][c], (name, c)
+            # one log bin wide at most (8 decades over 256 bins)
+            assert stats[name][c] <= stats[f"{name}_lo"][c] * 10 ** (8 / 256) * (1 + 1e-12)
+
+
+def test_quantiles_synthetic():
+    """Heavy-tailed values with zeros and infinities, folded through the JAX update."""
+    rng = np.random.default_rng(0)
+    v = np.concatenate([10 ** rng.uniform(-8, 3, 5000), np.zeros(30), [np.inf] * 3])
+    cell = rng.integers(0, 3, v.size)
+    agg = jax.tree_util.tree_map(jnp.asarray, _aggregate.empty(3, 1))
+    isum = np.zeros((v.size, agg["isum"].shape[1]), np.int64)
+    isum[:, 0] = 1
+    fmax = np.stack([np.where(np.isfinite(v), v, np.inf), np.where(v == 0, 0.0, -v)] + [np.zeros(v.size)] * 5, axis=1)
+    agg = _aggregate.update(agg, jnp.asarray(cell, jnp.int32), _aggregate.hist_bin(jnp.asarray(v)), jnp.asarray(isum),
+                            jnp.asarray(fmax))
+    st = _aggregate.statistics(jax.tree_util.tree_map(np.asarray, agg), 1)
+    for c in range(3):
+        for name, q in (("rho_median", 0.5), ("rho_p99", 0.99)):
+            true = np.quantile(v[cell == c], q, method="inverted_cdf")
+            assert st[f"{name}_lo"][c] <= true <= st[name][c]
+    assert all(not np.any(np.isnan(a)) for a in st.values())
+
+
+def test_chunk_and_block_size_do_not_change_the_map():
+    g = hj.default_geometry()
+    spec = _maps.MapSpec(samples=5000, errors_per_pose=3, axes=("y", "elevation", "z"), bins=3, seed=11)
+    ref = _maps.run_map(spec, g, chunk_size=10**6, block_samples_=1000)
+    for chunk, block in ((300, 300), (2000, 701)):
+        out = _maps.run_map(spec, g, chunk_size=chunk, block_samples_=block)
+        for k in ref:
+            if k != "edges":
+                np.testing.assert_array_equal(out[k], ref[k], err_msg=k)
+
+
+def test_ball_map_lies_below_the_guarantee():
+    """MATH.md §4: on the ball r = 6 mm with d = 1 mm the Theorem guarantees ρ(6, 1) = 0.634."""
+    g = hj.default_geometry()
+    spec = _maps.MapSpec(kind="ball", r=6.0, samples=40_000, errors_per_pose=3, worst_direction=True,
+                         axes=("x", "azimuth"), bins=5)
+    st = _maps.run_map(spec, g)
+    bound = float(hj.bounds.rho(g, 6.0, 1.0))
+    assert st["count"].sum() == spec.n_samples
+    assert st["r_max"].max() <= 6.0 + 1e-9
+    assert np.all(st["guaranteed_fraction"][st["count"] > 0] == 1.0)
+    assert st["violations"].sum() == 0
+    assert 0 < st["rho_max"].max() < bound
+    assert np.all(st["rho_max"] <= st["rho_analytic_max"])
+    assert st["rho_analytic_max"].max() <= bound
+
+
+def test_grid_poses_are_the_workspace_grid():
+    g = hj.default_geometry()
+    ws = hj.Workspace(half_widths=(10.0, 0.0, 5.0), azimuth_deg=(-10.0, 10.0), elevation_deg=(0.0, 20.0))
+    spec = _maps.MapSpec(workspace=ws, poses="grid", samples=2 * 81, errors_per_pose=2, axes=("x",), bins=3)
+    assert spec.grid_shape() == (3, 1, 3, 3, 3) and spec.n_poses == 81
+    s = _maps.sample_metrics(spec, g, n_poses=81)
+    ref = np.asarray(hj.grid_workspace(ws, spec.grid_shape(), 145.0))
+    np.testing.assert_allclose(s["x_true"].T[::2], ref, atol=1e-10)
+
+
+def test_device_count_and_chunk_size_invariance(tmp_path):
+    """map.npz is bit-identical on 2 XLA devices and on 1, with other chunk sizes."""
+    args = ["--samples", 6000, "--errors-per-pose", 2, "--worst-direction", "--axes", "x,elevation", "--bins", 3,
+            "--seed", 5, "--block-size", 512]
+    a = start_cli(args + ["--out", tmp_path / "a", "--chunk-size", 600], devices=2)
+    b = start_cli(args + ["--out", tmp_path / "b", "--chunk-size", 5000], devices=1)
+    for proc in (a, b):
+        code, err = finish(proc)
+        assert code == 0, err
+    sa, sb = (json.loads((tmp_path / d / "summary.json").read_text()) for d in "ab")
+    assert (sa["device_count"], sb["device_count"]) == (2, 1)
+    with np.load(tmp_path / "a" / "map.npz") as za, np.load(tmp_path / "b" / "map.npz") as zb:
+        assert sorted(za.files) == sorted(zb.files)
+        for k in za.files:
+            np.testing.assert_array_equal(za[k], zb[k], err_msg=k)
+        assert za["count"].sum() == 6000
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--axes", "x,w"], "unknown axis"),
+        (["--axes", "x,x"], "distinct"),
+        (["--bins", "0"], "bins"),
+        (["--samples", "-5"], "samples"),
+        (["--iters", "0"], "iters"),
+        (["--d", "-1"], "d must be"),
+        (["--workspace", "ball", "--r", "600"], "shortest nominal rod"),
+        (["--workspace", "ball", "--centre", "0,0,1"], "box"),
+        (["--elevation=-95,0"], "elevation"),
+        (["--centre", "1,2"], "3 comma-separated"),
+        (["--samples", "1.5"], "whole number"),
+        (["--checkpoint-seconds", "0"], "checkpoint"),
+        (["--poses", "grid", "--workspace", "ball"], "grid"),
+        (["--errors-per-pose", "0"], "initial error"),
+    ],
+)
+def test_bad_arguments_are_clear_errors(monkeypatch, capsys, tmp_path, args, message):
+    from hapjax import cli
+
+    monkeypatch.setattr(cli, "SUBCOMMANDS", {"map": "hapjax._cli_map"})
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") or "--xla_force_host_platform_device_count=1")
+    assert main_code(cli, ["map", "--out", str(tmp_path / "m"), "--samples", "100", *args]) == 2
+    err = capsys.readouterr().err
+    assert "error" in err and message in err
+
+
+def test_bad_nominal_files(monkeypatch, capsys, tmp_path):
+    from hapjax import cli
+
+    monkeypatch.setattr(cli, "SUBCOMMANDS", {"map": "hapjax._cli_map"})
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") or "--xla_force_host_platform_device_count=1")
+    g = hj.default_geometry()
+    cases = {
+        "shape": {"nominal_poses_mm": [[1, 2, 3]]},
+        "finite": {"nominal_poses_mm": [[float("nan")] * 6]},
+        "stylus length": {"nominal_poses_mm": [(np.asarray(g.nominal) + [0, 0, 0, 5, 0, 0]).tolist()]},
+        "nominal_poses_mm": {"poses": []},
+        "badly conditioned": {"nominal_poses_mm": [[-72.5, 0, 0.0, 72.5, 0, 0.0]]},
+    }
+    for message, data in cases.items():
+        path = tmp_path / "n.json"
+        path.write_text(json.dumps(data))
+        assert main_code(cli, ["map", "--out", str(tmp_path / "m"), "--nominals", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert message in err, (message, err)
