@@ -77,7 +77,7 @@ def plot_tracking(result: dict, path: str) -> bool:
         ax.plot(t, [v if v is not None else float("nan") for v in vals], lw=1.2, color=f"C{i}", label=name)
     ax.set_yscale("log")
     ax.set_xlabel("time (ms)")
-    ax.set_ylabel("tracking error |x̂ - x| at the end of each interval (mm), max over trajectories")
+    ax.set_ylabel("tracking error |x̂ − x| (mm)\nend of interval, max over trajectories")
     ax.set_title(f"Real-time tracking, v = {result['v_mm_per_s']:g} mm/s, T = {result['T_s'] * 1e3:g} ms, "
                  f"N = {result['iters']}\n{_title_geometry(result)}", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)

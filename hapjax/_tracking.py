@@ -1,0 +1,445 @@
+"""Real-time tracking simulation of the estimator (MATH.md §3, §5).
+
+A batch of smooth random stylus trajectories with end-point speeds at most ``v`` is
+sampled every ``T``; in each interval the estimator runs ``N`` iterations on the measured
+rod lengths (optionally noisy and quantised), seeded by the last estimate. Jacobian
+policies: the fixed nominal ``J_0``; ``J`` refreshed from the current estimate every ``K``
+intervals (the design rule's ``K``); full Newton (``J(x̂_k)`` every iteration).
+
+Layout: trajectories ``(steps + 1, n, 6)`` (time first, then the batch); the simulation is
+one ``lax.scan`` over intervals, broadcast over trajectories, with explicit keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._contraction import roundoff_floor
+from ._pose import theorem_distance
+
+
+@dataclasses.dataclass(frozen=True)
+class MotionSettings:
+    """Random stylus motion (units mm, s, rad).
+
+    Attributes:
+        v: greatest end-point speed, mm/s: ``|ṗ|, |q̇| <= |ṁ| + (L/2)|ω| <= v`` always.
+        T: sampling interval, s.
+        amplitude: typical excursion of the centre from the nominal's, mm.
+        angle: typical excursion of the direction, rad.
+        speed: typical speed as a fraction of ``v`` before clipping.
+    """
+
+    v: float = 2000.0
+    T: float = 0.25e-3
+    amplitude: float = 10.0
+    angle: float = math.radians(8.0)
+    speed: float = 0.6
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            val = getattr(self, f.name)
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+                raise ValueError(f"MotionSettings.{f.name} must be a positive number, got {val!r}")
+
+
+def _rotate(w, omega, dt):
+    """Rodrigues: rotate unit vectors ``w (n, 3)`` by the rotation vector ``omega dt``."""
+    th = jnp.linalg.norm(omega, axis=-1, keepdims=True) * dt
+    safe = jnp.where(th > 0, th, 1.0)  # guard the division at zero rotation
+    k = omega * dt / safe
+    c, s = jnp.cos(th), jnp.sin(th)
+    kw = jnp.sum(k * w, axis=-1, keepdims=True)
+    out = w * c + jnp.cross(k, w) * s + k * kw * (1.0 - c)
+    out = jnp.where(th > 0, out, w)
+    return out / jnp.linalg.norm(out, axis=-1, keepdims=True)
+
+
+@functools.partial(jax.jit, static_argnames=("n", "steps"))
+def _trajectories(key, nominal, n, steps, v, T, amplitude, angle, speed):
+    dtype = nominal.dtype
+    p0, q0 = nominal[:3], nominal[3:]
+    L = jnp.linalg.norm(q0 - p0)
+    m0, w0 = 0.5 * (p0 + q0), (q0 - p0) / L
+    # A damped oscillator about the nominal, driven by smooth (Ornstein-Uhlenbeck) accelerations:
+    # natural frequency from the typical speed and excursion, acceleration correlation time 1/wn.
+    wn = speed * v / amplitude
+    decay = jnp.exp(-wn * T)
+    kick = jnp.sqrt(1.0 - decay**2)
+    sig_a = 2.0 * wn * speed * v  # centre acceleration scale, mm/s^2
+    sig_al = 2.0 * wn * (angle * wn)  # angular acceleration scale, rad/s^2
+
+    def step(state, k):
+        m, w, vel, om, a, al = state
+        ka, kal = jax.random.split(jax.random.fold_in(key, k))
+        a = decay * a + kick * sig_a * jax.random.normal(ka, (n, 3), dtype)
+        al = decay * al + kick * sig_al * jax.random.normal(kal, (n, 3), dtype)
+        vel = vel + T * (a - wn**2 * (m - m0) - 1.4 * wn * vel)
+        om = om + T * (al + wn**2 * jnp.cross(w, w0) - 1.4 * wn * om)
+        om = om - jnp.sum(om * w, axis=-1, keepdims=True) * w  # roll is not part of the pose
+        # Speed limit: |ṗ|, |q̇| <= |ṁ| + (L/2)|ω| <= v, so each end point moves <= vT per interval.
+        s = jnp.linalg.norm(vel, axis=-1, keepdims=True) + 0.5 * L * jnp.linalg.norm(om, axis=-1, keepdims=True)
+        scale = jnp.minimum(1.0, v / jnp.where(s > 0, s, 1.0))
+        vel, om = vel * scale, om * scale
+        m = m + T * vel
+        w = _rotate(w, om, T)
+        x = jnp.concatenate([m - 0.5 * L * w, m + 0.5 * L * w], axis=-1)
+        return (m, w, vel, om, a, al), x
+
+    zeros = jnp.zeros((n, 3), dtype)
+    init = (jnp.broadcast_to(m0, (n, 3)), jnp.broadcast_to(w0, (n, 3)), zeros, zeros, zeros, zeros)
+    _, xs = jax.lax.scan(step, init, jnp.arange(steps, dtype=jnp.uint32))
+    return jnp.concatenate([jnp.broadcast_to(nominal, (1, n, 6)), xs])
+
+
+def random_trajectories(key, geometry, n: int, steps: int, motion: MotionSettings = MotionSettings()) -> jax.Array:
+    """Smooth random stylus trajectories starting at the nominal pose, ``(steps + 1, n, 6)`` mm.
+
+    Centre ``m`` and direction ``w`` follow damped oscillators about the nominal driven by
+    Ornstein-Uhlenbeck accelerations (smooth in time); the velocities are rescaled whenever
+    ``|ṁ| + (L/2)|ω| > v``, so both end points move at most ``v T`` per interval; ``w`` turns
+    by exact rotations, so ``|p - q| = L`` holds to round-off. Sample ``k`` of the motion
+    noise uses ``fold_in(key, k)``.
+    """
+    if not isinstance(n, int) or n < 1 or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"n and steps must be positive integers, got {n!r}, {steps!r}")
+    nominal = jnp.asarray(geometry.nominal)
+    dt = nominal.dtype
+    m = motion
+    return _trajectories(key, nominal, n, steps, *(jnp.asarray(a, dt) for a in (m.v, m.T, m.amplitude, m.angle, m.speed)))
+
+
+POLICIES = ("fixed", "refresh", "newton")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackingRun:
+    """Per-interval results of :func:`simulate`, each ``(steps, n)`` (interval ``j`` = true pose ``x_{j+1}``).
+
+    Attributes:
+        error: ``|x̂ - x|`` at the end of the interval, mm.
+        error_start: ``|x̂ - x|`` at its start (the previous estimate against the new pose), mm.
+        ratio_max: largest per-step ``|e_{k+1}|/|e_k|`` counted above the round-off floor
+            (0 if none).
+        counted: number of counted steps.
+        jump: largest ``max(|Δp̂|, |Δq̂|)`` of one iteration, mm (smoothness).
+        nominal_distance: Theorem distance of the true pose from the Jacobian's pose, mm
+            (0 for Newton).
+        finite: every iterate finite.
+    """
+
+    error: np.ndarray
+    error_start: np.ndarray
+    ratio_max: np.ndarray
+    counted: np.ndarray
+    jump: np.ndarray
+    nominal_distance: np.ndarray
+    finite: np.ndarray
+
+
+@functools.partial(jax.jit, static_argnames=("policy", "iters"))
+def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
+    n = traj.shape[1]
+    dtype = traj.dtype
+    jinv0 = jnp.linalg.inv(geometry.jacobian(geometry.nominal))
+
+    def measure(x, k):
+        lm = geometry.lengths(x)
+        lm = lm + noise * jax.random.normal(jax.random.fold_in(key, k), lm.shape, dtype)
+        q = jnp.where(quantisation > 0, quantisation, 1.0)
+        return jnp.where(quantisation > 0, jnp.round(lm / q) * q, lm)
+
+    def interval(carry, inp):
+        x_hat, jinv, x_ref = carry
+        j, x = inp
+        if policy == "refresh":
+            due = (j % refresh) == 0
+            jinv = jnp.where(due, jnp.linalg.inv(geometry.jacobian(x_hat)), jinv)
+            x_ref = jnp.where(due, x_hat, x_ref)
+        lm = measure(x, j)
+        floor = roundoff_floor(x.T)
+        e_start = jnp.linalg.norm(x_hat - x, axis=-1)
+
+        def iteration(_, c):
+            x_hat, e, rmax, count, jump, finite = c
+            r = lm - geometry.lengths(x_hat)
+            if policy == "newton":
+                dx = jnp.linalg.solve(geometry.jacobian(x_hat), r[..., None])[..., 0]
+            else:
+                dx = jnp.einsum("nij,nj->ni", jinv, r)
+            x_hat = x_hat + dx
+            e_next = jnp.linalg.norm(x_hat - x, axis=-1)
+            use = (e > floor) & jnp.isfinite(e_next)
+            rmax = jnp.maximum(rmax, jnp.where(use, e_next / jnp.where(use, e, 1.0), 0.0))  # guarded ratio
+            count = count + use.astype(jnp.int32)
+            jump = jnp.maximum(jump, jnp.maximum(jnp.linalg.norm(dx[:, :3], axis=-1), jnp.linalg.norm(dx[:, 3:], axis=-1)))
+            finite = finite & jnp.all(jnp.isfinite(x_hat), axis=-1)
+            return x_hat, e_next, rmax, count, jump, finite
+
+        zeros = jnp.zeros(n, dtype)
+        x_hat, e, rmax, count, jump, finite = jax.lax.fori_loop(
+            0, iters, iteration, (x_hat, e_start, zeros, jnp.zeros(n, jnp.int32), zeros, jnp.ones(n, bool)))
+        dist = jnp.zeros(n, dtype) if policy == "newton" else theorem_distance(x, x_ref)
+        return (x_hat, jinv, x_ref), (e, e_start, rmax, count, jump, dist, finite)
+
+    init = (traj[0], jnp.broadcast_to(jinv0, (n, 6, 6)), jnp.broadcast_to(geometry.nominal, (n, 6)))
+    steps = traj.shape[0] - 1
+    _, out = jax.lax.scan(interval, init, (jnp.arange(1, steps + 1, dtype=jnp.int32), traj[1:]))
+    return out
+
+
+def simulate(geometry, trajectories, key, *, policy: str = "fixed", iters: int = 4, refresh: Optional[int] = None,
+             noise: float = 0.0, quantisation: float = 0.0) -> TrackingRun:
+    """Run the estimator along ``trajectories (steps + 1, n, 6)`` and record every interval.
+
+    The estimate starts at ``trajectories[0]`` (exact); in interval ``j`` the lengths of the
+    true pose ``x_j`` are measured (``+ noise · N(0, 1)`` mm, then rounded to multiples of
+    ``quantisation`` mm when positive) and ``iters`` iterations run from the last estimate:
+    ``x̂ <- x̂ + J^{-1}(l_m - l(x̂))`` (MATH.md eq. 2, ``α = 1``) with
+
+    - ``policy="fixed"``: ``J = J(x_0)``, the geometry's nominal, throughout;
+    - ``policy="refresh"``: ``J = J(x̂)`` re-taken from the current estimate at the start of
+      every ``refresh``-th interval (the design rule's ``K``);
+    - ``policy="newton"``: ``J = J(x̂_k)`` at every iteration.
+
+    Returns:
+        A :class:`TrackingRun` of numpy arrays.
+    """
+    if policy not in POLICIES:
+        raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+    if not isinstance(iters, int) or iters < 1:
+        raise ValueError(f"iters must be a positive integer, got {iters!r}")
+    if policy == "refresh" and (not isinstance(refresh, int) or refresh < 1):
+        raise ValueError(f"policy 'refresh' needs refresh = K >= 1 intervals, got {refresh!r}")
+    for name, val in (("noise", noise), ("quantisation", quantisation)):
+        if not (math.isfinite(val) and val >= 0):
+            raise ValueError(f"{name} must be a non-negative length in mm, got {val!r}")
+    traj = jnp.asarray(trajectories)
+    if traj.ndim != 3 or traj.shape[-1] != 6 or traj.shape[0] < 2:
+        raise ValueError(f"trajectories must have shape (steps + 1, n, 6) with steps >= 1, got {traj.shape}")
+    g = geometry.astype(traj.dtype)
+    out = _simulate(g, traj, key, policy, iters, jnp.asarray(refresh if policy == "refresh" else 1, jnp.int32),
+                    jnp.asarray(noise, traj.dtype), jnp.asarray(quantisation, traj.dtype))
+    return TrackingRun(*(np.asarray(a) for a in out))
+
+
+@dataclasses.dataclass(frozen=True)
+class StepResponse:
+    """A step response (:func:`step_response`).
+
+    Attributes:
+        errors: ``(k_max + 1,)`` ``|e_k|`` per iteration, mm; times: ``(k_max + 1,)`` s.
+        tau_fit: time constant from a least-squares fit of ``ln |e_k|`` against time over the
+            iterations above the round-off floor, s.
+        rho_geo: the measured per-step rate ``(|e_K|/|e_0|)^{1/K}`` over those iterations.
+        tau_rate: ``-T / (N ln ρ_geo)``, the time constant that rate implies, s.
+        counted: iterations used.
+    """
+
+    errors: np.ndarray
+    times: np.ndarray
+    tau_fit: Optional[float]
+    rho_geo: Optional[float]
+    tau_rate: Optional[float]
+    counted: int
+
+
+def step_response(geometry, x_before, x_after, *, T: float, iters: int, intervals: int = 4,
+                  policy: str = "fixed") -> StepResponse:
+    """The estimator's response to a jump of the true pose from ``x_before`` to ``x_after`` (6,).
+
+    The estimate starts at ``x_before``; ``intervals`` sensor intervals of ``iters``
+    iterations each run on the exact lengths of ``x_after`` (iteration ``k`` at time
+    ``k T / N``). The lag is fitted as ``|e(t)| ≈ |e_0| exp(-t/τ)``; MATH.md §4 predicts
+    ``τ = -T/(N ln ρ)`` for a per-step rate ``ρ``.
+    """
+    x_before = jnp.asarray(x_before)
+    x_after = jnp.asarray(x_after)
+    # One iteration per simulated interval records every iterate (the Jacobian policies
+    # "fixed" and "newton" do not depend on the interval count).
+    if policy not in ("fixed", "newton"):
+        raise ValueError(f"step_response supports the policies 'fixed' and 'newton', got {policy!r}")
+    traj = jnp.stack([x_before] + [x_after] * (intervals * iters))[:, None, :]
+    run = simulate(geometry, traj, jax.random.key(0), policy=policy, iters=1)
+    errors = np.concatenate([[float(jnp.linalg.norm(x_after - x_before))], run.error[:, 0]])
+    times = np.arange(errors.size) * T / iters
+    floor = float(roundoff_floor(x_after[:, None])[0])
+    below = np.flatnonzero(errors <= floor)
+    k = int(below[0]) - 1 if below.size else errors.size - 1  # last iterate before the floor
+    if k < 1:
+        return StepResponse(errors, times, None, None, None, 0)
+    slope = np.polyfit(times[: k + 1], np.log(errors[: k + 1]), 1)[0]
+    rho_geo = (errors[k] / errors[0]) ** (1.0 / k)
+    tau_rate = -T / (iters * math.log(rho_geo)) if 0 < rho_geo < 1 else None
+    return StepResponse(errors, times, -1.0 / slope if slope < 0 else None, float(rho_geo), tau_rate, k)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackSettings:
+    """Settings of :func:`track` (units mm, s).
+
+    Attributes:
+        trajectories: number of trajectories; duration: simulated time, s.
+        iters: estimator iterations per interval ``N``.
+        noise: standard deviation of the length noise, mm; quantisation: length step, mm (0: none).
+        rho_target: ``ρ*`` of the design rule; seed: PRNG seed; motion: :class:`MotionSettings`.
+        cert_budget: cell evaluations per certified bound (for ``K_cert``).
+    """
+
+    trajectories: int = 64
+    duration: float = 0.1
+    iters: int = 4
+    noise: float = 0.0
+    quantisation: float = 0.0
+    rho_target: float = 0.5
+    seed: int = 0
+    motion: MotionSettings = MotionSettings()
+    cert_budget: int = 131072
+
+    def __post_init__(self):
+        if not isinstance(self.trajectories, int) or self.trajectories < 1:
+            raise ValueError(f"trajectories must be a positive integer, got {self.trajectories!r}")
+        if not isinstance(self.iters, int) or self.iters < 1:
+            raise ValueError(f"iters must be a positive integer, got {self.iters!r}")
+        if not (math.isfinite(self.duration) and self.duration >= self.motion.T):
+            raise ValueError(f"duration must be at least one interval T = {self.motion.T} s, got {self.duration!r}")
+        for name in ("noise", "quantisation"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be a non-negative length in mm, got {getattr(self, name)!r}")
+        if not 0 < self.rho_target < 1:
+            raise ValueError(f"rho_target must lie in (0, 1), got {self.rho_target!r}")
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.motion.T))
+
+
+def _summary(run: TrackingRun, rho_target: float) -> dict:
+    finite = run.finite.all(axis=0)
+    err = np.where(np.isfinite(run.error), run.error, np.inf)
+    counted = run.counted > 0
+    ratios = run.ratio_max[counted & run.finite]
+    series = err.max(axis=1)
+    return {
+        "error_max_mm": float(err.max()) if finite.all() else None,
+        "error_rms_mm": float(np.sqrt(np.mean(err**2))) if finite.all() else None,
+        "error_start_max_mm": float(np.nanmax(run.error_start)),
+        "step_ratio_max": float(ratios.max()) if ratios.size else None,
+        "step_ratio_median": float(np.median(ratios)) if ratios.size else None,
+        "intervals_above_rho_target": int(np.count_nonzero(ratios > rho_target)),
+        "intervals_counted": int(ratios.size),
+        "nominal_distance_max_mm": float(run.nominal_distance.max()),
+        "jump_max_mm": float(np.nanmax(run.jump)),
+        "trajectories_nonfinite": int(np.count_nonzero(~finite)),
+        "error_max_series_mm": [float(v) if np.isfinite(v) else None for v in series],
+    }
+
+
+def track(geometry, settings: TrackSettings = TrackSettings()) -> dict:
+    """Simulate real-time tracking under each Jacobian policy and summarise (JSON-ready ``dict``).
+
+    Policies: ``fixed`` (the nominal ``J_0``), ``refresh K`` with the design rule's ``K`` from
+    the Lemmas and ``K_cert`` from the certified bound, and ``newton``. For each: tracking
+    error at the end of each interval (max, RMS), the largest per-step error ratio (counted
+    above the round-off floor) against ``ρ*``, the largest distance of the true pose from the
+    pose the Jacobian was taken at (against ``r*``), and the largest jump of the estimate in
+    one iteration (smoothness). Step responses (a jump of ``d = 2vT``) with the Jacobian
+    taken ``0``, ``r*`` and ``r*_cert`` from the true pose, and with Newton: fitted lag
+    against ``τ`` from the measured per-step rate and the guaranteed ``τ(ρ*)``.
+    """
+    from . import _bounds, _numerical_bounds
+    from ._geometry import pose_from_centre, validate_geometry
+
+    geometry = validate_geometry(geometry)
+    s, mo = settings, settings.motion
+    d = float(_bounds.initial_error(mo.v, mo.T))
+    r_star = float(_bounds.r_star(geometry, s.rho_target, d))
+    K = int(_bounds.refresh_intervals(r_star, mo.v, mo.T))
+    r_cert = _numerical_bounds.r_star_certified(geometry, s.rho_target, d, budget=s.cert_budget, tol=0.01)
+    K_cert = int(_bounds.refresh_intervals(r_cert, mo.v, mo.T))
+    key = jax.random.key(s.seed)
+    traj = random_trajectories(jax.random.fold_in(key, 0), geometry, s.trajectories, s.steps, mo)
+    k_noise = jax.random.fold_in(key, 1)
+    policies = {}
+    for name, policy, refresh, r_rule in (
+        ("fixed nominal", "fixed", None, None),
+        (f"refresh K={K} (Lemmas)", "refresh", max(K, 1), r_star),
+        (f"refresh K_cert={K_cert} (certified)", "refresh", max(K_cert, 1), r_cert),
+        ("full Newton", "newton", None, None),
+    ):
+        run = simulate(geometry, traj, k_noise, policy=policy, iters=s.iters, refresh=refresh,
+                       noise=s.noise, quantisation=s.quantisation)
+        policies[name] = {"policy": policy, "K": refresh, "r_rule_mm": r_rule, **_summary(run, s.rho_target)}
+
+    nominal = np.asarray(geometry.nominal, np.float64)
+    L = float(geometry.stylus_length)
+    m0, w0 = 0.5 * (nominal[:3] + nominal[3:]), (nominal[3:] - nominal[:3]) / L
+    side = np.cross(w0, [0.0, 0.0, 1.0]) if abs(w0[2]) < 0.9 else np.cross(w0, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    up = np.cross(side, w0)
+    tau_star = float(_bounds.time_constant(s.rho_target, mo.T, s.iters))
+    steps = []
+    for label, offset, policy in (("J at the true pose", 0.0, "fixed"), ("J at r* from it", r_star, "fixed"),
+                                  ("J at r*_cert from it", r_cert, "fixed"), ("full Newton", 0.0, "newton")):
+        # True pose after the jump: both end points `offset` from the nominal; before: centre d/√2 lower.
+        x_after = np.asarray(pose_from_centre(m0 + offset * side, np.arctan2(w0[1], w0[0]), np.arcsin(w0[2]), L))
+        x_before = x_after - np.concatenate([up, up]) * d / math.sqrt(2.0)
+        sr = step_response(geometry, jnp.asarray(x_before), jnp.asarray(x_after), T=mo.T, iters=s.iters, policy=policy)
+        steps.append({"case": label, "offset_mm": offset, "tau_fit_s": sr.tau_fit, "tau_rate_s": sr.tau_rate,
+                      "rho_geo": sr.rho_geo, "iterations_counted": sr.counted,
+                      "tau_guaranteed_s": tau_star if policy == "fixed" else None})
+    from ._reproduce import is_default_geometry
+
+    return {
+        "geometry_is_default": is_default_geometry(geometry),
+        "v_mm_per_s": mo.v, "T_s": mo.T, "d_mm": d, "vT_mm": mo.v * mo.T, "iters": s.iters,
+        "trajectories": s.trajectories, "duration_s": s.duration, "intervals": s.steps,
+        "noise_mm": s.noise, "quantisation_mm": s.quantisation, "seed": s.seed,
+        "motion": dataclasses.asdict(mo),
+        "rho_target": s.rho_target, "r_star_mm": r_star, "K_intervals": K,
+        "r_star_certified_mm": r_cert, "K_certified": K_cert, "tau_guaranteed_s": tau_star,
+        "trajectory_distance_max_mm": float(jnp.max(theorem_distance(traj, geometry.nominal))),
+        "policies": policies,
+        "step_response": steps,
+    }
+
+
+def format_table(result: dict) -> str:
+    """The comparison table that ``hapjax track`` prints."""
+
+    def f(x, w=10, p=3):
+        return f"{'n/a':>{w}}" if x is None else f"{x:>{w}.{p}g}"
+
+    noisy = result["noise_mm"] > 0 or result["quantisation_mm"] > 0
+    lines = [
+        f"{result['trajectories']} trajectories x {result['intervals']} intervals (T = {result['T_s'] * 1e3:g} ms, "
+        f"end-point speed <= {result['v_mm_per_s']:g} mm/s), N = {result['iters']} iterations per interval, "
+        f"noise {result['noise_mm']:g} mm, quantisation {result['quantisation_mm']:g} mm",
+        f"rule: rho* = {result['rho_target']:g}, r* = {result['r_star_mm']:.4g} mm (K = {result['K_intervals']}), "
+        f"r*_cert = {result['r_star_certified_mm']:.4g} mm (K_cert = {result['K_certified']}); trajectories reach "
+        f"{result['trajectory_distance_max_mm']:.3g} mm from the nominal",
+        "",
+        f"{'policy':<34}{'err max':>10}{'err rms':>10}{'ratio max':>10}{'>rho*':>7}{'J dist':>10}{'jump max':>10}",
+        f"{'':<34}{'(mm)':>10}{'(mm)':>10}{'':>10}{'':>7}{'(mm)':>10}{'(mm)':>10}",
+    ]
+    for name, p in result["policies"].items():
+        lines.append(f"{name:<34}{f(p['error_max_mm'])}{f(p['error_rms_mm'])}{f(p['step_ratio_max'])}"
+                     f"{p['intervals_above_rho_target']:>7}{f(p['nominal_distance_max_mm'])}{f(p['jump_max_mm'])}")
+    if noisy:
+        lines.append("(with noise or quantisation the estimate converges to the pose of the measured lengths, so "
+                     "per-step ratios against the true pose are not bounded by the theory)")
+    lines += ["", f"step response to a jump of d = {result['d_mm']:g} mm: fitted lag vs tau from the measured rate "
+                  f"(guaranteed tau(rho*) = {result['tau_guaranteed_s'] * 1e6:.4g} us)",
+              f"{'case':<24}{'tau fit (us)':>14}{'tau rate (us)':>15}{'rate/step':>11}"]
+    for st in result["step_response"]:
+        tf = None if st["tau_fit_s"] is None else st["tau_fit_s"] * 1e6
+        tr = None if st["tau_rate_s"] is None else st["tau_rate_s"] * 1e6
+        lines.append(f"{st['case']:<24}{f(tf, 14, 4)}{f(tr, 15, 4)}{f(st['rho_geo'], 11, 3)}")
+    return "\n".join(lines)
