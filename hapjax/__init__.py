@@ -39,6 +39,14 @@ from ._status import status_counts as status_counts
 from . import bounds as bounds
 
 # --- theory (bounds, tracking, reproduce) ---
+from ._reproduce import ReproduceSettings as ReproduceSettings
+from ._reproduce import reproduce as reproduce
+from ._tracking import MotionSettings as MotionSettings
+from ._tracking import TrackSettings as TrackSettings
+from ._tracking import random_trajectories as random_trajectories
+from ._tracking import simulate as simulate_tracking
+from ._tracking import step_response as step_response
+from ._tracking import track as track
 
 # --- maps ---
 
