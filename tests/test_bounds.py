@@ -20,7 +20,7 @@ V, T = 2000.0, 0.25e-3  # the paper's rod speed (mm/s) and sensor interval (s)
 # Jitted once for the module (called eagerly they re-trace on every call).
 sample_ball = jax.jit(hj.sample_ball, static_argnums=3)
 measure = jax.jit(hj.measure_contraction, static_argnames="iters")
-SAMPLED = dict(samples=4096, starts=16, steps=100)  # one compilation of the ascent
+SAMPLED = dict(samples=4096, starts=64, steps=200)  # one compilation of the ascent (shared with reproduce)
 
 
 def test_check_values(geometry):

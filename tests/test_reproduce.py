@@ -29,8 +29,9 @@ def _no_nan(text):
 
 def test_reproduce_end_to_end(tmp_path, capsys):
     out = tmp_path / "rep"
-    rc = _run(["--out", str(out), "--samples", "32", "--radii", "1,6", "--cert-budget", "2048",
-               "--ascent-samples", "256", "--quiet"])
+    # Sizes shared with tests/test_bounds.py, so the compilations are too.
+    rc = _run(["--out", str(out), "--samples", "256", "--radii", "1,6", "--cert-budget", "2048",
+               "--ascent-samples", "4096", "--quiet"])
     assert rc == 0
     printed = capsys.readouterr().out
     assert "r* =" in printed and "reconstructed default geometry" in printed
