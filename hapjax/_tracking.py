@@ -126,8 +126,9 @@ class TrackingRun:
     Attributes:
         error: ``|x̂ - x|`` at the end of the interval, mm.
         error_start: ``|x̂ - x|`` at its start (the previous estimate against the new pose), mm.
-        ratio_max: largest per-step ``|e_{k+1}|/|e_k|`` counted above the round-off floor
-            (0 if none).
+        ratio_max: largest per-step ``|e_{k+1}|/|e_k|`` counted while ``|e_k|`` is above the
+            round-off floor and, with noise, ten times the measurement floor
+            ``σ(J_0^{-1}) √6 (3 σ_noise + q/2)`` (0 if none).
         counted: number of counted steps.
         jump: largest ``max(|Δp̂|, |Δq̂|)`` of one iteration, mm (smoothness).
         nominal_distance: Theorem distance of the true pose from the Jacobian's pose, mm
@@ -149,6 +150,9 @@ def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
     n = traj.shape[1]
     dtype = traj.dtype
     jinv0 = jnp.linalg.inv(geometry.jacobian(geometry.nominal))
+    # Noisy lengths move the fixed point by up to about σ(J0^-1) |Δl|, |Δl| <= √6 (3 noise + q/2):
+    # ratios are counted only while the error is 10x above that, where they measure contraction.
+    noise_floor = 10.0 * jnp.linalg.norm(jinv0, 2) * math.sqrt(6.0) * (3.0 * noise + 0.5 * quantisation)
 
     def measure(x, k):
         lm = geometry.lengths(x)
@@ -164,7 +168,7 @@ def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
             jinv = jnp.where(due, jnp.linalg.inv(geometry.jacobian(x_hat)), jinv)
             x_ref = jnp.where(due, x_hat, x_ref)
         lm = measure(x, j)
-        floor = roundoff_floor(x.T)
+        floor = jnp.maximum(roundoff_floor(x.T), noise_floor)
         e_start = jnp.linalg.norm(x_hat - x, axis=-1)
 
         def iteration(_, c):
@@ -433,8 +437,8 @@ def format_table(result: dict) -> str:
         lines.append(f"{name:<34}{f(p['error_max_mm'])}{f(p['error_rms_mm'])}{f(p['step_ratio_max'])}"
                      f"{p['intervals_above_rho_target']:>7}{f(p['nominal_distance_max_mm'])}{f(p['jump_max_mm'])}")
     if noisy:
-        lines.append("(with noise or quantisation the estimate converges to the pose of the measured lengths, so "
-                     "per-step ratios against the true pose are not bounded by the theory)")
+        lines.append("(noisy lengths: ratios counted only while the error is 10x above the measurement floor "
+                     "sigma(J0^-1) sqrt(6) (3 noise + q/2); below it the estimate follows the measured, not the true, pose)")
     lines += ["", f"step response to a jump of d = {result['d_mm']:g} mm: fitted lag vs tau from the measured rate "
                   f"(guaranteed tau(rho*) = {result['tau_guaranteed_s'] * 1e6:.4g} us)",
               f"{'case':<24}{'tau fit (us)':>14}{'tau rate (us)':>15}{'rate/step':>11}"]
