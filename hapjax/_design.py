@@ -1,0 +1,244 @@
+"""Design studies: held-out evaluation of a nominal set, placement with baselines, and the
+search for the smallest number of nominals that reaches a target rate.
+
+Every reported figure uses the nearest-nominal rule in the Theorem's metric
+``max(|p - p0_j|, |q - q0_j|)`` and a held-out set drawn from the same key as the training
+samples but from a disjoint index range (:attr:`TrainingSamples.held_out_start` onwards), at
+least five times as large as everything the optimiser looked at.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import _contraction
+from . import _objectives as obj
+from . import _placement as pl
+from ._pose import Workspace, nearest_nominal, sample_workspace
+
+#: The paper's design values (MATH.md §5): contraction target, error size d = 2 v T (mm),
+#: rod speed times sensor interval v T (mm).
+RHO_TARGET = 0.5
+ERROR_MM = 1.0
+STEP_MM = 0.5
+
+
+def held_out_set(key, workspace: Workspace, samples: pl.TrainingSamples, stylus_length, factor: int = 5) -> jax.Array:
+    """``(factor * samples.total, 6)`` uniform poses disjoint from every training index."""
+    if factor < 5:
+        raise ValueError(f"the held-out set must be at least 5x the training set, got factor {factor}")
+    return sample_workspace(key, workspace, factor * samples.total, stylus_length, start=samples.held_out_start)
+
+
+def _chunks(n: int, size: int):
+    return [(s, min(s + size, n)) for s in range(0, n, size)]
+
+
+def _pad(a: jax.Array, size: int) -> jax.Array:
+    """Pad the first axis to ``size`` by repeating the last row (a valid pose, no NaNs)."""
+    return jnp.concatenate([a, jnp.repeat(a[-1:], size - a.shape[0], axis=0)]) if a.shape[0] < size else a
+
+
+@functools.partial(jax.jit, static_argnames=("iters", "random_directions"))
+def _chunk_figures(geometry, nominals, x, key, d, iters, random_directions):
+    """``σ(E) (n,)``, worst-direction ``ρ̂ (n,)`` (inf where it diverged) and ``r (n,)`` of a chunk."""
+    e = obj.jacobian_error_assigned(geometry, nominals, x)
+    _, s, vt = jnp.linalg.svd(e)
+    idx, r = nearest_nominal(x, nominals)
+    jinv = jnp.moveaxis(jnp.linalg.inv(geometry.jacobian(nominals))[idx], 0, -1)
+    dirs = [d * vt[:, 0, :]]
+    for k in range(random_directions):
+        z = jax.random.normal(jax.random.fold_in(key, k), x.shape, x.dtype)
+        dirs.append(d * z / jnp.linalg.norm(z, axis=-1, keepdims=True))
+    worst = jnp.zeros(x.shape[0], x.dtype)
+    for e0 in dirs:
+        out = _contraction.contraction_soa(geometry.lengths_soa, x.T, (x + e0).T, jinv, jnp.ones((), x.dtype), iters)
+        worst = jnp.maximum(worst, jnp.where(out.diverged | ~jnp.isfinite(out.rho_max), jnp.inf, out.rho_max))
+    return s[:, 0], worst, r
+
+
+def _stats(v: np.ndarray) -> dict:
+    """Worst, p99, median of the finite values, and how many were not finite (never NaN)."""
+    finite = np.isfinite(v)
+    f = v[finite]
+    if f.size == 0:
+        return {"worst": math.inf, "p99": math.inf, "median": math.inf, "non_finite": int(v.size)}
+    return {
+        "worst": float(f.max()) if finite.all() else math.inf,
+        "p99": float(np.quantile(f, 0.99)),
+        "median": float(np.median(f)),
+        "non_finite": int(v.size - f.size),
+    }
+
+
+def evaluate_nominals(
+    geometry, nominals, x, key, *, d: float = ERROR_MM, iters: int = 8, rho_target: float = RHO_TARGET,
+    random_directions: int = 1, chunk: int = 32768,
+) -> dict:
+    """Held-out figures of a nominal set ``(M, 6)`` on poses ``x (n, 6)``.
+
+    Each pose uses its nearest nominal (Theorem metric). ``σ(E)`` is exact (SVD). ``ρ̂`` is the
+    measured contraction of :func:`hapjax._contraction.contraction_soa` (α = 1, ``iters``
+    iterations) from initial errors of size ``d`` mm: the worst linear direction and
+    ``random_directions`` random ones from ``key``, the worst of them per pose. A non-finite
+    ``ρ̂`` (divergence) counts as ``inf``: worst becomes ``inf`` and the pose fails the target.
+
+    Returns:
+        ``{"sigma_e": {worst, p99, median, non_finite}, "rho": {...}, "fraction_rho_le_target",
+        "rho_target", "d_mm", "iters", "samples", "count", "r_max_mm"}``.
+    """
+    nominals = jnp.asarray(nominals, x.dtype)
+    if nominals.ndim != 2 or nominals.shape[1] != 6:
+        raise ValueError(f"nominals must be (M, 6), got {tuple(nominals.shape)}")
+    g = geometry.astype(x.dtype)
+    n = x.shape[0]
+    size = min(chunk, n)
+    sig, rho, rmax = [], [], []
+    for c, (a, b) in enumerate(_chunks(n, size)):
+        s, w, r = _chunk_figures(g, nominals, _pad(x[a:b], size), jax.random.fold_in(key, c), jnp.asarray(d, x.dtype),
+                                 iters=iters, random_directions=random_directions)
+        sig.append(np.asarray(s)[: b - a])
+        rho.append(np.asarray(w)[: b - a])
+        rmax.append(float(jnp.max(r[: b - a])))
+    sig, rho = np.concatenate(sig), np.concatenate(rho)
+    return {
+        "count": int(nominals.shape[0]),
+        "samples": int(n),
+        "sigma_e": _stats(sig),
+        "rho": _stats(np.where(np.isfinite(rho), rho, np.inf)),
+        "fraction_rho_le_target": float(np.mean(rho <= rho_target)),
+        "rho_target": float(rho_target),
+        "d_mm": float(d),
+        "iters": int(iters),
+        "r_max_mm": max(rmax),
+    }
+
+
+@dataclasses.dataclass
+class Placement:
+    """Outcome of :func:`place_nominals`: the optimised nominals ``(M, 6)``, the candidate
+    baselines ``{label: (M, 6)}``, their selection-set scores, and the optimiser's history."""
+
+    nominals: jax.Array
+    baselines: dict
+    selection_scores: dict
+    history: dict
+
+
+def baseline_candidates(key, geometry, workspace: Workspace, x_train, count: int, *, grids: bool = True,
+                        max_grid_factor: int | None = None) -> dict:
+    """``{label: (count, 6)}``: the workspace centre (``count == 1``), every product grid of
+    ``count`` points (:func:`hapjax._placement.grid_shapes`; only those with at most
+    ``max_grid_factor`` points per axis when given) and k-means of ``x_train``."""
+    L = geometry.stylus_length
+    dtype = x_train.dtype
+    out = {}
+    if count == 1:
+        out["centre"] = pl.centre_nominals(workspace, L, dtype)
+    if grids:
+        for shape in pl.grid_shapes(count):
+            if count > 1 and (max_grid_factor is None or max(shape) <= max_grid_factor):
+                out[pl.grid_label(shape)] = pl.grid_nominals(workspace, shape, L, dtype)
+    if count <= x_train.shape[0]:
+        out["k-means"] = pl.kmeans_nominals(key, x_train, count, L)
+    return out
+
+
+def place_nominals(
+    key, geometry, workspace: Workspace, count: int, *, samples: pl.TrainingSamples = pl.TrainingSamples(),
+    settings: pl.PlacementSettings = pl.PlacementSettings(), starts: int = 2, grids: bool = True,
+    max_grid_factor: int | None = None, progress=None,
+) -> Placement:
+    """Place ``count`` nominals: score the baselines on the selection set (with local ascent
+    probes), start the optimiser from the ``starts`` best of them, keep the best run.
+
+    ``progress`` (optional): a callable ``total -> tqdm-like bar``.
+    """
+    if count < 1:
+        raise ValueError(f"count must be a positive number of nominals, got {count}")
+    if starts < 1:
+        raise ValueError(f"starts must be >= 1, got {starts}")
+    L = geometry.stylus_length
+    base = samples.base_set(key, workspace, L)
+    selection = samples.selection_set(key, workspace, L)
+    cands = baseline_candidates(jax.random.fold_in(key, 7), geometry, workspace, base, count, grids=grids,
+                                max_grid_factor=max_grid_factor)
+    hard, ascend = pl.hard_values_fn(geometry), pl.ascent_fn(geometry, workspace)
+    scores = {}
+    for label, noms in cands.items():
+        v = hard(noms, selection)
+        probes = ascend(noms, selection[jax.lax.top_k(v, min(256, v.shape[0]))[1]])
+        scores[label] = float(jnp.maximum(jnp.max(v), jnp.max(hard(noms, probes))))
+    order = sorted(scores, key=scores.get)
+    optimizer = optax.adam(settings.learning_rate)
+    step = pl.make_step(settings, geometry, workspace, optimizer)
+    bar = progress(starts * settings.steps) if progress is not None else None
+    best, history = None, {}
+    for i, label in enumerate(order[:starts]):
+        if bar is not None:
+            bar.set_description(f"M={count} from {label}")
+        run = pl.run_placement(jax.random.fold_in(key, 100 + i), geometry, workspace, samples, cands[label], settings,
+                               step=step, progress=bar)
+        history[label] = {**run.history, "selection_worst": run.best_worst}
+        if best is None or run.best_worst < best.best_worst:
+            best = run
+    if bar is not None:
+        bar.close()
+    history["trace_count"] = step.trace_count()
+    return Placement(best.nominals, cands, scores, history)
+
+
+def r_star_and_k(geometry, nominal=None, rho_target: float = RHO_TARGET, d: float = ERROR_MM, step_mm: float = STEP_MM):
+    """``(r* mm, K)`` of the Jacobian-refresh rule ``K = floor(r* / (v T))`` (MATH.md §5)."""
+    r = float(obj.r_star(geometry, rho_target, d, nominal))
+    return r, int(math.floor(r / step_mm))
+
+
+
+def smallest_count(
+    key, geometry, workspace: Workspace, *, samples: pl.TrainingSamples = pl.TrainingSamples(),
+    settings: pl.PlacementSettings = pl.PlacementSettings(), rho_target: float = RHO_TARGET, count_max: int = 256,
+    factor: int = 5, progress=None,
+) -> dict:
+    """The smallest ``M <= count_max`` whose placed nominals (:func:`place_nominals`, one start
+    from the best of k-means and the small grids) reach a held-out worst measured ``ρ̂ <=
+    rho_target``: doubling ``M = 1, 2, 4, ...``, then bisection between the last failure and the
+    first success (which assumes the worst case falls with ``M``; every tried ``M`` is reported).
+
+    Returns ``{"smallest": M or None, "tried": {M: held-out figures}}``.
+    """
+    if count_max < 1:
+        raise ValueError(f"count_max must be positive, got {count_max}")
+    held = held_out_set(key, workspace, samples, geometry.stylus_length, factor)
+    tried = {}
+
+    def worst(m):
+        p = place_nominals(jax.random.fold_in(key, m), geometry, workspace, m, samples=samples, settings=settings,
+                           starts=1, max_grid_factor=4)
+        tried[m] = evaluate_nominals(geometry, p.nominals, held, jax.random.fold_in(key, 1 << 21))
+        if progress is not None:
+            progress(f"  M = {m}: held-out worst rho {tried[m]['rho']['worst']:.4f}, sigma(E) {tried[m]['sigma_e']['worst']:.4f}")
+        return tried[m]["rho"]["worst"]
+
+    lo, hi, m = 0, None, 1
+    while m <= count_max:
+        if worst(m) <= rho_target:
+            hi = m
+            break
+        lo, m = m, 2 * m
+    if hi is None:
+        return {"smallest": None, "count_max": count_max, "tried": tried}
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if worst(mid) <= rho_target:
+            hi = mid
+        else:
+            lo = mid
+    return {"smallest": hi, "count_max": count_max, "tried": {str(k): v for k, v in sorted(tried.items())}}

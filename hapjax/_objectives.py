@@ -1,0 +1,189 @@
+"""Differentiable design objectives over a set of workspace samples (MATH.md §4, §5, §7).
+
+Every objective is a function of ``(geometry, nominals (M, 6), x (n, 6))`` plus static
+settings, jit-able and differentiable in the geometry's leaves and in the nominals. A pose
+uses the nominal nearest it in the Theorem's metric ``max(|p - p0_j|, |q - q0_j|)``
+(:func:`hapjax.nearest_nominal`); that assignment is piecewise constant, so it carries no
+gradient (the optimisers re-assign at every step).
+
+The worst case over the samples is smoothed by :class:`Smooth`: a log-mean-exp with
+temperature ``T`` (``T log mean_i exp(v_i / T)``, between the mean and the max, tending to the
+max as ``T -> 0``) or a CVaR at level ``β`` (the mean of the largest ``(1 - β) n`` values).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from . import _bounds
+from ._kinematics import safe_norm
+from ._pose import nearest_nominal
+
+
+@dataclasses.dataclass(frozen=True)
+class Smooth:
+    """How a worst case over samples is smoothed (hashable, a static argument of jit).
+
+    Attributes:
+        kind: ``"lse"`` (log-mean-exp) or ``"cvar"``.
+        parameter: the temperature ``T`` (units of the value) for ``"lse"``, the level ``β``
+            in ``[0, 1)`` for ``"cvar"``.
+    """
+
+    kind: str = "lse"
+    parameter: float = 0.01
+
+    def __post_init__(self):
+        if self.kind not in ("lse", "cvar"):
+            raise ValueError(f"Smooth.kind must be 'lse' or 'cvar', got {self.kind!r}")
+        p = float(self.parameter)
+        if self.kind == "lse" and not p > 0:
+            raise ValueError(f"the log-sum-exp temperature must be positive, got {p}")
+        if self.kind == "cvar" and not 0 <= p < 1:
+            raise ValueError(f"the CVaR level must lie in [0, 1), got {p}")
+        object.__setattr__(self, "parameter", p)
+
+
+def smooth_max(v: jax.Array, smooth: Smooth, temperature=None) -> jax.Array:
+    """Smooth worst case of ``v (n,)``; see :class:`Smooth`. Never above ``max v``.
+
+    ``temperature`` (may be traced, for annealing without recompiling) overrides the
+    log-sum-exp temperature; it is ignored by the CVaR.
+    """
+    if smooth.kind == "lse":
+        t = smooth.parameter if temperature is None else temperature
+        return t * (jax.nn.logsumexp(v / t) - jnp.log(jnp.asarray(v.shape[0], v.dtype)))
+    k = max(1, int(round((1.0 - smooth.parameter) * v.shape[0])))
+    return jnp.mean(jax.lax.top_k(v, k)[0])
+
+
+def smooth_min(v: jax.Array, smooth: Smooth) -> jax.Array:
+    """``-smooth_max(-v)``: a smooth best case, never below ``min v``."""
+    return -smooth_max(-v, smooth)
+
+
+def assigned_nominals(x: jax.Array, nominals: jax.Array) -> jax.Array:
+    """``(n, 6)``: for each pose its nearest nominal (Theorem metric); gradient flows to the
+    chosen nominal, not through the (piecewise constant) choice."""
+    idx, _ = nearest_nominal(jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals))
+    return nominals[idx]
+
+
+def top_singular_value(a: jax.Array) -> jax.Array:
+    """``σ(a)`` of ``(..., k, k)`` matrices with a finite gradient everywhere.
+
+    ``σ = |a v|`` with ``v`` the top right singular vector held constant: the value is exact
+    and, by the envelope theorem, so is the gradient ``u^T da v`` wherever ``σ`` is simple (at
+    a repeated or zero ``σ`` it is a subgradient, never NaN, unlike ``svd``'s own rule).
+    """
+    _, _, vt = jnp.linalg.svd(jax.lax.stop_gradient(a))
+    return safe_norm(jnp.einsum("...ij,...j->...i", a, vt[..., 0, :]))
+
+
+def bottom_singular_value(a: jax.Array) -> jax.Array:
+    """Smallest singular value of ``(..., k, k)`` matrices, finite gradient (see above)."""
+    _, _, vt = jnp.linalg.svd(jax.lax.stop_gradient(a))
+    return safe_norm(jnp.einsum("...ij,...j->...i", a, vt[..., -1, :]))
+
+
+def jacobian_error_assigned(geometry, nominals: jax.Array, x: jax.Array) -> jax.Array:
+    """``E(x) = I - J(x0_j)^{-1} J(x)`` with ``x0_j`` the nearest nominal, ``(n, 6, 6)``."""
+    jinv = jnp.linalg.inv(geometry.jacobian(nominals))  # (M, 6, 6), one inverse per nominal
+    idx, _ = nearest_nominal(jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals))
+    return jnp.eye(6, dtype=x.dtype) - jinv[idx] @ geometry.jacobian(x)
+
+
+def sigma_e_assigned(geometry, nominals: jax.Array, x: jax.Array) -> jax.Array:
+    """``σ(E(x))`` of each pose with its nearest nominal, ``(n,)``, differentiable."""
+    return top_singular_value(jacobian_error_assigned(geometry, nominals, x))
+
+
+def sigma_objective(geometry, nominals, x, smooth: Smooth = Smooth()) -> jax.Array:
+    """(a) Smooth worst case over ``x`` of ``σ(E(x))``, each pose with its nominal."""
+    return smooth_max(sigma_e_assigned(geometry, nominals, x), smooth)
+
+
+def unrolled_contraction(geometry, nominals, x, e0, iters: int = 4) -> jax.Array:
+    """``(n,)`` measured contraction ``ρ̂ = max_k |e_{k+1}| / |e_k|`` (MATH.md §7), with the
+    estimator ``x̂_{k+1} = x̂_k + J0^{-1} (l(x) - l(x̂_k))`` (α = 1, eq. 2) unrolled ``iters``
+    times so that it differentiates; ``e0 (n, k, 6)`` are ``k`` initial errors per pose (mm,
+    held fixed) and the worst over them is returned. Steps with ``|e_k|`` under the round-off
+    floor ``1e3 eps max|x|`` are not counted (ratio 0), as in :mod:`hapjax._contraction`.
+    """
+    jinv = jnp.linalg.inv(geometry.jacobian(nominals))
+    idx, _ = nearest_nominal(jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals))
+    jinv = jinv[idx][:, None]  # (n, 1, 6, 6)
+    lm = geometry.lengths(x)[:, None]  # (n, 1, 6)
+    floor = 1e3 * jnp.finfo(x.dtype).eps * jnp.max(jnp.abs(x), axis=-1)[:, None]
+    xh = x[:, None] + e0
+    e_prev = safe_norm(e0)
+    worst = jnp.zeros_like(e_prev)
+    for _ in range(iters):
+        xh = xh + jnp.einsum("...ij,...j->...i", jinv, lm - geometry.lengths(xh))
+        e_next = safe_norm(xh - x[:, None])
+        use = e_prev > floor
+        # Guard the divisor too, so the unused branch's gradient is not inf * 0 = NaN.
+        worst = jnp.maximum(worst, jnp.where(use, e_next / jnp.where(use, e_prev, 1.0), 0.0))
+        e_prev = e_next
+    return jnp.max(worst, axis=-1)
+
+
+def rho_objective(geometry, nominals, x, e0, smooth: Smooth = Smooth(), iters: int = 4) -> jax.Array:
+    """(b) Smooth worst case over ``x`` of the unrolled measured ``ρ̂`` (see
+    :func:`unrolled_contraction`; ``e0 (n, k, 6)`` fixed initial errors of size ``d``)."""
+    return smooth_max(unrolled_contraction(geometry, nominals, x, e0, iters), smooth)
+
+
+def _rho_radius(geometry, nominal, r, d):
+    """``γ(r) r + ε(r, d)`` of one nominal (the Theorem's ρ at α = 1)."""
+    return _bounds.gamma(geometry, r, nominal) * r + _bounds.epsilon(geometry, r, d, nominal)
+
+
+def r_star(geometry, rho_target, d, nominal=None, *, bisections: int = 60) -> jax.Array:
+    """Guaranteed radius ``r*(ρ*, d)``: the largest ``r`` with ``γ(r) r + ε(r, d) <= ρ*``
+    (MATH.md §5), mm, ``(...)`` for ``(..., 6)`` nominals; 0 where even ``ε(0, d) > ρ*``.
+
+    A private, differentiable stand-in (the bounds module will own the public one): the root
+    ``f(r) = γ(r) r + ε(r, d) - ρ* = 0`` is bracketed in ``[0, min l_i0)`` and bisected
+    without gradient; the gradient is the implicit one, ``dr*/dθ = -f_θ / f_r``, supplied by
+    one Newton correction whose value is zero.
+    """
+    nominal = geometry.nominal if nominal is None else nominal
+    dtype = geometry.stylus_length.dtype
+    rho_target, d = jnp.asarray(rho_target, dtype), jnp.asarray(d, dtype)
+    batch = nominal.shape[:-1]
+    f = lambda g, nom, r: _rho_radius(g, nom, r, d) - rho_target  # noqa: E731
+    g0, nom0 = jax.lax.stop_gradient((geometry, nominal))
+    hi0 = 0.999 * jnp.min(_bounds.nominal_rod_lengths(g0, nom0), axis=-1)
+
+    def bisect(_, bracket):
+        lo, hi = bracket
+        mid = 0.5 * (lo + hi)
+        below = f(g0, nom0, mid) <= 0
+        return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
+
+    lo, _ = jax.lax.fori_loop(0, bisections, bisect, (jnp.zeros(batch, dtype), hi0))
+    slope = jax.vmap(jax.grad(lambda r, nom: f(g0, nom, r)))(lo.reshape(-1), nom0.reshape(-1, 6)).reshape(batch)
+    slope = jnp.where(slope > 0, slope, 1.0)  # f increases in r; guard the division
+    value = f(geometry, nominal, lo)
+    r = lo - (value - jax.lax.stop_gradient(value)) / slope
+    return jnp.where(f(g0, nom0, jnp.zeros(batch, dtype)) > 0, jnp.zeros(batch, dtype), r)
+
+
+def rstar_objective(geometry, nominals, rho_target=0.5, d=1.0, smooth: Smooth = Smooth("lse", 0.1)) -> jax.Array:
+    """(c) ``-smooth min_j r*_j`` over the nominals (mm; lower is better, like the others)."""
+    return -smooth_min(r_star(geometry, rho_target, d, nominals), smooth)
+
+
+def sigma_min_jacobian(geometry, x) -> jax.Array:
+    """``(n,)`` smallest singular value of ``J(x)``; 0 at a singular pose."""
+    return bottom_singular_value(geometry.jacobian(x))
+
+
+def conditioning_objective(geometry, nominals, x, smooth: Smooth = Smooth("lse", 0.002)) -> jax.Array:
+    """(d) ``-smooth min`` over ``x`` of ``σ_min(J(x))`` (nominals unused; lower is better)."""
+    del nominals
+    return -smooth_min(sigma_min_jacobian(geometry, x), smooth)

@@ -1,0 +1,412 @@
+"""Placement of ``M`` nominal points over a workspace, and the baselines it is judged against.
+
+A nominal is parametrised by its normalised workspace coordinates ``u (5,)``: centre
+``m = c + h u_{0:3}`` (mm) and direction angles ``φ, θ = mid + half u_{3:5}`` (degrees), so
+that ``|p0 - q0| = L`` holds by construction (:func:`hapjax.pose_from_centre`). The optimiser
+(Adam, :mod:`optax`) minimises a smooth worst case (:mod:`hapjax._objectives`) of the
+per-pose value (``σ(E)`` by default) with every pose assigned to its nearest nominal in the
+Theorem's metric; the assignment is recomputed at every step (an assignment-aware,
+Lloyd-like alternation folded into gradient descent), the temperature is annealed, several
+starts are run and the iterate with the lowest *hard* training worst case is kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import _objectives as obj
+from ._kinematics import safe_norm
+from ._pose import WORKSPACE_AXES, Workspace, poses_from_coordinates, sample_workspace, workspace_coordinates
+
+#: Per-pose values a placement can minimise the smooth worst case of.
+OBJECTIVES = ("sigma", "rho")
+
+
+def _scales(workspace: Workspace) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = workspace.lower, workspace.upper
+    half = 0.5 * (hi - lo)
+    return 0.5 * (lo + hi), np.where(half > 0, half, 1.0)
+
+
+def nominals_from_params(u: jax.Array, workspace: Workspace, stylus_length) -> jax.Array:
+    """``(M, 5)`` normalised coordinates -> ``(M, 6)`` nominal poses (mm) with ``|p - q| = L``."""
+    mid, half = _scales(workspace)
+    return poses_from_coordinates(jnp.asarray(mid, u.dtype) + jnp.asarray(half, u.dtype) * u, stylus_length)
+
+
+def params_from_nominals(nominals: jax.Array, workspace: Workspace) -> jax.Array:
+    """Inverse of :func:`nominals_from_params` (the stylus length is read off the poses)."""
+    mid, half = _scales(workspace)
+    c = workspace_coordinates(nominals)
+    return (c - jnp.asarray(mid, c.dtype)) / jnp.asarray(half, c.dtype)
+
+
+# ----------------------------------------------------------------------------- baselines
+
+
+def centre_nominals(workspace: Workspace, stylus_length, dtype=jnp.float64) -> jax.Array:
+    """``(1, 6)``: the workspace centre (centre of the box, middle direction)."""
+    return nominals_from_params(jnp.zeros((1, 5), dtype), workspace, jnp.asarray(stylus_length, dtype))
+
+
+def grid_shapes(count: int) -> list[tuple[int, ...]]:
+    """Every way of writing ``count`` as a product of per-axis counts on the five workspace
+    axes (x, y, z, azimuth, elevation): for 8 these include the ten 2x2x2 grids on three of
+    the five axes (the quarter points), the twenty 4x2 and the five 8x1 ones."""
+    shapes = []
+
+    def rec(prefix, rest):
+        if len(prefix) == 5:
+            if rest == 1:
+                shapes.append(tuple(prefix))
+            return
+        for k in range(1, rest + 1):
+            if rest % k == 0:
+                rec(prefix + [k], rest // k)
+
+    rec([], count)
+    return shapes
+
+
+def grid_nominals(workspace: Workspace, shape, stylus_length, dtype=jnp.float64) -> jax.Array:
+    """``(prod(shape), 6)``: a cell-centred grid (2 points sit at the quarter points; an axis
+    with count 1 stays at the centre)."""
+    axes = [(np.arange(k) + 0.5) / k * 2.0 - 1.0 for k in shape]
+    u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 5)
+    return nominals_from_params(jnp.asarray(u, dtype), workspace, jnp.asarray(stylus_length, dtype))
+
+
+def grid_label(shape) -> str:
+    """``"grid 2x2x2 (x, y, azimuth)"``."""
+    used = [(k, a) for k, a in zip(shape, WORKSPACE_AXES) if k > 1]
+    if not used:
+        return "grid 1 (centre)"
+    return f"grid {'x'.join(str(k) for k, _ in used)} ({', '.join(a for _, a in used)})"
+
+
+def project_to_stylus(c: jax.Array, stylus_length) -> jax.Array:
+    """``(..., 6)`` points ``(p, q)`` -> the pose with the same midpoint and direction and
+    ``|p - q| = L`` (a coincident pair keeps the +x direction)."""
+    m = 0.5 * (c[..., :3] + c[..., 3:])
+    v = c[..., 3:] - c[..., :3]
+    n = jnp.linalg.norm(v, axis=-1, keepdims=True)
+    ex = jnp.zeros_like(v).at[..., 0].set(1.0)
+    w = jnp.where(n > 0, v / jnp.where(n > 0, n, 1.0), ex)
+    half = 0.5 * jnp.asarray(stylus_length, c.dtype) * w
+    return jnp.concatenate([m - half, m + half], axis=-1)
+
+
+def kmeans_nominals(key, x: jax.Array, count: int, stylus_length, iters: int = 50) -> jax.Array:
+    """``(count, 6)``: k-means (Lloyd) of the poses ``x (n, 6)`` in end-point coordinates
+    ``R^6`` (Euclidean), seeded by k-means++ from ``key``, centroids projected back to
+    ``|p - q| = L``. Empty clusters keep their previous centroid."""
+    n = x.shape[0]
+    if count > n:
+        raise ValueError(f"k-means needs at least as many samples ({n}) as clusters ({count})")
+    return _kmeans(key, x, count, iters, jnp.asarray(stylus_length, x.dtype))
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _kmeans(key, x, count, iters, stylus_length):
+    n = x.shape[0]
+
+    def seed(carry, k):
+        cents, d2, j = carry
+        i = jax.random.categorical(k, jnp.log(jnp.maximum(d2, 1e-300)))
+        cents = cents.at[j].set(x[i])
+        d2 = jnp.minimum(d2, jnp.sum((x - x[i]) ** 2, axis=-1))
+        return (cents, d2, j + 1), None
+
+    k0, k1 = jax.random.split(key)
+    first = jax.random.randint(k0, (), 0, n)
+    cents = jnp.zeros((count, 6), x.dtype).at[0].set(x[first])
+    d2 = jnp.sum((x - x[first]) ** 2, axis=-1)
+    (cents, _, _), _ = jax.lax.scan(seed, (cents, d2, 1), jax.random.split(k1, count - 1))
+
+    def lloyd(_, cents):
+        lab = jnp.argmin(jnp.sum((x[:, None] - cents[None]) ** 2, axis=-1), axis=-1)
+        onehot = jax.nn.one_hot(lab, count, dtype=x.dtype)
+        size = jnp.sum(onehot, axis=0)
+        mean = (onehot.T @ x) / jnp.where(size > 0, size, 1.0)[:, None]
+        return jnp.where(size[:, None] > 0, mean, cents)
+
+    cents = jax.lax.fori_loop(0, iters, lloyd, cents)
+    return project_to_stylus(cents, stylus_length)
+
+
+# ----------------------------------------------------------------------------- optimiser
+
+
+@dataclasses.dataclass(frozen=True)
+class PlacementSettings:
+    """Settings of :func:`optimize_nominals` (hashable; not differentiated).
+
+    Attributes:
+        objective: per-pose value, ``"sigma"`` (σ(E)) or ``"rho"`` (unrolled ρ̂ at ``d``).
+        smooth: the smooth worst case; for ``"lse"`` its parameter is the final temperature.
+        temperature_start: initial log-sum-exp temperature, annealed geometrically to the final.
+        steps: Adam steps per start.
+        learning_rate: in normalised coordinates (1 = a half width of the workspace).
+        batch: samples per step (a minibatch drawn from the training set when it is larger).
+        d: initial error size for ``"rho"``, mm; rho_iters: unrolled iterations; rho_dirs:
+            random directions per pose (plus the worst linear one).
+    """
+
+    objective: str = "sigma"
+    smooth: obj.Smooth = obj.Smooth("lse", 0.005)
+    temperature_start: float = 0.05
+    steps: int = 300
+    learning_rate: float = 0.02
+    batch: int = 8192
+    d: float = 1.0
+    rho_iters: int = 4
+    rho_dirs: int = 1
+    assignment: str = "soft"
+    soft_k: int = 4
+    tau_start: float = 20.0
+    tau_end: float = 0.5
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if self.steps < 0 or self.batch < 1:
+            raise ValueError(f"steps must be >= 0 and batch >= 1, got {self.steps}, {self.batch}")
+        if not (self.learning_rate > 0 and self.temperature_start > 0 and self.d > 0):
+            raise ValueError("learning_rate, temperature_start and d must be positive")
+
+
+def soft_sigma_e(geometry, nominals, x, tau, k: int) -> jax.Array:
+    """``(n,)`` ``Σ_j w_j σ(E(x; x0_j))`` over the ``k`` nominals nearest ``x`` (Theorem metric
+    ``r_j``), weights ``w = softmax(-r / τ)`` (``τ`` mm). Tends to the nearest-nominal value as
+    ``τ -> 0``; for ``τ > 0`` a nominal feels the poses it could take over from a neighbour."""
+    diff = x[:, None, :] - nominals[None]
+    r = jnp.maximum(safe_norm(diff[..., :3]), safe_norm(diff[..., 3:]))  # (n, M)
+    neg, idx = jax.lax.top_k(-r, min(k, nominals.shape[0]))
+    w = jax.nn.softmax(neg / tau, axis=-1)
+    jinv = jnp.linalg.inv(geometry.jacobian(nominals))
+    e = jnp.eye(6, dtype=x.dtype) - jinv[idx] @ geometry.jacobian(x)[:, None]
+    return jnp.sum(w * obj.top_singular_value(e), axis=-1)
+
+
+def per_pose_values(settings: PlacementSettings, geometry, nominals, x, key, tau=None) -> jax.Array:
+    """``(n,)`` the value whose worst case is minimised, each pose with its nominal (softly
+    assigned when ``tau`` is given and the settings ask for it)."""
+    if settings.objective == "sigma":
+        if tau is not None and settings.assignment == "soft":
+            return soft_sigma_e(geometry, nominals, x, tau, settings.soft_k)
+        return obj.sigma_e_assigned(geometry, nominals, x)
+    e0 = _error_directions(geometry, nominals, x, key, settings.d, settings.rho_dirs)
+    return obj.unrolled_contraction(geometry, nominals, x, e0, settings.rho_iters)
+
+
+def _error_directions(geometry, nominals, x, key, d, k):
+    """``(n, k + 1, 6)`` fixed initial errors of size ``d``: the worst linear direction (top
+    right singular vector of ``E``, held constant) and ``k`` random ones."""
+    e = jax.lax.stop_gradient(obj.jacobian_error_assigned(geometry, nominals, x))
+    worst = jnp.linalg.svd(e)[2][:, 0, :] * d
+    z = jax.random.normal(key, (x.shape[0], k, 6), x.dtype)
+    rand = d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)
+    return jnp.concatenate([worst[:, None], rand], axis=1)
+
+
+def make_step(settings: PlacementSettings, geometry, workspace: Workspace, optimizer) -> Callable:
+    """A jitted step ``(u, opt_state, x_train, key, temperature) -> (u, opt_state, loss, worst)``:
+    ``loss`` is the smooth objective of the batch at the incoming ``u``, ``worst`` its hard max.
+    ``trace_count()`` on the returned function tells how often it was traced (tests)."""
+    traces = [0]
+
+    def loss_fn(u, x, key, temperature, tau):
+        noms = nominals_from_params(u, workspace, geometry.stylus_length)
+        v = per_pose_values(settings, geometry, noms, x, key, tau)
+        hard = v if settings.assignment == "hard" else per_pose_values(settings, geometry, noms, x, key)
+        return obj.smooth_max(v, settings.smooth, temperature), jnp.max(jax.lax.stop_gradient(hard))
+
+    @jax.jit
+    def step(u, opt_state, x_train, key, temperature, tau):
+        traces[0] += 1  # a Python side effect: runs only while tracing
+        kb, kd = jax.random.split(key)
+        n = x_train.shape[0]
+        if n > settings.batch:
+            x = x_train[jax.random.choice(kb, n, (settings.batch,), replace=False)]
+        else:
+            x = x_train
+        (loss, worst), grad = jax.value_and_grad(loss_fn, has_aux=True)(u, x, kd, temperature, tau)
+        # optax's Adam raises a float to its int32 step count: allow that promotion here.
+        with jax.numpy_dtype_promotion("standard"):
+            updates, opt_state = optimizer.update(grad, opt_state, u)
+        return optax.apply_updates(u, updates), opt_state, loss, worst
+
+    step.trace_count = lambda: traces[0]
+    step.hard_values = hard_values_fn(geometry)
+    step.ascend = ascent_fn(geometry, workspace)
+    return step
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingSamples:
+    """Where the samples an optimiser may look at come from; all are uniform over the workspace
+    from one key, in disjoint index ranges, so that a held-out set drawn from
+    ``[held_out_start, ...)`` never meets them.
+
+    Attributes:
+        base: ``n_base`` samples, indices ``[0, n_base)``, always in the training batch.
+        selection: ``n_selection`` samples after them, used only to pick the best iterate.
+        pools: ``rounds`` fresh pools of ``n_pool`` samples each after those, mined for the
+            ``n_hard`` worst poses (kept in a fixed-size buffer, so shapes never change).
+    """
+
+    n_base: int = 4096
+    n_selection: int = 16384
+    n_pool: int = 16384
+    n_hard: int = 1024
+    rounds: int = 6
+
+    def __post_init__(self):
+        if min(self.n_base, self.n_selection, self.n_pool, self.n_hard, self.rounds) < 1:
+            raise ValueError(f"every TrainingSamples size must be positive, got {self}")
+        if self.n_hard > self.n_pool:
+            raise ValueError(f"n_hard ({self.n_hard}) cannot exceed n_pool ({self.n_pool})")
+
+    @property
+    def total(self) -> int:
+        """Number of distinct samples the optimiser looks at."""
+        return self.n_base + self.n_selection + self.rounds * self.n_pool
+
+    @property
+    def held_out_start(self) -> int:
+        """First index free for a held-out set."""
+        return self.total
+
+    def base_set(self, key, workspace, stylus_length):
+        return sample_workspace(key, workspace, self.n_base, stylus_length)
+
+    def selection_set(self, key, workspace, stylus_length):
+        return sample_workspace(key, workspace, self.n_selection, stylus_length, start=self.n_base)
+
+    def pool(self, key, workspace, stylus_length, r: int):
+        start = self.n_base + self.n_selection + r * self.n_pool
+        return sample_workspace(key, workspace, self.n_pool, stylus_length, start=start)
+
+
+@dataclasses.dataclass
+class PlacementRun:
+    """Result of one start: the best nominals ``(M, 6)`` (lowest hard worst case on the
+    selection set, checked at the end of every round), that worst case, and the history
+    (per step: smooth loss, hard batch worst case, temperature, τ; per round: selection worst)."""
+
+    nominals: jax.Array
+    best_worst: float
+    history: dict
+
+
+def _schedules(settings: PlacementSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step log-sum-exp temperature and soft-assignment τ (mm), both geometric."""
+    t1 = settings.smooth.parameter if settings.smooth.kind == "lse" else settings.temperature_start
+    t0 = max(settings.temperature_start, t1)
+    frac = np.arange(settings.steps) / max(settings.steps - 1, 1)
+    return t0 * (t1 / t0) ** frac, settings.tau_start * (settings.tau_end / settings.tau_start) ** frac
+
+
+def hard_values_fn(geometry) -> Callable:
+    """Jitted ``(nominals (M, 6), x (n, 6)) -> σ(E) (n,)`` with the nearest-nominal rule."""
+    return jax.jit(lambda noms, x: obj.sigma_e_assigned(geometry, noms, x))
+
+
+def ascent_fn(geometry, workspace: Workspace, steps: int = 24, size: float = 0.05) -> Callable:
+    """Jitted ``(nominals, x (n, 6)) -> x' (n, 6)``: each pose moved uphill in ``σ(E)`` (hard
+    nearest-nominal rule, re-assigned every step) by projected sign-gradient steps in
+    normalised workspace coordinates (``size`` shrinking linearly to 0), kept inside the box.
+    It turns sampled bad poses into near-local maxima, so the worst case is not missed
+    between samples."""
+    L = geometry.stylus_length
+
+    def total(u, noms):
+        return jnp.sum(obj.sigma_e_assigned(geometry, noms, nominals_from_params(u, workspace, L)))
+
+    @jax.jit
+    def ascend(noms, x):
+        u0 = params_from_nominals(x, workspace)
+
+        def body(k, u):
+            g = jax.grad(total)(u, noms)
+            h = size * (1.0 - k.astype(u.dtype) / steps)
+            return jnp.clip(u + h * jnp.sign(g), -1.0, 1.0)
+
+        return nominals_from_params(jax.lax.fori_loop(0, steps, body, u0), workspace, L)
+
+    return ascend
+
+
+def run_placement(
+    key, geometry, workspace: Workspace, samples: TrainingSamples, start_nominals, settings: PlacementSettings,
+    *, step=None, progress=None,
+) -> PlacementRun:
+    """Adam from ``start_nominals (M, 6)``; see the module doc.
+
+    The steps are split into ``samples.rounds`` rounds. Each round trains on the base set
+    plus a buffer of hard poses; at its end the buffer is refilled with the worst (hard
+    nearest-nominal ``σ(E)``) poses of a fresh pool and of itself (an exchange method for the
+    semi-infinite min-max), and the iterate is scored on the selection set. ``step`` reuses a
+    function from :func:`make_step` (same settings and ``M``: it compiles once for every start);
+    ``progress`` is an optional tqdm-like bar.
+    """
+    dtype = start_nominals.dtype
+    L = geometry.stylus_length
+    optimizer = optax.adam(settings.learning_rate)
+    step = make_step(settings, geometry, workspace, optimizer) if step is None else step
+    hard = step.hard_values
+    base = samples.base_set(key, workspace, L).astype(dtype)
+    selection = samples.selection_set(key, workspace, L).astype(dtype)
+    u = params_from_nominals(start_nominals, workspace)
+    opt_state = optimizer.init(u)
+
+    ascend = step.ascend
+
+    def mine(u, buffer, r):
+        noms = nominals_from_params(u, workspace, L)
+        cand = jnp.concatenate([buffer, samples.pool(key, workspace, L, r).astype(dtype)])
+        worst = cand[jax.lax.top_k(hard(noms, cand), samples.n_hard)[1]]
+        return ascend(noms, worst)
+
+    n_probe = min(256, samples.n_selection)
+
+    def score(u):
+        noms = nominals_from_params(u, workspace, L)
+        v = hard(noms, selection)
+        probes = ascend(noms, selection[jax.lax.top_k(v, n_probe)[1]])
+        return float(jnp.maximum(jnp.max(v), jnp.max(hard(noms, probes))))
+
+    buffer = mine(u, jnp.zeros((0, 6), dtype), 0)
+    temps, taus = _schedules(settings)
+    hist = {"loss": [], "worst": [], "temperature": [], "tau": [], "round_selection_worst": []}
+    best_u, best = u, score(u)
+    hist["round_selection_worst"].append(best)
+    bounds = np.linspace(0, settings.steps, samples.rounds + 1).round().astype(int)
+    skey = jax.random.fold_in(key, 1 << 20)  # step randomness, apart from the sample indices
+    for r in range(samples.rounds):
+        x_train = jnp.concatenate([base, buffer])
+        for i in range(bounds[r], bounds[r + 1]):
+            t, tau = jnp.asarray(temps[i], dtype), jnp.asarray(taus[i], dtype)
+            u, opt_state, loss, worst = step(u, opt_state, x_train, jax.random.fold_in(skey, i), t, tau)
+            hist["loss"].append(float(loss))
+            hist["worst"].append(float(worst))
+            hist["temperature"].append(float(temps[i]))
+            hist["tau"].append(float(taus[i]))
+            if progress is not None:
+                progress.set_postfix(objective=f"{float(loss):.4f}", best=f"{best:.4f}")
+                progress.update(1)
+        w = score(u)
+        hist["round_selection_worst"].append(w)
+        if w < best:
+            best, best_u = w, u
+        if r + 1 < samples.rounds:
+            buffer = mine(u, buffer, r + 1)
+    return PlacementRun(nominals_from_params(best_u, workspace, L), best, hist)

@@ -1,0 +1,240 @@
+"""Design optimisation: objectives, placement, geometry optimisation and the CLI outputs."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hapjax as hj
+from hapjax import _bounds
+from hapjax import _design as de
+from hapjax import _geometry_opt as go
+from hapjax import _objectives as obj
+from hapjax import _placement as pl
+
+WS = hj.default_workspace()
+SMALL = pl.TrainingSamples(n_base=256, n_selection=512, n_pool=512, n_hard=64, rounds=2)
+
+
+def _fd(f, x, v, h=1e-5):
+    return (f(x + h * v) - f(x - h * v)) / (2 * h)
+
+
+@pytest.fixture(scope="module")
+def poses():
+    return hj.sample_workspace(jax.random.key(0), WS, 64, 145.0)
+
+
+@pytest.fixture(scope="module")
+def two_nominals():
+    g = hj.default_geometry()
+    return jnp.stack([g.nominal, g.nominal + jnp.array([12.0, -5.0, 3.0, 12.0, -5.0, 3.0])])
+
+
+@pytest.mark.parametrize("name", ["sigma", "sigma_cvar", "rho", "rstar", "conditioning"])
+def test_objective_gradients_match_finite_differences(geometry, poses, two_nominals, name):
+    e0 = hj.random_directions(jax.random.key(1), (poses.shape[0], 2), 1.0)
+    fns = {
+        "sigma": lambda g, n: obj.sigma_objective(g, n, poses),
+        "sigma_cvar": lambda g, n: obj.sigma_objective(g, n, poses, obj.Smooth("cvar", 0.9)),
+        "rho": lambda g, n: obj.rho_objective(g, n, poses, e0),
+        "rstar": lambda g, n: obj.rstar_objective(g, n),
+        "conditioning": lambda g, n: obj.conditioning_objective(g, n, poses),
+    }
+    f = jax.jit(fns[name])
+    # ρ̂ divides errors of ~1e-6 mm formed from poses of ~400 mm: its value carries ~1e-13 of
+    # round-off, so its finite differences need a larger step.
+    h = 1e-3 if name == "rho" else 1e-5
+    grad_g, grad_n = jax.grad(f, argnums=(0, 1))(geometry, two_nominals)
+    assert all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree_util.tree_leaves((grad_g, grad_n)))
+    vb = jax.random.normal(jax.random.key(2), (5, 3), jnp.float64)
+    vn = jax.random.normal(jax.random.key(3), (2, 6), jnp.float64)
+    fb = lambda b: f(hj.Geometry(b, geometry.stylus_length, geometry.nominal), two_nominals)  # noqa: E731
+    np.testing.assert_allclose(jnp.sum(grad_g.base_points * vb), _fd(fb, geometry.base_points, vb, h), rtol=1e-5, atol=1e-10)
+    if name != "conditioning":  # the conditioning objective does not depend on the nominals
+        fn = lambda n: f(geometry, n)  # noqa: E731
+        np.testing.assert_allclose(jnp.sum(grad_n * vn), _fd(fn, two_nominals, vn, h), rtol=1e-5, atol=1e-10)
+
+
+def test_sigma_objective_values_and_finite_gradient_at_the_nominal(geometry, poses, two_nominals):
+    s = obj.sigma_e_assigned(geometry, two_nominals, poses)
+    idx, _ = hj.nearest_nominal(poses, two_nominals)
+    ref = _bounds.sigma_e(geometry, poses, two_nominals[idx])
+    np.testing.assert_allclose(s, ref, rtol=1e-12, atol=1e-14)
+    # A pose at a nominal has E = 0 (a repeated singular value): the gradient stays finite.
+    x = jnp.concatenate([poses[:3], two_nominals[:1]])
+    for f in (lambda n: obj.sigma_objective(geometry, n, x),
+              lambda n: obj.rho_objective(geometry, n, x, jnp.ones((4, 1, 6), jnp.float64) / np.sqrt(6.0))):
+        assert bool(jnp.all(jnp.isfinite(jax.grad(f)(two_nominals))))
+    v = jnp.array([0.1, 0.5, 0.3], jnp.float64)
+    for sm in (obj.Smooth("lse", 0.01), obj.Smooth("cvar", 0.5)):
+        assert float(obj.smooth_max(v, sm)) <= 0.5 + 1e-12
+    assert float(obj.smooth_max(v, obj.Smooth("lse", 1e-4))) > 0.499
+
+
+def test_r_star_matches_the_paper_check_value(geometry):
+    r = float(obj.r_star(geometry, 0.5, 1.0))
+    np.testing.assert_allclose(r, 4.656, atol=5e-4)
+    f = float(_bounds.delta(geometry, r) + _bounds.epsilon(geometry, r, 1.0))
+    np.testing.assert_allclose(f, 0.5, atol=1e-9)
+    assert de.r_star_and_k(geometry)[1] == 9
+
+
+def test_smooth_rejects_bad_parameters():
+    with pytest.raises(ValueError, match="temperature"):
+        obj.Smooth("lse", 0.0)
+    with pytest.raises(ValueError, match="level"):
+        obj.Smooth("cvar", 1.0)
+    with pytest.raises(ValueError, match="objective"):
+        pl.PlacementSettings(objective="nope")
+
+
+def test_nominal_parametrisation_keeps_the_stylus_length(geometry):
+    u = jax.random.uniform(jax.random.key(4), (7, 5), jnp.float64, -1.5, 1.5)
+    x = pl.nominals_from_params(u, WS, geometry.stylus_length)
+    np.testing.assert_allclose(jnp.linalg.norm(x[:, :3] - x[:, 3:], axis=-1), 145.0, rtol=1e-12)
+    np.testing.assert_allclose(pl.params_from_nominals(x, WS), u, atol=1e-10)
+
+
+def test_baselines(geometry):
+    shapes = pl.grid_shapes(8)
+    assert len(set(shapes)) == len(shapes) and all(np.prod(s) == 8 for s in shapes)
+    assert sum(1 for s in shapes if sorted(s) == [1, 1, 2, 2, 2]) == 10  # the 2x2x2 grids on 3 of 5 axes
+    g = pl.grid_nominals(WS, (2, 2, 2, 1, 1), geometry.stylus_length)
+    c = np.asarray(hj.workspace_coordinates(g))
+    assert sorted(set(np.round(c[:, 0], 9))) == [-20.0, 20.0]  # quarter points of [-40, 40]
+    x = hj.sample_workspace(jax.random.key(5), WS, 512, 145.0)
+    km = pl.kmeans_nominals(jax.random.key(6), x, 8, geometry.stylus_length)
+    assert km.shape == (8, 6)
+    np.testing.assert_allclose(jnp.linalg.norm(km[:, :3] - km[:, 3:], axis=-1), 145.0, rtol=1e-12)
+    # k-means lowers the within-cluster spread below that of 8 random samples.
+    spread = lambda c: float(jnp.mean(jnp.min(jnp.sum((x[:, None] - c[None]) ** 2, -1), -1)))  # noqa: E731
+    assert spread(km) < spread(x[:8])
+
+
+def test_held_out_is_disjoint_from_everything_the_optimiser_sees(geometry):
+    key = jax.random.key(0)
+    L = geometry.stylus_length
+    seen = [SMALL.base_set(key, WS, L), SMALL.selection_set(key, WS, L)]
+    seen += [SMALL.pool(key, WS, L, r) for r in range(SMALL.rounds)]
+    seen = np.asarray(jnp.concatenate(seen))
+    held = np.asarray(de.held_out_set(key, WS, SMALL, L))
+    assert seen.shape[0] == SMALL.total and held.shape[0] >= 5 * SMALL.total
+    assert len(np.unique(seen, axis=0)) == len(seen)
+    d = np.min(np.linalg.norm(held[:, None, :] - seen[None, ::7, :], axis=-1))
+    assert d > 0
+    both = np.concatenate([seen, held])
+    assert len(np.unique(both, axis=0)) == len(both)
+    with pytest.raises(ValueError, match="5x"):
+        de.held_out_set(key, WS, SMALL, L, factor=4)
+
+
+def test_placement_step_compiles_once_and_lowers_the_objective(geometry):
+    settings = pl.PlacementSettings(steps=40, learning_rate=0.03, batch=128)
+    key = jax.random.key(1)
+    start = pl.grid_nominals(WS, (1, 1, 1, 2, 2), geometry.stylus_length)
+    optimizer = __import__("optax").adam(settings.learning_rate)
+    step = pl.make_step(settings, geometry, WS, optimizer)
+    run = pl.run_placement(key, geometry, WS, SMALL, start, settings, step=step)
+    assert step.trace_count() == 1  # 40 steps over two rounds (a minibatch of 128), one trace
+    run2 = pl.run_placement(jax.random.key(2), geometry, WS, SMALL, start, settings, step=step)
+    assert step.trace_count() == 1
+    assert run.best_worst <= run.history["round_selection_worst"][0]
+    assert min(run.history["round_selection_worst"][1:]) < run.history["round_selection_worst"][0]
+    assert all(np.isfinite(run.history["loss"])) and run2.nominals.shape == (4, 6)
+    # Deterministic for a key.
+    again = pl.run_placement(key, geometry, WS, SMALL, start, settings, step=step)
+    np.testing.assert_array_equal(np.asarray(again.nominals), np.asarray(run.nominals))
+
+
+def test_evaluate_nominals_is_finite_and_consistent(geometry):
+    x = hj.sample_workspace(jax.random.key(3), WS, 300, 145.0)
+    e = de.evaluate_nominals(geometry, geometry.nominal[None], x, jax.random.key(4), chunk=128)
+    s = np.asarray(_bounds.sigma_e(geometry, x))
+    np.testing.assert_allclose(e["sigma_e"]["worst"], s.max(), rtol=1e-12)
+    np.testing.assert_allclose(e["sigma_e"]["median"], np.median(s), rtol=1e-12)
+    assert e["samples"] == 300 and 0 <= e["fraction_rho_le_target"] <= 1
+    assert all(np.isfinite(v) for v in e["rho"].values())
+    # At d = 1 mm the measured rate is close to the linear one.
+    assert abs(e["rho"]["worst"] - e["sigma_e"]["worst"]) < 0.1
+
+
+def _small_constraints(**kw):
+    return go.GeometryConstraints(**kw)
+
+
+@pytest.mark.parametrize("mode", ["plane", "ring", "free"])
+def test_geometry_optimisation_is_feasible_and_improves(geometry, mode):
+    c = go.GeometryConstraints(mode=mode, min_separation=300.0 if mode == "plane" else 100.0)
+    s = go.GeometrySettings(steps=25, learning_rate=0.03, n_train=256, n_dense=2048, dense_grid=4)
+    key = jax.random.key(0)
+    res = go.optimize_geometry(key, geometry, WS, c, s)
+    g = res.geometry
+    hj.validate_geometry(g)
+    assert res.trace_count == 1
+    b = np.asarray(g.base_points)
+    assert np.all(np.linalg.norm(b[:, :2], axis=-1) <= c.radius_max)
+    if mode != "free":
+        assert np.all(b[:, 2] == 0)
+    else:
+        assert np.all((b[:, 2] >= c.z_range[0]) & (b[:, 2] <= c.z_range[1]))
+    if mode == "ring":
+        r = np.linalg.norm(b[:, :2], axis=-1)
+        np.testing.assert_allclose(r, r[0], rtol=1e-12)
+    sep = min(np.linalg.norm(b[i] - b[j]) for i in range(5) for j in range(i + 1, 5))
+    assert sep >= c.min_separation
+    # Constraints on a fresh dense sample and the box lattice, independent of the optimiser.
+    x = jnp.concatenate([go.check_set(WS, 145.0, 5), hj.sample_workspace(jax.random.key(9), WS, 4096, 145.0)])
+    rods = np.asarray(g.lengths(x))[:, 1:]
+    assert rods.min() >= c.rod_range[0] and rods.max() <= c.rod_range[1]
+    smin = np.linalg.svd(np.asarray(g.jacobian(x)), compute_uv=False)[:, -1]
+    assert smin.min() >= c.min_sigma_j
+    x_train = hj.sample_workspace(key, WS, s.n_train, 145.0)
+    e0 = jnp.zeros((s.n_train, 1, 6), jnp.float64)
+    before = float(go.objective_value(s, res.start, x_train, e0))
+    after = float(go.objective_value(s, g, x_train, e0))
+    assert after < before
+    assert np.all(np.diff(np.asarray(res.history["scale"]) >= 0) <= 1)
+
+
+def test_geometry_rejects_an_infeasible_start(geometry):
+    with pytest.raises(ValueError, match="rod_min"):
+        go.optimize_geometry(jax.random.key(0), geometry, WS, go.GeometryConstraints(rod_range=(500.0, 750.0)),
+                             go.GeometrySettings(steps=1, n_train=64, n_dense=64, dense_grid=2))
+    with pytest.raises(ValueError, match="radius_max"):
+        go.params_from_geometry(geometry, go.GeometryConstraints(radius_max=300.0), WS)
+
+
+def _cli(argv):
+    """Run ``hapjax optimize ...`` through its own module (the front end imports every
+    subcommand, some of which other work provides)."""
+    import argparse
+
+    from hapjax import _cli_optimize
+
+    parser = argparse.ArgumentParser()
+    _cli_optimize.add_arguments(parser)
+    return _cli_optimize.run(parser.parse_args(argv))
+
+
+def test_cli_outputs_load_back(tmp_path):
+    out_n = tmp_path / "n"
+    small = ["--steps", "6", "--n-base", "128", "--n-selection", "256", "--n-pool", "256", "--n-hard", "32",
+             "--rounds", "2", "--no-progress", "--no-plot"]
+    assert _cli(["nominals", "--count", "3", "--out", str(out_n), *small]) == 0
+    noms = np.asarray(json.loads((out_n / "nominals.json").read_text())["nominal_poses_mm"], np.float64)
+    assert noms.shape == (3, 6)
+    np.testing.assert_allclose(np.linalg.norm(noms[:, :3] - noms[:, 3:], axis=-1), 145.0, rtol=1e-9)
+    result = json.loads((out_n / "result.json").read_text())
+    assert result["held_out_samples"] >= 5 * result["training_samples"]
+    assert "k-means" in result["held_out"] and "optimised" in result["held_out"]
+    out_g = tmp_path / "g"
+    assert _cli(["geometry", "--steps", "4", "--n-train", "128", "--n-dense", "512", "--out", str(out_g),
+                     "--no-progress", "--no-plot"]) == 0
+    g = hj.load_geometry(out_g / "geometry.json")
+    np.testing.assert_allclose(float(g.stylus_length), 145.0)
+    result = json.loads((out_g / "result.json").read_text())
+    assert {"before", "after", "active_constraints", "slacks_dense"} <= set(result)
+    assert all(v >= 0 for v in result["slacks_dense"].values())
