@@ -139,7 +139,12 @@ def reproduce(geometry=None, settings: ReproduceSettings = ReproduceSettings(),
     ``r*``. ``progress`` is called with each finished row.
 
     Returns:
-        A JSON-ready ``dict`` (no NaN: undefined values are ``None`` with a ``*_note``).
+        A JSON-ready ``dict`` (no NaN: undefined values are ``None`` with a ``*_note``). Each
+        of ``rows`` holds ``r_mm``; ``delta_analytic``, ``epsilon``, ``rho_analytic``;
+        ``delta_sampled`` and ``rho_sampled = δ_num + ε`` (estimates, not bounds);
+        ``delta_certified``, ``rho_certified`` and the covering's largest cell radius
+        ``certified_h_max_mm``; ``rho_empirical_max``/``_median`` over the counted runs;
+        ``samples`` (counted runs), ``runs`` and ``diverged`` (runs whose error grew).
     """
     geometry = validate_geometry(default_geometry() if geometry is None else geometry)
     s = settings

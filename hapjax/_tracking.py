@@ -21,8 +21,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _bounds, _numerical_bounds
 from ._contraction import roundoff_floor
+from ._geometry import pose_from_centre, validate_geometry
 from ._pose import theorem_distance
+from ._reproduce import is_default_geometry
 
 
 @dataclasses.dataclass(frozen=True)
@@ -358,9 +361,6 @@ def track(geometry, settings: TrackSettings = TrackSettings()) -> dict:
     taken ``0``, ``r*`` and ``r*_cert`` from the true pose, and with Newton: fitted lag
     against ``τ`` from the measured per-step rate and the guaranteed ``τ(ρ*)``.
     """
-    from . import _bounds, _numerical_bounds
-    from ._geometry import pose_from_centre, validate_geometry
-
     geometry = validate_geometry(geometry)
     s, mo = settings, settings.motion
     d = float(_bounds.initial_error(mo.v, mo.T))
@@ -399,8 +399,6 @@ def track(geometry, settings: TrackSettings = TrackSettings()) -> dict:
         steps.append({"case": label, "offset_mm": offset, "tau_fit_s": sr.tau_fit, "tau_rate_s": sr.tau_rate,
                       "rho_geo": sr.rho_geo, "iterations_counted": sr.counted,
                       "tau_guaranteed_s": tau_star if policy == "fixed" else None})
-    from ._reproduce import is_default_geometry
-
     return {
         "geometry_is_default": is_default_geometry(geometry),
         "v_mm_per_s": mo.v, "T_s": mo.T, "d_mm": d, "vT_mm": mo.v * mo.T, "iters": s.iters,
