@@ -20,6 +20,7 @@ from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 #: Samples per column block: large enough to amortise loop overhead, small enough for cache.
 BLOCK = 16384
@@ -128,3 +129,126 @@ def fixed_jacobian(lengths_soa: Callable, lm, x, jinv, alpha, iters: int, *, blo
 
     args = (lm, x, jinv) if per_sample else (lm, x)
     return blocked(run, *args, block=block)
+
+
+# --- The AoS fast path: the whole solve for (n, 6) arrays, blocked and sharded. ------------
+
+#: Samples per block of :func:`fixed_jacobian_aos`.
+AOS_BLOCK = 8192
+
+#: Whether :func:`sharded` splits batches over ``jax.devices()``. Off by default: on CPU,
+#: XLA already runs each kernel of the blocked loop on all cores of one device, so sharding
+#: gains little, and the per-device programs are compiled separately and may contract
+#: multiply-adds differently (results then differ from the unsharded ones in the last bit,
+#: which would make a sample's result depend on the batch size).
+SHARD = False
+#: Smallest batch that :func:`sharded` splits when sharding is on.
+SHARD_MIN = 1 << 17
+
+
+#: Blocks of at most this many samples skip the barrier of :func:`_rows_step` (fewer, larger
+#: kernels: latency matters there, and recomputing the roots costs little).
+SMALL = 64
+
+
+def _rows_step(lengths_soa, lm, x, jinv, alpha):
+    """One step on rows (tuples of 6 ``(B,)`` arrays): ``(x_next, r = l_m - l(x))``."""
+    lx = lengths_soa(jnp.stack(x))
+    r = tuple(lm[j] - lx[j] for j in range(6))
+    if lm[0].shape[0] > SMALL:
+        # Materialise r once: without the barrier XLA recomputes the six square roots for
+        # every row of the product.
+        r = jax.lax.optimization_barrier(r)
+    dx = soa_matvec(jinv, r)
+    return tuple(x[i] + alpha * dx[i] for i in range(6)), r
+
+
+def _max_abs(r):
+    return jnp.max(jnp.abs(jnp.stack(r)), axis=0)
+
+
+def _solve_block(lengths_soa, lm_b, x_b, jinv, alpha, iters, epilogue):
+    """The iterations for one ``(B, 6)`` block, transposed to rows in cache."""
+    lm = tuple(lm_b[:, i] for i in range(6))
+    x = tuple(x_b[:, i] for i in range(6))
+    if iters == 0:
+        xn = x
+        res0 = resn = _max_abs(_rows_step(lengths_soa, lm, x, jinv, alpha)[1])
+    else:
+        x1, r0 = _rows_step(lengths_soa, lm, x, jinv, alpha)  # the first step gives res0
+        res0 = _max_abs(r0)
+        if lm_b.shape[0] > SMALL:
+            xn = jax.lax.fori_loop(1, iters, lambda k, xs: _rows_step(lengths_soa, lm, xs, jinv, alpha)[0], x1)
+        else:  # one stacked carry: a single kernel per iteration
+            step = lambda k, xs: jnp.stack(_rows_step(lengths_soa, lm, tuple(xs), jinv, alpha)[0])  # noqa: E731
+            xn = tuple(jax.lax.fori_loop(1, iters, step, jnp.stack(x1)))
+        lxn = lengths_soa(jnp.stack(xn))
+        resn = _max_abs([lm[j] - lxn[j] for j in range(6)])
+    xn = jnp.stack(xn, axis=-1)
+    # Non-finite values are absorbing (inf + finite = inf, inf - inf = NaN = NaN + anything),
+    # so a finite x_N means every iterate was finite.
+    finite = jnp.all(jnp.isfinite(xn), axis=-1)
+    return xn, epilogue(lm_b, x_b, res0, resn, finite)
+
+
+def fixed_jacobian_aos(lengths_soa, lm, x, jinv, alpha, iters: int, epilogue=None, *, block: int = AOS_BLOCK):
+    """:func:`fixed_jacobian` for row-major ``(n, 6)`` arrays, with a per-block epilogue.
+
+    The batch runs in blocks of ``block`` samples; each block is transposed to rows, iterated
+    and transposed back while it is in cache, and ``epilogue`` turns its per-sample results
+    into outputs there too. Blocks are ``dynamic_slice`` windows of the inputs: the last one
+    is moved back to end at ``n`` and overlaps its predecessor (recomputing identical
+    samples), so no padding copy is made.
+
+    Args:
+        lengths_soa, alpha, iters: as for :func:`fixed_jacobian`.
+        lm: ``(n, 6)`` measured lengths, mm.
+        x: ``(n, 6)`` initial estimates, mm.
+        jinv: ``(6, 6)`` ``J0^-1``, shared.
+        epilogue: ``(lm_b (B, 6), x_b (B, 6), residual_0 (B,), residual_N (B,),
+            all_finite (B,)) -> pytree of (B, ...) arrays``; default: those three arrays.
+
+    Returns:
+        ``(x_N (n, 6), epilogue outputs (n, ...))``.
+    """
+    if epilogue is None:
+        epilogue = lambda lm_b, x_b, res0, resn, finite: (res0, resn, finite)  # noqa: E731
+    n = lm.shape[0]
+
+    def solve(lm_b, x_b):
+        return _solve_block(lengths_soa, lm_b, x_b, jinv, alpha, iters, epilogue)
+
+    if n <= block:
+        return solve(lm, x)
+    shapes = jax.eval_shape(solve, lm[:block], x[:block])
+    out0 = jax.tree_util.tree_map(lambda s: jnp.zeros((n,) + s.shape[1:], s.dtype), shapes)
+
+    def body(i, out):
+        start = jnp.minimum(i * block, n - block)
+        res = solve(jax.lax.dynamic_slice_in_dim(lm, start, block), jax.lax.dynamic_slice_in_dim(x, start, block))
+        return jax.tree_util.tree_map(lambda o, r: jax.lax.dynamic_update_slice_in_dim(o, r, start, 0), out, res)
+
+    return jax.lax.fori_loop(0, -(-n // block), body, out0)
+
+
+def sharded(fn: Callable, *arrays: jax.Array, shard=None):
+    """``fn(*arrays)`` with axis 0 of every array split over ``jax.devices()`` (``shard_map``).
+
+    ``fn`` maps ``(m, ...)`` arrays to a pytree of ``(m, ...)`` arrays sample by sample.
+    It is called directly unless sharding is on (``shard``, default :data:`SHARD`), there
+    are several devices and at least :data:`SHARD_MIN` samples. ``n`` is padded to a
+    multiple of the device count by repeating the last sample; the padding is cut off.
+    """
+    devices = jax.devices()
+    n = arrays[0].shape[0]
+    shard = SHARD if shard is None else shard
+    if not (shard and len(devices) > 1 and n >= max(SHARD_MIN, len(devices))):
+        return fn(*arrays)
+    nd = len(devices)
+    pad = -n % nd
+    if pad:
+        arrays = tuple(jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) for a in arrays)
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    spec = jax.sharding.PartitionSpec("batch")
+    out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*arrays)
+    return jax.tree_util.tree_map(lambda o: o[:n], out) if pad else out

@@ -201,25 +201,45 @@ def _fixed_jacobian_jit(geometry, lengths, x_init, nominal, alpha, iters, tol, r
     return Solution(x=x_n.T.reshape(shape + (6,)), status=status.reshape(shape), residual=res.reshape(shape), history=history)
 
 
+#: The fast path tests feasibility on a gathered subset of a block when at most
+#: ``1/FEASIBILITY_FRACTION`` of its samples need it (the rest converged), else on all of it.
+FEASIBILITY_FRACTION = 16
+
+
 def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
     """Shared nominal, no history: the whole solve, status included, per block of the
     ``(n, 6)`` rows in :func:`_kernel.fixed_jacobian_aos`, sharded over the devices for
     large batches. Returns ``(x_N (n, 6), (status (n,), residual (n,)))``.
 
     The feasibility test (two trilaterations) only decides the status of samples that did
-    not converge, so a block evaluates it only when it holds such a sample.
+    not converge, so a block evaluates it only for those (per sample, so the result is the
+    same whichever way it is evaluated).
     """
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
     nominal_finite = jnp.all(jnp.isfinite(nominal))
 
+    def feasible_of(lm_rows):
+        return _feasible(geometry, lm_rows, jnp.broadcast_to(nominal, lm_rows.shape))
+
     def epilogue(lm_b, x_b, res0, res, finite_it):
         finite_input = _finite_rows(lm_b) & _finite_rows(x_b) & nominal_finite
         undecided = finite_input & ~(finite_it & (res <= tol))
-        feasible = jax.lax.cond(
-            jnp.any(undecided),
-            lambda: _feasible(geometry, lm_b, jnp.broadcast_to(nominal, lm_b.shape)),
-            lambda: jnp.ones(lm_b.shape[:1], bool),
-        )
+        b = lm_b.shape[0]
+        few = b // FEASIBILITY_FRACTION
+        count = jnp.sum(undecided, dtype=jnp.int32)
+
+        def gathered():
+            # Test only the (at most `few`) undecided samples; the padding indices repeat a
+            # sample, whose own feasibility is scattered back, so every entry stays exact.
+            (idx,) = jnp.nonzero(undecided, size=few, fill_value=0)
+            return jnp.ones(b, bool).at[idx].set(feasible_of(lm_b[idx]))
+
+        def some():
+            if few >= b // 2:  # small blocks: gathering would not pay
+                return feasible_of(lm_b)
+            return jax.lax.cond(count <= few, gathered, lambda: feasible_of(lm_b))
+
+        feasible = jax.lax.cond(count > 0, some, lambda: jnp.ones(b, bool))
         return _iterative_status(finite_input, res0, res, finite_it, feasible, tol), res
 
     def solve(lm_s, x_s):
