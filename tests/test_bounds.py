@@ -234,3 +234,11 @@ def test_bounds_dominate_on_random_geometries(jitter, stylus_length, tilt, r, se
     jinv = jnp.linalg.inv(g.jacobian(g.nominal))
     R = g.lengths(x + e) - g.lengths(x) - jnp.einsum("nij,nj->ni", g.jacobian(x), e)
     assert float(jnp.max(jnp.linalg.norm(R @ jinv.T, axis=-1))) <= float(bounds.epsilon(g, r, d)) * d
+
+
+def test_certified_bound_compiles_once_per_batch_shape(geometry):
+    nb.delta_certified(geometry, 2.0, budget=20000)
+    size = nb._cell_bounds._cache_size()
+    for r in (3.0, 7.5):  # other radii reuse the same two batch shapes
+        nb.delta_certified(geometry, r, budget=20000)
+    assert nb._cell_bounds._cache_size() == size <= 2
