@@ -47,7 +47,8 @@ def plot_rates(result: dict, path: str) -> bool:
     ax.text(result["r_star_mm"], 0.97, f" r* = {result['r_star_mm']:.3g} mm", transform=top, fontsize=8, color="C0", va="top")
     ax.text(result["r_star_certified_mm"], 0.90, f" r*_cert = {result['r_star_certified_mm']:.3g} mm", transform=top,
             fontsize=8, color="C1", va="top")
-    ax.text(ax.get_xlim()[0], result["rho_target"], f" ρ* = {result['rho_target']:g}", fontsize=8, color="0.3", va="bottom")
+    ax.text(0.01, result["rho_target"], f"ρ* = {result['rho_target']:g}", transform=ax.get_yaxis_transform(),
+            fontsize=8, color="0.3", va="bottom")  # x in axes fraction, y in data
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("ball radius r (mm): both end points within r of the nominal")
