@@ -76,12 +76,34 @@ def fixed_point(v: jax.Array) -> jax.Array:
     return jnp.round(v * jnp.asarray(2.0**FIXED_BITS, v.dtype)).astype(jnp.int64)
 
 
+def _bin_guess(edges: np.ndarray, v: jax.Array, log: bool) -> jax.Array:
+    """Exact ``searchsorted(edges, v, side="right")`` for finite ``v`` with edges uniform in
+    ``log10 v`` (``log``) or in ``v``: a guess from the formula, moved by at most one after
+    comparing ``v`` with the edges around it (NumPy reproduces the result exactly)."""
+    n = edges.size
+    e = jnp.asarray(edges, v.dtype)
+    t = jnp.log10(v) if log else v
+    lo, hi = (float(np.log10(edges[0])), float(np.log10(edges[-1]))) if log else (float(edges[0]), float(edges[-1]))
+    g = jnp.floor((t - lo) * ((n - 1) / (hi - lo))) + 1
+    g = jnp.clip(jnp.where(jnp.isfinite(g), g, 0), 0, n).astype(jnp.int32)
+    # Invariant wanted: edges[g-1] <= v < edges[g] (with edges[-1] = -inf, edges[n] = +inf).
+    below = jnp.where(g > 0, e[jnp.maximum(g - 1, 0)], -jnp.inf)
+    g = jnp.where(v < below, g - 1, g)
+    above = jnp.where(g < n, e[jnp.minimum(g, n - 1)], jnp.inf)
+    return jnp.where(v >= above, g + 1, g)
+
+
 def hist_bin(rho: jax.Array) -> jax.Array:
-    """Histogram bin of each ``ρ̂`` by comparison with the edges (no logarithm, so NumPy's
-    ``searchsorted`` reproduces it exactly): 0 underflow, ``HIST_BINS + 1`` overflow."""
-    edges = jnp.asarray(hist_edges(), rho.dtype)
-    b = jnp.searchsorted(edges, rho, side="right", method="compare_all").astype(jnp.int32)
-    return jnp.where(jnp.isfinite(rho), b, HIST_BINS + 1)
+    """Histogram bin of each ``ρ̂``, exactly ``searchsorted(hist_edges(), ρ̂, "right")``:
+    0 underflow (including 0), ``HIST_BINS + 1`` overflow (and non-finite)."""
+    ok = jnp.isfinite(rho) & (rho > 0)
+    b = _bin_guess(hist_edges(), jnp.where(ok, rho, jnp.asarray(1.0, rho.dtype)), log=True)
+    return jnp.where(ok, b, jnp.where(jnp.isfinite(rho), 0, HIST_BINS + 1)).astype(jnp.int32)
+
+
+def linear_bin(edges: np.ndarray, v: jax.Array) -> jax.Array:
+    """Exactly ``searchsorted(edges, v, "right")`` for linearly spaced ``edges``, finite ``v``."""
+    return _bin_guess(edges, v, log=False)
 
 
 def update(agg: dict, cell, rho_bin, isum_cols, fmax_cols) -> dict:

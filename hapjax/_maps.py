@@ -30,12 +30,12 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend.random import threefry_2x32
+from jax.extend.random import threefry2x32_p
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from . import _aggregate as agg_
-from . import _bounds, _contraction
+from . import _bounds, _contraction, _kernel
 from ._geometry import Geometry, validate_geometry
 from ._pose import WORKSPACE_AXES, Workspace
 from ._status import Status
@@ -205,8 +205,7 @@ def _words(key_data, index, stream: int, n: int) -> list[jax.Array]:
     out = []
     for b in range((n + 1) // 2):
         ctr = jnp.full(index.shape, np.uint32(stream * 65536 + b), jnp.uint32)
-        h = threefry_2x32(key_data, jnp.stack([index, ctr]))
-        out += [h[0], h[1]]
+        out += threefry2x32_p.bind(key_data[0], key_data[1], index, ctr)
     return out[:n]
 
 
@@ -222,6 +221,23 @@ def _normals(words, dtype) -> list[jax.Array]:
     for a, b in zip(words[0::2], words[1::2]):
         u1 = ((a >> 8).astype(jnp.float32) + 0.5) * np.float32(2.0**-24)
         u2 = (b >> 8).astype(jnp.float32) * np.float32(2.0**-24)
+        rad = jnp.sqrt(np.float32(-2.0) * jnp.log(u1))
+        th = np.float32(2 * np.pi) * u2
+        out += [(rad * jnp.cos(th)).astype(dtype), (rad * jnp.sin(th)).astype(dtype)]
+    return out
+
+
+def _normals6(words, dtype) -> list[jax.Array]:
+    """Six standard normals by Box-Muller in float32 from 4 uint32 words, cast to ``dtype``.
+
+    Pair ``j`` takes its radius uniform from the top 24 bits of word ``j`` and its angle
+    (16 bits) from the low byte of word ``j`` and byte ``j`` of word 3: two Threefry blocks
+    per sample instead of three, ample for a direction."""
+    out = []
+    for j in range(3):
+        u1 = ((words[j] >> 8).astype(jnp.float32) + 0.5) * np.float32(2.0**-24)
+        hi, lo = words[j] & np.uint32(0xFF), (words[3] >> (8 * j)) & np.uint32(0xFF)
+        u2 = ((hi << 8) | lo).astype(jnp.float32) * np.float32(2.0**-16)
         rad = jnp.sqrt(np.float32(-2.0) * jnp.log(u1))
         th = np.float32(2 * np.pi) * u2
         out += [(rad * jnp.cos(th)).astype(dtype), (rad * jnp.sin(th)).astype(dtype)]
@@ -381,6 +397,46 @@ def worst_direction_soa(base, jinv, x, d, squarings: int = 5) -> jax.Array:
     return jnp.stack([d * vi for vi in v])
 
 
+# --------------------------------------------------------------- measured contraction
+
+
+def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol) -> _contraction.Contraction:
+    """The metrics of :func:`hapjax._contraction.contraction_soa` (MATH.md §7), same
+    definitions and round-off floor, for one block ``(6, n)`` without re-blocking, at the
+    cost of the raw estimator: the geometric mean accumulates the product of the counted
+    ratios (rescaled by ``2^500`` when it gets small, counted in an integer) and takes one
+    logarithm at the end, instead of a logarithm per step."""
+    dtype = xt.dtype
+    lm = jnp.stack(lengths_soa(xt))
+    floor = _contraction.roundoff_floor(xt)
+    e0 = _contraction._norm_soa(xi - xt)
+    n = xt.shape[-1]
+    big = 2.0 ** (500 if dtype == jnp.float64 else 60)
+
+    def body(k, carry):
+        x, e_prev, rmax, prod, rescales, count, first = carry
+        x_next, _ = _kernel.soa_step(lengths_soa, lm, x, jinv, alpha)
+        e_next = _contraction._norm_soa(x_next - xt)
+        use = (e_prev > floor) & jnp.isfinite(e_next)
+        # Guard the division on uncounted steps so it never makes NaNs.
+        ratio = jnp.where(use, e_next / jnp.where(use, e_prev, 1.0), 0.0)
+        rmax = jnp.maximum(rmax, ratio)
+        prod = prod * jnp.where(use & (ratio > 0), ratio, 1.0)
+        small = prod < 1.0 / big
+        prod = jnp.where(small, prod * big, prod)
+        first = jnp.where((first > iters) & (e_next <= tol), k + 1, first)
+        return x_next, e_next, rmax, prod, rescales + small.astype(jnp.int32), count + use.astype(jnp.int32), first
+
+    zeros = jnp.zeros(n, dtype)
+    first0 = jnp.where(e0 <= tol, 0, iters + 1).astype(jnp.int32)
+    init = (xi, e0, zeros, jnp.ones(n, dtype), jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32), first0)
+    _, e_n, rmax, prod, rescales, count, first = jax.lax.fori_loop(0, iters, body, init)
+    log_prod = jnp.log(prod) - rescales.astype(dtype) * jnp.asarray(np.log(big), dtype)
+    geo = jnp.where(count > 0, jnp.exp(log_prod / jnp.maximum(count, 1).astype(dtype)), 0.0)
+    diverged = ~jnp.isfinite(e_n) | (e_n > e0)
+    return _contraction.Contraction(rmax, geo, count, e0, e_n, first, diverged)
+
+
 # ---------------------------------------------------------------------- per-sample block
 
 
@@ -450,6 +506,9 @@ def block_samples(prob: _Problem, key_data, pose) -> dict[str, jax.Array]:
         xt = _box_poses(spec, key_data, pose, L, dtype)
     else:
         xt = _ball_poses(spec, key_data, pose, jnp.asarray(prob.nominals[0], dtype), L, dtype)
+    # Materialise the poses: XLA would otherwise fuse their sampling into each of the k
+    # samples that repeat them, computing it k times.
+    xt = jax.lax.optimization_barrier(xt)
     # Nearest nominal in the Theorem's metric, ties to the lowest index.
     noms = jnp.asarray(prob.nominals, dtype)
     dist = [jnp.maximum(_norm([xt[i] - noms[j, i] for i in range(3)]), _norm([xt[3 + i] - noms[j, 3 + i] for i in range(3)]))
@@ -461,23 +520,23 @@ def block_samples(prob: _Problem, key_data, pose) -> dict[str, jax.Array]:
     jtab = jnp.asarray(prob.jinv, dtype)
     jinv_pose = jtab[0] if len(dist) == 1 else jnp.moveaxis(jtab[nearest], 0, -1)  # (6,6) or (6,6,b)
     rate = _analytic_rate(prob, r, nearest)
+    coords = jnp.stack(_coords_soa(xt))
+    nearest, r, rate, coords = jax.lax.optimization_barrier((nearest, r, rate, coords))  # per pose, as xt
 
     # Initial errors: E random directions of size d, then the worst linear direction.
     sample = (pose[:, None] * np.uint32(k) + jnp.arange(k, dtype=jnp.uint32)).reshape(-1)
     xs = jnp.repeat(xt, k, axis=1)
     e0 = jnp.zeros_like(xs)
     if spec.errors_per_pose:
-        z = jnp.stack(_normals(_words(key_data, sample, _STREAM_ERROR, 6), dtype))
+        z = jnp.stack(_normals6(_words(key_data, sample, _STREAM_ERROR, 4), dtype))
         e0 = jnp.asarray(spec.d, dtype) * z / _norm(z)
     if spec.worst_direction:
-        wd = worst_direction_soa(g.base_points, jinv_pose, xt, jnp.asarray(spec.d, dtype))
+        wd = jax.lax.optimization_barrier(worst_direction_soa(g.base_points, jinv_pose, xt, jnp.asarray(spec.d, dtype)))
         last = (jnp.arange(k) == k - 1)[None, None, :]
         e0 = jnp.where(last, wd[:, :, None], e0.reshape(6, -1, k)).reshape(6, -1)
     jinv = jinv_pose if jinv_pose.ndim == 2 else jnp.repeat(jinv_pose, k, axis=2)
     xi = xs + e0
-    c = _contraction.contraction_soa(
-        g.lengths_soa, xs, xi, jinv, jnp.asarray(spec.alpha, dtype), spec.iters, tol=spec.tol, block=xs.shape[1]
-    )
+    c = contract(g.lengths_soa, xs, xi, jinv, jnp.asarray(spec.alpha, dtype), spec.iters, jnp.asarray(spec.tol, dtype))
     finite_in = jnp.all(jnp.isfinite(xs), axis=0) & jnp.all(jnp.isfinite(xi), axis=0)
     status = jnp.where(
         ~finite_in,
@@ -488,7 +547,7 @@ def block_samples(prob: _Problem, key_data, pose) -> dict[str, jax.Array]:
     return {
         "x_true": xs,
         "e0": e0,
-        "coords": jnp.stack(_coords_soa(xs)),
+        "coords": jnp.repeat(coords, k, axis=1),
         "rho_max": c.rho_max,
         "rho_geo": c.rho_geo,
         "e_final": c.e_final,
@@ -513,7 +572,8 @@ def cell_index(prob: _Problem, coords) -> jax.Array:
     cell = jnp.zeros(coords.shape[1], jnp.int32)
     for a, e in zip(prob.spec.axes, prob.edges):
         c = coords[WORKSPACE_AXES.index(a)]
-        i = jnp.searchsorted(jnp.asarray(e, c.dtype), c, side="right", method="compare_all").astype(jnp.int32) - 1
+        c = jnp.where(jnp.isfinite(c), c, jnp.asarray(e[0], c.dtype))
+        i = agg_.linear_bin(e, c) - 1
         cell = cell * prob.spec.bins + jnp.clip(i, 0, prob.spec.bins - 1)
     return cell
 
