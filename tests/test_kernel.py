@@ -142,21 +142,28 @@ def test_one_bad_sample_changes_no_other():
 
 
 def test_infeasible_status_in_blocks_that_mostly_converge(monkeypatch):
-    """The feasibility test runs only for undecided samples: on a gathered subset (a few
-    per block), on a whole block (many), or not at all."""
+    """The feasibility test runs only in blocks holding an unconverged sample."""
     g, lm, x_init, _ = _problem(512)
     lm = np.array(lm)
-    few, many = [5], list(range(256, 400))
-    lm[few + many, 3] *= 3.0
-    _with_block(monkeypatch, 256)
+    lm[[5] + list(range(300, 340)), 3] *= 3.0
+    _with_block(monkeypatch, 128)
     sol = hj.fk_fixed_jacobian(g, jnp.asarray(lm), x_init, iters=30)
     status = np.asarray(sol.status)
     expected = np.asarray(hj.fk_closed_form(g, jnp.asarray(lm)).status) == Status.INFEASIBLE
+    assert expected.sum() == 41
     np.testing.assert_array_equal(status == Status.INFEASIBLE, expected)
-    assert expected[few + many].all()
-    # The first block takes the gathered branch, the second the whole-block one.
-    assert 0 < np.sum(status[:256] != Status.OK) <= 256 // _solvers.FEASIBILITY_FRACTION
-    assert np.sum(status[256:] != Status.OK) > 256 // _solvers.FEASIBILITY_FRACTION
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_row_feasibility_equals_the_closed_form(dtype):
+    g, lm, _, _ = _problem(4000, dtype)
+    # Lengths perturbed by up to ±60 mm each: about half of them reach no pose.
+    lm = lm + jax.random.uniform(jax.random.key(7), lm.shape, dtype, -60.0, 60.0)
+    g = g.astype(dtype)
+    rows = jax.jit(_solvers._feasible_rows)(g.base_points, lm, g.nominal)
+    aos = jax.jit(_solvers._feasible)(g, lm, jnp.broadcast_to(g.nominal, lm.shape))
+    assert 0.2 < float(jnp.mean(rows)) < 0.8
+    np.testing.assert_array_equal(rows, aos)
 
 
 def test_gradients_through_the_fast_path_equal_the_generic_ones():

@@ -1,0 +1,121 @@
+"""``hapjax demo``: the three forward-kinematics solvers on random workspace poses.
+
+Poses ``x`` are uniform in the default workspace (centre within ±40 mm of (0, 0, 400) on
+each axis, azimuth and elevation within ±30°); the measured lengths are ``l(x)``; every
+solver starts ``d`` mm away from the truth in a random direction (uniform on the sphere in
+R^6). Reported per solver: the error ``|x̂ - x|`` (mm; max and median), the status counts
+and the throughput. Pose ``i`` depends only on ``(seed, i)``, so results do not depend on
+the chunk size used to show progress.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+HELP = "run the fixed-Jacobian, Newton and closed-form solvers on random workspace poses"
+
+#: Poses per chunk: progress is shown chunk by chunk.
+CHUNK = 1 << 18
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--poses", type=int, default=10**6, help="number of random poses (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
+    parser.add_argument("--iters", type=int, default=8, help="iterations of the iterative solvers (default: %(default)s)")
+    parser.add_argument("--d", type=float, default=1.0, help="initial error of the iterative solvers, mm (default: %(default)s)")
+    parser.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="precision (default: %(default)s)")
+
+
+def _initial_errors(key, indices, d, dtype):
+    """``(n, 6)`` vectors of length ``d``; row ``i`` depends only on ``(key, indices[i])``."""
+    import jax
+
+    from ._pose import random_directions
+
+    return jax.vmap(lambda i: random_directions(jax.random.fold_in(key, i), (), d, dtype))(indices)
+
+
+def run(args) -> int:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from tqdm import tqdm
+
+    from . import _pose
+    from ._geometry import default_geometry
+    from ._solvers import fk_closed_form, fk_fixed_jacobian, fk_newton
+    from ._status import status_counts
+
+    if args.poses < 1:
+        raise ValueError(f"--poses must be positive, got {args.poses}")
+    if args.iters < 0:
+        raise ValueError(f"--iters must be non-negative, got {args.iters}")
+    if not (np.isfinite(args.d) and args.d >= 0):
+        raise ValueError(f"--d must be a non-negative length in mm, got {args.d}")
+    dtype = jnp.dtype(args.dtype)
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        raise ValueError("float64 needs x64: jax.config.update('jax_enable_x64', True)")
+
+    geometry = default_geometry()
+    workspace = _pose.default_workspace()
+    key_pose, key_err = jax.random.split(jax.random.key(args.seed))
+    L = float(geometry.stylus_length)
+    n, chunk = args.poses, min(args.poses, CHUNK)
+
+    @jax.jit
+    def problem(start):
+        # Always a full chunk (one compilation); the tail of the last one is dropped.
+        x = _pose.sample_workspace(key_pose, workspace, chunk, L, start=start, dtype=dtype)
+        idx = jnp.arange(chunk, dtype=jnp.uint32) + start.astype(jnp.uint32)
+        return x, geometry.astype(dtype).lengths(x), x + _initial_errors(key_err, idx, args.d, dtype)
+
+    solvers = {
+        "fixed Jacobian (paper)": lambda lm, xi: fk_fixed_jacobian(geometry, lm, xi, iters=args.iters),
+        "Newton-Raphson": lambda lm, xi: fk_newton(geometry, lm, xi, iters=args.iters),
+        "closed form": lambda lm, xi: fk_closed_form(geometry, lm),
+    }
+    errors = {name: [] for name in solvers}
+    statuses = {name: [] for name in solvers}
+    seconds = dict.fromkeys(solvers, 0.0)
+
+    print(
+        f"hapjax demo: {n} poses uniform in the default workspace (centre ±40 mm about (0, 0, 400), "
+        f"azimuth/elevation ±30°), {args.dtype}, initial error {args.d:g} mm, {args.iters} iterations"
+    )
+    t_start = time.perf_counter()
+    x, lm, xi = problem(jnp.int32(0))
+    for solve in solvers.values():  # compile outside the timings
+        jax.block_until_ready(solve(lm, xi))
+    t_compile = time.perf_counter() - t_start
+
+    with tqdm(total=n, unit="pose", unit_scale=True, delay=1.0, leave=False) as bar:
+        for start in range(0, n, chunk):
+            if start:
+                x, lm, xi = problem(jnp.int32(start))
+            valid = min(chunk, n - start)
+            for name, solve in solvers.items():
+                t = time.perf_counter()
+                sol = jax.block_until_ready(solve(lm, xi))
+                seconds[name] += time.perf_counter() - t
+                err = jnp.linalg.norm((sol.x - x)[:valid], axis=-1)
+                errors[name].append(np.asarray(err, np.float64))
+                statuses[name].append(np.asarray(sol.status[:valid]))
+            bar.update(valid)
+
+    print(f"compile: {t_compile:.2f} s; total {time.perf_counter() - t_start:.2f} s\n")
+    header = f"{'solver':24s} {'max err mm':>11s} {'median mm':>11s} {'poses/s':>11s} {'pose-it/s':>11s}  status"
+    print(header)
+    print("-" * len(header))
+    for name in solvers:
+        err = np.concatenate(errors[name])
+        finite = err[np.isfinite(err)]
+        worst = f"{finite.max():11.3g}" if finite.size else f"{'-':>11s}"
+        median = f"{np.median(finite):11.3g}" if finite.size else f"{'-':>11s}"
+        rate = n / seconds[name] if seconds[name] > 0 else float("inf")
+        per_iter = f"{rate * args.iters:11.3g}" if name != "closed form" else f"{'-':>11s}"
+        counts = status_counts(np.concatenate(statuses[name]))
+        shown = ", ".join(f"{k} {v}" for k, v in counts.items() if v)
+        print(f"{name:24s} {worst} {median} {rate:11.3g} {per_iter}  {shown}")
+    print("\nerrors are |x̂ - x| over both end points (mm); NaN estimates are left out of max/median")
+    return 0
