@@ -49,6 +49,9 @@ from ._tracking import step_response as step_response
 from ._tracking import track as track
 
 # --- maps ---
+from ._maps import MapSpec as MapSpec
+from ._maps import run_map as run_map
+from ._maps import sample_metrics as map_sample_metrics
 
 # --- design ---
 

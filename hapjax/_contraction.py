@@ -11,6 +11,7 @@ structure-of-arrays layout of :mod:`hapjax._kernel`, elementwise per sample.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable
 
 import jax
@@ -116,6 +117,11 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     returns metrics of shape ``(...)``. Follows the dtype of ``x_true``.
     """
     x_true = jnp.asarray(x_true)
+    return _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol)
+
+
+@functools.partial(jax.jit, static_argnames=("iters", "tol"))
+def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol):
     dtype = x_true.dtype
     g = geometry.astype(dtype)
     e0 = jnp.asarray(e0, dtype)

@@ -8,6 +8,8 @@ same whatever the batch it is drawn in (the maps rely on this for reproducibilit
 from __future__ import annotations
 
 import dataclasses
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -85,6 +87,7 @@ def _uniform_rows(key, indices, width, dtype):
     return jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(key, i), (width,), dtype))(indices)
 
 
+@functools.partial(jax.jit, static_argnames=("workspace", "n", "dtype"))
 def sample_workspace(key, workspace: Workspace, n: int, stylus_length=145.0, *, start: int = 0, dtype=None) -> jax.Array:
     """Uniform poses in (centre, azimuth, elevation) over ``workspace``.
 
@@ -100,7 +103,7 @@ def sample_workspace(key, workspace: Workspace, n: int, stylus_length=145.0, *, 
         ``(n, 6)`` poses ``(p, q)``, mm.
     """
     dtype = jnp.result_type(float) if dtype is None else dtype
-    idx = jnp.arange(n, dtype=jnp.uint32) + jnp.uint32(start)
+    idx = jnp.arange(n, dtype=jnp.uint32) + jnp.asarray(start).astype(jnp.uint32)
     u = _uniform_rows(key, idx, 5, dtype)
     lo, hi = jnp.asarray(workspace.lower, dtype), jnp.asarray(workspace.upper, dtype)
     return poses_from_coordinates(lo + u * (hi - lo), jnp.asarray(stylus_length, dtype))
@@ -151,6 +154,7 @@ def random_directions(key, shape, d=1.0, dtype=None) -> jax.Array:
     return d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)
 
 
+@functools.partial(jax.jit, static_argnames=("n", "tries"))
 def sample_ball(key, nominal, r, n: int, *, start: int = 0, tries: int = 16) -> jax.Array:
     """Poses with both end points within ``r`` of the nominal's: ``|p - p0| <= r``, ``|q - q0| <= r``
     and ``|p - q| = |p0 - q0|`` (the Theorem's ball).
@@ -193,5 +197,5 @@ def sample_ball(key, nominal, r, n: int, *, start: int = 0, tries: int = 16) -> 
         q = jnp.where(jnp.any(ok), cands[jnp.argmax(ok)], project(q0))
         return jnp.concatenate([p, q])
 
-    idx = jnp.arange(n, dtype=jnp.uint32) + jnp.uint32(start)
+    idx = jnp.arange(n, dtype=jnp.uint32) + jnp.asarray(start).astype(jnp.uint32)
     return jax.vmap(one)(idx)
