@@ -76,7 +76,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iters", type=_count, default=8, metavar="N", help="estimator iterations per sample (default 8)")
     p.add_argument("--alpha", type=float, default=1.0, help="step size α (default 1)")
     p.add_argument("--tol", type=float, default=1e-6, metavar="MM", help="error tolerance for OK / iterations-to-tol (1e-6)")
-    p.add_argument("--axes", default="x,y", help="1-3 map axes from x,y,z,azimuth,elevation (default x,y)")
+    p.add_argument("--axes", default="azimuth,elevation",
+                   help="1-3 map axes from x,y,z,azimuth,elevation (default azimuth,elevation)")
     p.add_argument("--bins", type=_count, default=24, metavar="B", help="cells per map axis (default 24)")
     p.add_argument("--chunk-size", type=_count, default=2**21, metavar="C", help="samples per chunk (default 2^21)")
     p.add_argument("--seed", type=_count, default=0, metavar="S", help="random seed (default 0)")
