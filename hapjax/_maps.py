@@ -446,6 +446,7 @@ class _Problem:
 
     spec: MapSpec
     geometry: Geometry  # cast to the map's dtype
+    geometry64: Geometry  # float64, for the bounds
     nominals: np.ndarray  # (M, 6) float64
     jinv: np.ndarray  # (M, 6, 6) float64
     lmin: np.ndarray  # (M,) min nominal rod length per nominal, mm
@@ -474,19 +475,19 @@ def make_problem(spec: MapSpec, geometry: Geometry, nominals=None) -> _Problem:
         raise ValueError(f"{cells} cells need {cells * width * 8 / 2**20:.0f} MiB of aggregates; use fewer bins or axes")
     jinv = np.linalg.inv(np.asarray(geometry.jacobian(jnp.asarray(nominals))))
     edges = tuple(cell_edges(spec, geometry, nominals))
-    return _Problem(spec, geometry.astype(spec.dtype), nominals, jinv, lmin, edges)
+    return _Problem(spec, geometry.astype(spec.dtype), geometry.astype(jnp.float64), nominals, jinv, lmin, edges)
 
 
 def _analytic_rate(prob: _Problem, r, nearest) -> jax.Array:
     """The Theorem's guaranteed rate ``ρ(α)`` at distance ``r`` from the chosen nominal
     (:func:`hapjax.bounds.rho`), ``inf`` where ``r >= min rod length`` (no formula)."""
-    dtype = r.dtype
-    out = jnp.full(r.shape, jnp.inf, dtype)
+    r = r.astype(jnp.float64)  # the bound in float64 whatever the map's dtype
+    out = jnp.full(r.shape, jnp.inf, jnp.float64)
     for j, x0 in enumerate(prob.nominals):
         ok = (nearest == j) & (r < prob.lmin[j])
         r_safe = jnp.where(ok, r, 0.0)  # keeps 2 l_i0 - r away from 0 on unused lanes
-        rate = _bounds.rho(prob.geometry, r_safe, prob.spec.d, prob.spec.alpha, nominal=jnp.asarray(x0, dtype))
-        out = jnp.where(ok, rate.astype(dtype), out)
+        rate = _bounds.rho(prob.geometry64, r_safe, prob.spec.d, prob.spec.alpha, nominal=jnp.asarray(x0, jnp.float64))
+        out = jnp.where(ok, rate, out)
     return out
 
 
@@ -586,7 +587,7 @@ def block_contributions(prob: _Problem, s: dict):
     cols = [jnp.ones(cell.shape, jnp.int64)]
     cols += [one(s["status"] == st) for st in Status]
     guaranteed = s["rho_analytic"] < 1
-    cols += [one(guaranteed), one(guaranteed & (s["rho_max"] > s["rho_analytic"]))]
+    cols += [one(guaranteed), one(guaranteed & (s["rho_max"].astype(jnp.float64) > s["rho_analytic"]))]
     cols += [agg_.fixed_point(s["rho_max"]), agg_.fixed_point(s["rho_geo"])]
     cols += [s["iters_to_tol"].astype(jnp.int64)]
     cols += [one(s["nominal"] == j) for j in range(prob.nominals.shape[0])]

@@ -271,3 +271,30 @@ def test_bad_nominal_files(monkeypatch, capsys, tmp_path):
         assert main_code(cli, ["map", "--out", str(tmp_path / "m"), "--nominals", str(path)]) == 2
         err = capsys.readouterr().err
         assert message in err, (message, err)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_lean_contraction_matches_contraction_soa(dtype):
+    """_maps.contract keeps contraction_soa's definitions (ρ̂, geometric mean, floor, tol)."""
+    from hapjax import _contraction
+
+    g = hj.default_geometry().astype(dtype)
+    x = hj.sample_workspace(jax.random.key(0), hj.default_workspace(), 2000, 145.0, dtype=jnp.dtype(dtype)).T
+    e = hj.random_directions(jax.random.key(1), (2000,), 1.0, dtype=jnp.dtype(dtype)).T
+    jinv = jnp.linalg.inv(g.jacobian(g.nominal))
+    one, tol = jnp.asarray(1.0, dtype), jnp.asarray(1e-6, dtype)
+    a = jax.jit(lambda x, xi: _maps.contract(g.lengths_soa, x, xi, jinv, one, 12, tol))(x, x + e)
+    b = jax.jit(lambda x, xi: _contraction.contraction_soa(g.lengths_soa, x, xi, jinv, one, 12, tol=tol))(x, x + e)
+    rtol = 1e-12 if dtype == "float64" else 1e-5
+    for name in ("counted", "iters_to_tol", "diverged"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    for name in ("rho_max", "rho_geo", "e0", "e_final"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=rtol, err_msg=name)
+
+
+def test_float32_map_has_no_nan():
+    g = hj.default_geometry()
+    st = _maps.run_map(_maps.MapSpec(samples=2000, dtype="float32", kind="ball", bins=2), g, block_samples_=1024)
+    assert st["count"].sum() == 2000
+    assert all(not np.isnan(v).any() for k, v in st.items() if k != "edges")
+    assert 0 < st["rho_max"].max() < float(hj.bounds.rho(g, 6.0, 1.0))
