@@ -262,7 +262,9 @@ def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
     nominal_finite = jnp.all(jnp.isfinite(nominal))
 
     def feasible_of(lm_b):
-        if isinstance(geometry, Geometry):
+        # Rows vectorise across a large block; for a few samples the (equal) array form
+        # compiles to fewer kernels, which is what the latency of small calls is made of.
+        if isinstance(geometry, Geometry) and lm_b.shape[0] > _kernel.SMALL:
             return _feasible_rows(geometry.base_points, lm_b, nominal)
         return _feasible(geometry, lm_b, jnp.broadcast_to(nominal, lm_b.shape))
 
