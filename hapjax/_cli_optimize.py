@@ -41,8 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     n.add_argument("--assignment", choices=("soft", "hard"), default="soft",
                    help="training-time assignment: soft (annealed to the nearest-nominal rule) or hard")
     n.add_argument("--n-base", type=int, default=4096, help="uniform training samples always in the batch")
-    n.add_argument("--n-selection", type=int, default=16384, help="samples that pick the best iterate")
-    n.add_argument("--n-pool", type=int, default=16384, help="fresh samples mined for hard poses each round")
+    n.add_argument("--n-selection", type=int, default=32768, help="samples that pick the best iterate")
+    n.add_argument("--n-pool", type=int, default=8192, help="fresh samples mined for hard poses each round")
     n.add_argument("--n-hard", type=int, default=1024, help="hard poses kept for training")
     n.add_argument("--rounds", type=int, default=6, help="mining rounds (default 6)")
     n.add_argument("--batch", type=int, default=8192, help="samples per step (minibatch when the training set is larger)")
@@ -141,7 +141,9 @@ def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
     print(f"  centre (M=1): {_fmt(results['centre (M=1)'])}")
     grids = [k for k in placement.baselines if k.startswith("grid")]
     ranked = sorted(grids, key=placement.selection_scores.get)
-    chosen = [k for k in grids if k.count("x") == 2 and args.count == 8] + ranked[:3]
+    # At M = 8 every 2x2x2 grid (three of the five axes at their quarter points), then the
+    # three grids that scored best on the selection set.
+    chosen = [k for k in grids if k.startswith("grid 2x2x2 ")] + ranked[:3]
     for label in list(dict.fromkeys(chosen)) + (["k-means"] if "k-means" in placement.baselines else []):
         results[label] = de.evaluate_nominals(geometry, placement.baselines[label], held, ekey)
         print(f"  {label}: {_fmt(results[label])}")

@@ -132,11 +132,20 @@ class Placement:
     history: dict
 
 
+def _balanced(shape, max_factor: int) -> bool:
+    """A grid with at most ``max_factor`` points per axis whose used axes differ by at most 2x
+    in count, using as many axes as it can (every axis once it has more than 32 points)."""
+    used = [k for k in shape if k > 1]
+    if not used or max(used) > max_factor or max(used) > 2 * min(used):
+        return False
+    return len(used) == 5 or all(k == 2 for k in used)
+
+
 def baseline_candidates(key, geometry, workspace: Workspace, x_train, count: int, *, grids: bool = True,
                         max_grid_factor: int | None = None) -> dict:
     """``{label: (count, 6)}``: the workspace centre (``count == 1``), every product grid of
-    ``count`` points (:func:`hapjax._placement.grid_shapes`; only those with at most
-    ``max_grid_factor`` points per axis when given) and k-means of ``x_train``."""
+    ``count`` points (:func:`hapjax._placement.grid_shapes`; with ``max_grid_factor``, only the
+    balanced ones, see :func:`_balanced`) and k-means of ``x_train``."""
     L = geometry.stylus_length
     dtype = x_train.dtype
     out = {}
@@ -144,7 +153,7 @@ def baseline_candidates(key, geometry, workspace: Workspace, x_train, count: int
         out["centre"] = pl.centre_nominals(workspace, L, dtype)
     if grids:
         for shape in pl.grid_shapes(count):
-            if count > 1 and (max_grid_factor is None or max(shape) <= max_grid_factor):
+            if count > 1 and (max_grid_factor is None or _balanced(shape, max_grid_factor)):
                 out[pl.grid_label(shape)] = pl.grid_nominals(workspace, shape, L, dtype)
     if count <= x_train.shape[0]:
         out["k-means"] = pl.kmeans_nominals(key, x_train, count, L)
@@ -174,7 +183,7 @@ def place_nominals(
     scores = {}
     for label, noms in cands.items():
         v = hard(noms, selection)
-        probes = ascend(noms, selection[jax.lax.top_k(v, min(256, v.shape[0]))[1]])
+        probes = ascend(noms, selection[jax.lax.top_k(v, min(settings.probes, v.shape[0]))[1]])
         scores[label] = float(jnp.maximum(jnp.max(v), jnp.max(hard(noms, probes))))
     order = sorted(scores, key=scores.get)
     optimizer = optax.adam(settings.learning_rate)

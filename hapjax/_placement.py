@@ -158,13 +158,16 @@ class PlacementSettings:
         batch: samples per step (a minibatch drawn from the training set when it is larger).
         d: initial error size for ``"rho"``, mm; rho_iters: unrolled iterations; rho_dirs:
             random directions per pose (plus the worst linear one).
+        assignment: ``"soft"`` (softmin over the ``soft_k`` nearest nominals with a distance
+            scale τ annealed from ``tau_start`` to ``tau_end`` mm) or ``"hard"`` (nearest only).
+        probes: worst selection poses refined by local ascent when scoring an iterate.
     """
 
     objective: str = "sigma"
     smooth: obj.Smooth = obj.Smooth("lse", 0.005)
     temperature_start: float = 0.05
     steps: int = 300
-    learning_rate: float = 0.02
+    learning_rate: float = 0.005
     batch: int = 8192
     d: float = 1.0
     rho_iters: int = 4
@@ -173,6 +176,7 @@ class PlacementSettings:
     soft_k: int = 4
     tau_start: float = 20.0
     tau_end: float = 0.5
+    probes: int = 1024
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
@@ -264,8 +268,8 @@ class TrainingSamples:
     """
 
     n_base: int = 4096
-    n_selection: int = 16384
-    n_pool: int = 16384
+    n_selection: int = 32768
+    n_pool: int = 8192
     n_hard: int = 1024
     rounds: int = 6
 
@@ -315,34 +319,36 @@ def _schedules(settings: PlacementSettings) -> tuple[np.ndarray, np.ndarray]:
     return t0 * (t1 / t0) ** frac, settings.tau_start * (settings.tau_end / settings.tau_start) ** frac
 
 
+_hard_values = jax.jit(obj.sigma_e_assigned)
+
+
 def hard_values_fn(geometry) -> Callable:
-    """Jitted ``(nominals (M, 6), x (n, 6)) -> σ(E) (n,)`` with the nearest-nominal rule."""
-    return jax.jit(lambda noms, x: obj.sigma_e_assigned(geometry, noms, x))
+    """``(nominals (M, 6), x (n, 6)) -> σ(E) (n,)`` with the nearest-nominal rule, jitted once
+    per shape for every geometry (the geometry is an argument, not a constant)."""
+    return functools.partial(_hard_values, geometry)
+
+
+@functools.partial(jax.jit, static_argnames=("workspace", "steps", "size"))
+def _ascend(geometry, noms, x, workspace, steps, size):
+    L = geometry.stylus_length
+
+    def total(u):
+        return jnp.sum(obj.sigma_e_assigned(geometry, noms, nominals_from_params(u, workspace, L)))
+
+    def body(k, u):
+        h = size * (1.0 - k.astype(u.dtype) / steps)
+        return jnp.clip(u + h * jnp.sign(jax.grad(total)(u)), -1.0, 1.0)
+
+    return nominals_from_params(jax.lax.fori_loop(0, steps, body, params_from_nominals(x, workspace)), workspace, L)
 
 
 def ascent_fn(geometry, workspace: Workspace, steps: int = 24, size: float = 0.05) -> Callable:
-    """Jitted ``(nominals, x (n, 6)) -> x' (n, 6)``: each pose moved uphill in ``σ(E)`` (hard
+    """``(nominals, x (n, 6)) -> x' (n, 6)``: each pose moved uphill in ``σ(E)`` (hard
     nearest-nominal rule, re-assigned every step) by projected sign-gradient steps in
     normalised workspace coordinates (``size`` shrinking linearly to 0), kept inside the box.
     It turns sampled bad poses into near-local maxima, so the worst case is not missed
-    between samples."""
-    L = geometry.stylus_length
-
-    def total(u, noms):
-        return jnp.sum(obj.sigma_e_assigned(geometry, noms, nominals_from_params(u, workspace, L)))
-
-    @jax.jit
-    def ascend(noms, x):
-        u0 = params_from_nominals(x, workspace)
-
-        def body(k, u):
-            g = jax.grad(total)(u, noms)
-            h = size * (1.0 - k.astype(u.dtype) / steps)
-            return jnp.clip(u + h * jnp.sign(g), -1.0, 1.0)
-
-        return nominals_from_params(jax.lax.fori_loop(0, steps, body, u0), workspace, L)
-
-    return ascend
+    between samples. Jitted once per shape and settings."""
+    return functools.partial(_ascend, geometry, workspace=workspace, steps=steps, size=size)
 
 
 def run_placement(
@@ -376,7 +382,7 @@ def run_placement(
         worst = cand[jax.lax.top_k(hard(noms, cand), samples.n_hard)[1]]
         return ascend(noms, worst)
 
-    n_probe = min(256, samples.n_selection)
+    n_probe = min(settings.probes, samples.n_selection)
 
     def score(u):
         noms = nominals_from_params(u, workspace, L)

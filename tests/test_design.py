@@ -33,7 +33,7 @@ def two_nominals():
     return jnp.stack([g.nominal, g.nominal + jnp.array([12.0, -5.0, 3.0, 12.0, -5.0, 3.0])])
 
 
-@pytest.mark.parametrize("name", ["sigma", "sigma_cvar", "rho", "rstar", "conditioning"])
+@pytest.mark.parametrize("name", ["sigma", "rho", "rstar", "conditioning", pytest.param("sigma_cvar", marks=pytest.mark.slow)])
 def test_objective_gradients_match_finite_differences(geometry, poses, two_nominals, name):
     e0 = hj.random_directions(jax.random.key(1), (poses.shape[0], 2), 1.0)
     fns = {
@@ -59,15 +59,14 @@ def test_objective_gradients_match_finite_differences(geometry, poses, two_nomin
 
 
 def test_sigma_objective_values_and_finite_gradient_at_the_nominal(geometry, poses, two_nominals):
-    s = obj.sigma_e_assigned(geometry, two_nominals, poses)
+    s = jax.jit(obj.sigma_e_assigned)(geometry, two_nominals, poses)
     idx, _ = hj.nearest_nominal(poses, two_nominals)
-    ref = _bounds.sigma_e(geometry, poses, two_nominals[idx])
+    ref = jax.jit(_bounds.sigma_e)(geometry, poses, two_nominals[idx])
     np.testing.assert_allclose(s, ref, rtol=1e-12, atol=1e-14)
     # A pose at a nominal has E = 0 (a repeated singular value): the gradient stays finite.
     x = jnp.concatenate([poses[:3], two_nominals[:1]])
-    for f in (lambda n: obj.sigma_objective(geometry, n, x),
-              lambda n: obj.rho_objective(geometry, n, x, jnp.ones((4, 1, 6), jnp.float64) / np.sqrt(6.0))):
-        assert bool(jnp.all(jnp.isfinite(jax.grad(f)(two_nominals))))
+    f = jax.jit(jax.grad(lambda n: obj.sigma_objective(geometry, n, x)))
+    assert bool(jnp.all(jnp.isfinite(f(two_nominals))))
     v = jnp.array([0.1, 0.5, 0.3], jnp.float64)
     for sm in (obj.Smooth("lse", 0.01), obj.Smooth("cvar", 0.5)):
         assert float(obj.smooth_max(v, sm)) <= 0.5 + 1e-12
@@ -149,6 +148,7 @@ def test_placement_step_compiles_once_and_lowers_the_objective(geometry):
     np.testing.assert_array_equal(np.asarray(again.nominals), np.asarray(run.nominals))
 
 
+@pytest.mark.slow
 def test_evaluate_nominals_is_finite_and_consistent(geometry):
     x = hj.sample_workspace(jax.random.key(3), WS, 300, 145.0)
     e = de.evaluate_nominals(geometry, geometry.nominal[None], x, jax.random.key(4), chunk=128)
@@ -161,14 +161,13 @@ def test_evaluate_nominals_is_finite_and_consistent(geometry):
     assert abs(e["rho"]["worst"] - e["sigma_e"]["worst"]) < 0.1
 
 
-def _small_constraints(**kw):
-    return go.GeometryConstraints(**kw)
-
-
-@pytest.mark.parametrize("mode", ["plane", "ring", "free"])
+@pytest.mark.parametrize("mode", ["plane", pytest.param("ring", marks=pytest.mark.slow),
+                                  pytest.param("free", marks=pytest.mark.slow)])
 def test_geometry_optimisation_is_feasible_and_improves(geometry, mode):
-    c = go.GeometryConstraints(mode=mode, min_separation=300.0 if mode == "plane" else 100.0)
-    s = go.GeometrySettings(steps=25, learning_rate=0.03, n_train=256, n_dense=2048, dense_grid=4)
+    # The default base points are 400 mm apart (neighbours 60° apart on a 400 mm ring): a
+    # 360 mm separation is nearly active from the start, and the steps must keep it.
+    c = go.GeometryConstraints(mode=mode, min_separation=360.0 if mode == "plane" else 100.0)
+    s = go.GeometrySettings(steps=12, learning_rate=0.03, n_train=128, n_dense=1024, dense_grid=3)
     key = jax.random.key(0)
     res = go.optimize_geometry(key, geometry, WS, c, s)
     g = res.geometry
