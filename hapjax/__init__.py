@@ -54,5 +54,14 @@ from ._maps import run_map as run_map
 from ._maps import sample_metrics as map_sample_metrics
 
 # --- design ---
+from ._design import evaluate_nominals as evaluate_nominals
+from ._design import place_nominals as place_nominals
+from ._design import smallest_count as smallest_count
+from ._geometry_opt import GeometryConstraints as GeometryConstraints
+from ._geometry_opt import GeometrySettings as GeometrySettings
+from ._geometry_opt import optimize_geometry as optimize_geometry
+from ._objectives import Smooth as Smooth
+from ._placement import PlacementSettings as PlacementSettings
+from ._placement import TrainingSamples as TrainingSamples
 
 __version__ = "0.1.0"
