@@ -30,7 +30,7 @@ def main(samples: int) -> None:
         print(f"{0.5 * (el[j] + el[j + 1]):9.0f} " + " ".join(f"{worst[i, j]:7.3f}" for i in range(5)))
     print(f"divergent samples: {m['status_counts'][:, hj.Status.DIVERGED].sum()} of {m['count'].sum()}")
 
-    ball = hj.MapSpec(kind="ball", r=6.0, samples=max(samples // 10, 100), axes=("x",), bins=1, worst_direction=True)
+    ball = hj.MapSpec(kind="ball", r=6.0, samples=max(samples // 10, 100), axes=("x",), bins=1)
     b = hj.run_map(ball, g)
     bound = float(hj.bounds.rho(g, 6.0, 1.0))
     print(f"ball r = 6 mm: worst measured ρ̂ = {b['rho_max'].max():.4f} <= guaranteed ρ = {bound:.4f}: "

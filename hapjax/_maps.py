@@ -376,11 +376,16 @@ def worst_direction_soa(base, jinv, x, d, squarings: int = 5) -> jax.Array:
     Et = [[E[j][i] for j in range(6)] for i in range(6)]
     M0 = _matmul(Et, E)
     tiny = jnp.asarray(jnp.finfo(x.dtype).tiny, x.dtype) ** 0.5
-    M = M0
-    for _ in range(squarings):
-        M = _square_sym(M)
+
+    def square(_, flat):  # one normalised squaring; a loop, so that it compiles once
+        M = _square_sym([list(flat[6 * i : 6 * i + 6]) for i in range(6)])
         f = jnp.maximum(jnp.sqrt(sum(M[i][j] * M[i][j] for i in range(6) for j in range(6))), tiny)
-        M = [[M[i][j] / f for j in range(6)] for i in range(6)]
+        return tuple(M[i][j] / f for i in range(6) for j in range(6))
+
+    n = x.shape[-1]
+    flat = tuple(jnp.broadcast_to(M0[i][j], (n,)) for i in range(6) for j in range(6))
+    flat = jax.lax.fori_loop(0, squarings, square, flat)
+    M = [list(flat[6 * i : 6 * i + 6]) for i in range(6)]
     norms = [_norm([M[i][j] for i in range(6)]) for j in range(6)]
     best, v = norms[0], [M[i][0] for i in range(6)]
     for j in range(1, 6):
