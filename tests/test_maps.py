@@ -298,3 +298,31 @@ def test_float32_map_has_no_nan():
     assert st["count"].sum() == 2000
     assert all(not np.isnan(v).any() for k, v in st.items() if k != "edges")
     assert 0 < st["rho_max"].max() < float(hj.bounds.rho(g, 6.0, 1.0))
+
+
+@pytest.mark.slow
+def test_two_processes_with_jax_distributed_match_one(tmp_path):
+    """Multi-host launch (two local processes, one CPU device each, gloo collectives)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    args = ["--samples", 40000, "--bins", 3, "--seed", 4, "--worst-direction"]
+    procs = []
+    for i in range(2):
+        env_extra = {"HAPJAX_COORDINATOR": f"localhost:{port}", "HAPJAX_NUM_PROCESSES": "2", "HAPJAX_PROCESS_ID": str(i)}
+        os.environ.update(env_extra)
+        try:
+            procs.append(start_cli(args + ["--out", tmp_path / "multi"], devices=1))
+        finally:
+            for k in env_extra:
+                os.environ.pop(k)
+    single = start_cli(args + ["--out", tmp_path / "single"], devices=1)
+    for proc in procs + [single]:
+        code, err = finish(proc)
+        assert code == 0, err
+    assert json.loads((tmp_path / "multi" / "summary.json").read_text())["process_count"] == 2
+    with np.load(tmp_path / "multi" / "map.npz") as a, np.load(tmp_path / "single" / "map.npz") as b:
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
