@@ -279,6 +279,9 @@ def main(argv=None) -> int:
             "jax": jax.__version__,
             "numpy": np.__version__,
             "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            # Other processes on the machine slow every implementation, and OpenMP's static
+            # schedule (C) more than XLA's work stealing: compare ratios at low load.
+            "load_average_1min_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         },
         "hapjax": {},
         "references": {},
@@ -382,6 +385,8 @@ def main(argv=None) -> int:
         ratios["hapjax_over_python_float64"] = ours / py
         result["ratios"][name] = ratios
 
+    if hasattr(os, "getloadavg"):
+        result["environment"]["load_average_1min_end"] = os.getloadavg()[0]
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(result, f, indent=2)

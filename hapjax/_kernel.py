@@ -12,6 +12,20 @@ scalar multiply-adds), so that
 The batch is processed in column blocks of :data:`BLOCK` samples (``lax.map``), so that the
 iterations of one block run in cache; the iterations are a ``fori_loop``, never unrolled
 (unrolling them inside ``lax.map`` makes XLA compile for minutes).
+
+:func:`fixed_jacobian_aos` is the same estimator for row-major ``(n, 6)`` arrays, as users
+pass them: each block of :data:`AOS_BLOCK` rows is transposed to six ``(B,)`` rows in
+cache, iterated (the first step peeled off, as it yields the starting residual), and its
+per-sample epilogue (the solver's status) is computed there too, so the whole solve is one
+pass over memory. XLA:CPU runs each kernel of that loop on all cores of the device.
+:func:`sharded` can split a batch over ``jax.devices()`` but is off by default
+(:data:`SHARD`).
+
+Bit-identity holds for one compiled program whatever the batch size or block: XLA:CPU
+contracts multiply-adds to FMAs the same way in every program built from these
+expressions (tests check it), but a program compiled differently (the per-device programs
+of :func:`sharded`, or op-by-op dispatch outside ``jit``) may round differently in the last
+bit.
 """
 
 from __future__ import annotations
@@ -131,7 +145,7 @@ def fixed_jacobian(lengths_soa: Callable, lm, x, jinv, alpha, iters: int, *, blo
     return blocked(run, *args, block=block)
 
 
-# --- The AoS fast path: the whole solve for (n, 6) arrays, blocked and sharded. ------------
+# --- The AoS fast path: the whole solve for (n, 6) arrays, in blocks. ---------------------
 
 #: Samples per block of :func:`fixed_jacobian_aos`.
 AOS_BLOCK = 8192
@@ -185,8 +199,8 @@ def _solve_block(lengths_soa, lm_b, x_b, jinv, alpha, iters, epilogue):
         lxn = lengths_soa(jnp.stack(xn))
         resn = _max_abs([lm[j] - lxn[j] for j in range(6)])
     xn = jnp.stack(xn, axis=-1)
-    # Non-finite values are absorbing (inf + finite = inf, inf - inf = NaN = NaN + anything),
-    # so a finite x_N means every iterate was finite.
+    # A non-finite coordinate stays non-finite (inf + finite is inf, inf - inf is NaN, NaN
+    # stays NaN), so a finite x_N means that every iterate was finite.
     finite = jnp.all(jnp.isfinite(xn), axis=-1)
     return xn, epilogue(lm_b, x_b, res0, resn, finite)
 
