@@ -27,8 +27,8 @@ def main(small: bool = False, counts=(1, 4, 8)) -> list[dict]:
     key = jax.random.key(0)
     if small:
         samples = hj.TrainingSamples(n_base=128, n_selection=256, n_pool=256, n_hard=32, rounds=2)
-        place = hj.PlacementSettings(steps=8, batch=256)
-        geo = hj.GeometrySettings(steps=6, n_train=128, n_dense=512, dense_grid=3)
+        place = hj.PlacementSettings(steps=6)  # the sizes of the CLI test: compilations are shared
+        geo = hj.GeometrySettings(steps=4, n_train=128, n_dense=512)
     else:
         samples, place, geo = hj.TrainingSamples(), hj.PlacementSettings(), hj.GeometrySettings()
     held = de.held_out_set(key, ws, samples, g.stylus_length)

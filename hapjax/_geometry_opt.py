@@ -189,7 +189,7 @@ class GeometrySettings:
     objective: str = "sigma"
     smooth: obj.Smooth = obj.Smooth("lse", 0.005)
     steps: int = 300
-    learning_rate: float = 0.01
+    learning_rate: float = 0.03
     n_train: int = 4096
     n_dense: int = 65536
     dense_grid: int = 7

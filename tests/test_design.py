@@ -161,8 +161,8 @@ def test_evaluate_nominals_is_finite_and_consistent(geometry):
     assert abs(e["rho"]["worst"] - e["sigma_e"]["worst"]) < 0.1
 
 
-@pytest.mark.parametrize("mode", ["plane", pytest.param("ring", marks=pytest.mark.slow),
-                                  pytest.param("free", marks=pytest.mark.slow)])
+@pytest.mark.slow  # the CLI test below checks the default (plane) output's constraints
+@pytest.mark.parametrize("mode", ["plane", "ring", "free"])
 def test_geometry_optimisation_is_feasible_and_improves(geometry, mode):
     # The default base points are 400 mm apart (neighbours 60° apart on a 400 mm ring): a
     # 360 mm separation is nearly active from the start, and the steps must keep it.
@@ -237,3 +237,12 @@ def test_cli_outputs_load_back(tmp_path):
     result = json.loads((out_g / "result.json").read_text())
     assert {"before", "after", "active_constraints", "slacks_dense"} <= set(result)
     assert all(v >= 0 for v in result["slacks_dense"].values())
+    # The constraints, checked here on a fresh sample and the box lattice, not by the optimiser.
+    c = go.GeometryConstraints()
+    b = np.asarray(g.base_points)
+    assert np.all(b[:, 2] == 0) and np.all(np.linalg.norm(b[:, :2], axis=-1) <= c.radius_max)
+    assert min(np.linalg.norm(b[i] - b[j]) for i in range(5) for j in range(i + 1, 5)) >= c.min_separation
+    x = jnp.concatenate([go.check_set(WS, 145.0, 5), hj.sample_workspace(jax.random.key(9), WS, 4096, 145.0)])
+    rods = np.asarray(g.lengths(x))[:, 1:]
+    assert rods.min() >= c.rod_range[0] and rods.max() <= c.rod_range[1]
+    assert np.linalg.svd(np.asarray(g.jacobian(x)), compute_uv=False)[:, -1].min() >= c.min_sigma_j
