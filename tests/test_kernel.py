@@ -257,3 +257,19 @@ def test_benchmark_quick_run(tmp_path):
     rows = data["hapjax"]["float32"]
     assert all(r["pose_iterations_per_s"] > 0 and math.isfinite(r["max_error_mm"]) for r in rows)
     assert "float32" in data["ratios"]
+
+
+def test_demo_runs_and_reports_every_solver(capsys):
+    import argparse
+
+    from hapjax import _cli_demo
+
+    parser = argparse.ArgumentParser()
+    _cli_demo.add_arguments(parser)
+    args = parser.parse_args(["--poses", "64", "--iters", "6", "--seed", "3"])
+    assert _cli_demo.run(args) == 0
+    out = capsys.readouterr().out
+    for name in ("fixed Jacobian (paper)", "Newton-Raphson", "closed form"):
+        line = next(row for row in out.splitlines() if row.startswith(name))
+        assert "OK" in line
+    assert isinstance(_cli_demo.HELP, str) and "\n" not in _cli_demo.HELP
