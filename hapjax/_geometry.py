@@ -187,6 +187,19 @@ def _as_float_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
+_jacobian_jit = jax.jit(_kinematics.jacobian)
+
+
+def nominal_jacobians(base_points, stylus_length, nominals) -> np.ndarray:
+    """``J(x)`` of concrete poses as a float64 NumPy array, for checks run before tracing.
+
+    One compiled call (not op-by-op dispatch), evaluated eagerly even inside a trace.
+    """
+    args = (np.asarray(base_points, np.float64), np.asarray(stylus_length, np.float64), np.asarray(nominals, np.float64))
+    with jax.ensure_compile_time_eval():
+        return np.asarray(_jacobian_jit(*args), np.float64)
+
+
 def validate_geometry(geometry: Geometry, *, max_condition: float = MAX_NOMINAL_CONDITION) -> Geometry:
     """Check a geometry outside of ``jit``; return it unchanged or raise ``ValueError``.
 
@@ -213,8 +226,7 @@ def validate_geometry(geometry: Geometry, *, max_condition: float = MAX_NOMINAL_
     rods0 = np.linalg.norm(np.concatenate([x0[None, :3].repeat(2, 0), x0[None, 3:].repeat(3, 0)]) - base, axis=-1)
     if rods0.min() <= 1e-9 * L:
         raise ValueError(f"nominal pose puts an end point on the base point of rod {int(np.argmin(rods0)) + 2}")
-    with jax.ensure_compile_time_eval():  # concrete even when called inside a trace
-        J0 = np.asarray(_kinematics.jacobian(jnp.asarray(base), jnp.asarray(L), jnp.asarray(x0)))
+    J0 = nominal_jacobians(base, L, x0)
     cond = np.linalg.cond(J0)
     if not np.isfinite(cond) or cond > max_condition:
         raise ValueError(

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import _closed_form, _kernel
 from ._checks import as_poses, batch_shape, float_dtype, is_concrete
-from ._geometry import MAX_NOMINAL_CONDITION, Geometry, validate_geometry
+from ._geometry import MAX_NOMINAL_CONDITION, Geometry, nominal_jacobians, validate_geometry
 from ._status import STATUS_DTYPE, Status
 
 #: Default length tolerance ``tol`` (mm) of the iterative solvers, by dtype.
@@ -76,8 +76,7 @@ def _check_nominal_jacobian(geometry, nominal) -> None:
     if nom.size == 0:
         return
     nom = np.unique(nom, axis=0)
-    with jax.ensure_compile_time_eval():  # concrete even when called inside a trace
-        cond = np.linalg.cond(np.asarray(geometry.jacobian(jnp.asarray(nom)), np.float64))
+    cond = np.linalg.cond(nominal_jacobians(geometry.base_points, geometry.stylus_length, nom))
     worst = int(np.argmax(np.where(np.isfinite(cond), cond, np.inf)))
     if not np.isfinite(cond[worst]) or cond[worst] > MAX_NOMINAL_CONDITION:
         raise ValueError(
