@@ -273,9 +273,9 @@ def optimize_geometry(
     """Optimise the base points (and optionally the nominal) of ``start``; see the module doc.
 
     Training poses are ``sample_workspace(key, ..., n_train)`` (indices ``[0, n_train)``) plus
-    the ``3^5`` lattice of the box; the dense check uses indices from ``n_train`` on, so a
-    held-out set from :func:`held_out_start` onwards meets neither. ``ValueError`` before any
-    tracing if ``start`` is invalid or infeasible.
+    the ``3^5`` lattice of the box; the dense check uses indices ``[n_train, n_train + n_dense)``
+    and a ``dense_grid^5`` lattice, so a held-out set from index ``n_train + n_dense`` onwards
+    meets neither. ``ValueError`` before any tracing if ``start`` is invalid or infeasible.
     """
     validate_geometry(start)
     L = start.stylus_length

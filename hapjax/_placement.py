@@ -4,17 +4,20 @@ A nominal is parametrised by its normalised workspace coordinates ``u (5,)``: ce
 ``m = c + h u_{0:3}`` (mm) and direction angles ``φ, θ = mid + half u_{3:5}`` (degrees), so
 that ``|p0 - q0| = L`` holds by construction (:func:`hapjax.pose_from_centre`). The optimiser
 (Adam, :mod:`optax`) minimises a smooth worst case (:mod:`hapjax._objectives`) of the
-per-pose value (``σ(E)`` by default) with every pose assigned to its nearest nominal in the
-Theorem's metric; the assignment is recomputed at every step (an assignment-aware,
-Lloyd-like alternation folded into gradient descent), the temperature is annealed, several
-starts are run and the iterate with the lowest *hard* training worst case is kept.
+per-pose value (``σ(E)`` by default). During training a pose is assigned softly to its
+nearest nominals (a softmin over the Theorem's metric ``max(|p - p0_j|, |q - q0_j|)`` whose
+scale τ is annealed towards 0, i.e. towards the nearest-nominal rule), so that a nominal
+feels the poses it could take over; the log-sum-exp temperature is annealed too. The
+training set is the base sample plus a buffer of hard poses mined from fresh pools every
+round and refined by local ascent (an exchange method for the semi-infinite min-max). The
+iterate kept is the one with the lowest *hard* (nearest-nominal) worst case on a separate
+selection set; the start counts, so a run never returns worse than its start on that set.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import Callable
 
 import jax
