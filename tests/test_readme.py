@@ -1,0 +1,27 @@
+"""The README's quick example runs as written and its command lines parse."""
+
+import pathlib
+import re
+import shlex
+
+import hapjax.cli
+
+README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_quick_example_runs(capsys):
+    code = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)[0]
+    exec(compile(code, "README.md", "exec"), {})
+    out = capsys.readouterr().out
+    assert "'OK'" in out and "0.634" in out
+
+
+def test_readme_command_lines_parse():
+    blocks = re.findall(r"```bash\n(.*?)```", README.read_text(), re.S)
+    lines = [ln.split("#")[0].strip() for block in blocks for ln in block.splitlines()]
+    lines = [ln.replace("[", "").replace("]", "") for ln in lines if ln.startswith("hapjax ")]
+    assert any(ln.startswith("hapjax map") for ln in lines)  # the main job
+    parser = hapjax.cli.build_parser()
+    for ln in lines:
+        args = parser.parse_args(shlex.split(ln)[1:])
+        assert args.command in hapjax.cli.SUBCOMMANDS, ln
