@@ -41,7 +41,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     n.add_argument("--assignment", choices=("soft", "hard"), default="soft",
                    help="training-time assignment: soft (annealed to the nearest-nominal rule) or hard")
     n.add_argument("--n-base", type=int, default=4096, help="uniform training samples always in the batch")
-    n.add_argument("--n-selection", type=int, default=32768, help="samples that pick the best iterate")
+    n.add_argument("--n-selection", type=int, default=32768,
+                   help="samples that pick the result among the runs' iterates and the baselines")
+    n.add_argument("--probes", type=int, default=1024,
+                   help="worst selection poses refined by local ascent when scoring (default 1024; 0: plain samples)")
     n.add_argument("--n-pool", type=int, default=8192, help="fresh samples mined for hard poses each round")
     n.add_argument("--n-hard", type=int, default=1024, help="hard poses kept for training")
     n.add_argument("--rounds", type=int, default=6, help="mining rounds (default 6)")
@@ -125,7 +128,7 @@ def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
     samples = pl.TrainingSamples(args.n_base, args.n_selection, args.n_pool, args.n_hard, args.rounds)
     kw = {} if args.learning_rate is None else {"learning_rate": args.learning_rate}
     settings = pl.PlacementSettings(objective=args.objective, smooth=smooth, steps=args.steps, batch=args.batch,
-                                    assignment=args.assignment, **kw)
+                                    assignment=args.assignment, probes=args.probes, **kw)
     if args.count < 1:
         raise ValueError(f"--count must be positive, got {args.count}")
     key = jax.random.key(args.seed)
@@ -135,6 +138,7 @@ def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
     held = de.held_out_set(key, workspace, samples, L, args.held_out_factor)
     ekey = jax.random.fold_in(key, 1 << 21)
     print(f"held-out: {held.shape[0]} poses, disjoint from the {samples.total} the optimiser saw")
+    print(f"chosen on the selection set: {placement.chosen} (worst sigma(E) {placement.selection_worst:.4f})")
     results = {"optimised": de.evaluate_nominals(geometry, placement.nominals, held, ekey)}
     print(f"  optimised ({args.count}): {_fmt(results['optimised'])}")
     results["centre (M=1)"] = de.evaluate_nominals(geometry, pl.centre_nominals(workspace, L), held, ekey)
@@ -161,10 +165,13 @@ def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
         "seed": args.seed,
         "assignment_rule": "nearest nominal in max(|p - p0_j|, |q - q0_j|)",
         "settings": {"steps": args.steps, "smooth": [smooth.kind, smooth.parameter], "assignment": args.assignment,
-                     "learning_rate": settings.learning_rate, "starts": args.starts},
+                     "learning_rate": settings.learning_rate, "starts": args.starts,
+                     "probes": args.probes, "n_selection": args.n_selection},
         "training_samples": samples.total,
         "held_out_samples": int(held.shape[0]),
         "held_out": results,
+        "chosen": placement.chosen,
+        "chosen_selection_worst": placement.selection_worst,
         "best_baseline": best,
         "gain_worst_sigma_e_percent": gain,
         "selection_scores": placement.selection_scores,

@@ -123,13 +123,17 @@ def evaluate_nominals(
 
 @dataclasses.dataclass
 class Placement:
-    """Outcome of :func:`place_nominals`: the optimised nominals ``(M, 6)``, the candidate
-    baselines ``{label: (M, 6)}``, their selection-set scores, and the optimiser's history."""
+    """Outcome of :func:`place_nominals`: the chosen nominals ``(M, 6)``, the candidate
+    baselines ``{label: (M, 6)}``, their selection-set scores, the optimiser's history, and
+    which candidate was chosen (``"optimised from <label>"`` or a baseline's label) with its
+    selection-set score (never above the best baseline's)."""
 
     nominals: jax.Array
     baselines: dict
     selection_scores: dict
     history: dict
+    chosen: str = ""
+    selection_worst: float = float("nan")
 
 
 def _balanced(shape, max_factor: int) -> bool:
@@ -165,8 +169,10 @@ def place_nominals(
     settings: pl.PlacementSettings = pl.PlacementSettings(), starts: int = 2, grids: bool = True,
     max_grid_factor: int | None = None, progress=None,
 ) -> Placement:
-    """Place ``count`` nominals: score the baselines on the selection set (with local ascent
-    probes), start the optimiser from the ``starts`` best of them, keep the best run.
+    """Place ``count`` nominals: score the baselines on the selection set
+    (:func:`hapjax._placement.selection_score`), start the optimiser from the ``starts`` best
+    of them (ranked on that set), and return the lowest-scoring of every run's best iterate *and every baseline*, so the result
+    is never worse than the best baseline on the selection set (a tie keeps the baseline).
 
     ``progress`` (optional): a callable ``total -> tqdm-like bar``.
     """
@@ -180,11 +186,7 @@ def place_nominals(
     cands = baseline_candidates(jax.random.fold_in(key, 7), geometry, workspace, base, count, grids=grids,
                                 max_grid_factor=max_grid_factor)
     hard, ascend = pl.hard_values_fn(geometry), pl.ascent_fn(geometry, workspace)
-    scores = {}
-    for label, noms in cands.items():
-        v = hard(noms, selection)
-        probes = ascend(noms, selection[jax.lax.top_k(v, min(settings.probes, v.shape[0]))[1]])
-        scores[label] = float(jnp.maximum(jnp.max(v), jnp.max(hard(noms, probes))))
+    scores = {label: pl.selection_score(hard, ascend, noms, selection, settings.probes) for label, noms in cands.items()}
     order = sorted(scores, key=scores.get)
     optimizer = optax.adam(settings.learning_rate)
     step = pl.make_step(settings, geometry, workspace, optimizer)
@@ -197,11 +199,15 @@ def place_nominals(
                                step=step, progress=bar)
         history[label] = {**run.history, "selection_worst": run.best_worst}
         if best is None or run.best_worst < best.best_worst:
-            best = run
+            best, best_label = run, label
     if bar is not None:
         bar.close()
     history["trace_count"] = step.trace_count()
-    return Placement(best.nominals, cands, scores, history)
+    chosen, nominals, worst = order[0], cands[order[0]], scores[order[0]]
+    if best.best_worst < worst:
+        chosen, nominals, worst = f"optimised from {best_label}", best.nominals, best.best_worst
+    history["chosen"] = chosen
+    return Placement(nominals, cands, scores, history, chosen, worst)
 
 
 def r_star_and_k(geometry, nominal=None, rho_target: float = RHO_TARGET, d: float = ERROR_MM, step_mm: float = STEP_MM):

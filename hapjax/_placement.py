@@ -11,7 +11,8 @@ feels the poses it could take over; the log-sum-exp temperature is annealed too.
 training set is the base sample plus a buffer of hard poses mined from fresh pools every
 round and refined by local ascent (an exchange method for the semi-infinite min-max). The
 iterate kept is the one with the lowest *hard* (nearest-nominal) worst case on a separate
-selection set; the start counts, so a run never returns worse than its start on that set.
+selection set (see ``PlacementSettings.probes``); the start counts, so a run never returns
+worse than its start on that set.
 """
 
 from __future__ import annotations
@@ -163,7 +164,9 @@ class PlacementSettings:
             random directions per pose (plus the worst linear one).
         assignment: ``"soft"`` (softmin over the ``soft_k`` nearest nominals with a distance
             scale τ annealed from ``tau_start`` to ``tau_end`` mm) or ``"hard"`` (nearest only).
-        probes: worst selection poses refined by local ascent when scoring an iterate.
+        probes: worst selection poses refined by local ascent when scoring an iterate; 0 scores
+            the plain sampled worst case (which ranks placements worse on the held-out set:
+            σ(E) has narrow peaks that the selection set's samples miss).
     """
 
     objective: str = "sigma"
@@ -184,8 +187,8 @@ class PlacementSettings:
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
-        if self.steps < 0 or self.batch < 1:
-            raise ValueError(f"steps must be >= 0 and batch >= 1, got {self.steps}, {self.batch}")
+        if self.steps < 0 or self.batch < 1 or self.probes < 0:
+            raise ValueError(f"steps and probes must be >= 0 and batch >= 1, got {self.steps}, {self.probes}, {self.batch}")
         if not (self.learning_rate > 0 and self.temperature_start > 0 and self.d > 0):
             raise ValueError("learning_rate, temperature_start and d must be positive")
 
@@ -265,7 +268,8 @@ class TrainingSamples:
 
     Attributes:
         base: ``n_base`` samples, indices ``[0, n_base)``, always in the training batch.
-        selection: ``n_selection`` samples after them, used only to pick the best iterate.
+        selection: ``n_selection`` samples after them, used only to pick the best iterate of a
+            run and the result among the runs and the baselines.
         pools: ``rounds`` fresh pools of ``n_pool`` samples each after those, mined for the
             ``n_hard`` worst poses (kept in a fixed-size buffer, so shapes never change).
     """
@@ -354,6 +358,18 @@ def ascent_fn(geometry, workspace: Workspace, steps: int = 24, size: float = 0.0
     return functools.partial(_ascend, geometry, workspace=workspace, steps=steps, size=size)
 
 
+def selection_score(hard, ascend, nominals, selection, probes: int) -> float:
+    """Hard (nearest-nominal) worst ``σ(E)`` of ``nominals`` over the selection set; with
+    ``probes > 0`` the worst ``probes`` poses are also refined by local ascent (an estimate of
+    the continuous worst case rather than of a sampled one like the held-out table's)."""
+    v = hard(nominals, selection)
+    w = jnp.max(v)
+    n = min(probes, selection.shape[0])
+    if n > 0:
+        w = jnp.maximum(w, jnp.max(hard(nominals, ascend(nominals, selection[jax.lax.top_k(v, n)[1]]))))
+    return float(w)
+
+
 def run_placement(
     key, geometry, workspace: Workspace, samples: TrainingSamples, start_nominals, settings: PlacementSettings,
     *, step=None, progress=None,
@@ -385,13 +401,8 @@ def run_placement(
         worst = cand[jax.lax.top_k(hard(noms, cand), samples.n_hard)[1]]
         return ascend(noms, worst)
 
-    n_probe = min(settings.probes, samples.n_selection)
-
     def score(u):
-        noms = nominals_from_params(u, workspace, L)
-        v = hard(noms, selection)
-        probes = ascend(noms, selection[jax.lax.top_k(v, n_probe)[1]])
-        return float(jnp.maximum(jnp.max(v), jnp.max(hard(noms, probes))))
+        return selection_score(hard, ascend, nominals_from_params(u, workspace, L), selection, settings.probes)
 
     buffer = mine(u, jnp.zeros((0, 6), dtype), 0)
     temps, taus = _schedules(settings)

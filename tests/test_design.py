@@ -148,6 +148,18 @@ def test_placement_step_compiles_once_and_lowers_the_objective(geometry):
     np.testing.assert_array_equal(np.asarray(again.nominals), np.asarray(run.nominals))
 
 
+def test_placement_is_never_worse_than_the_best_baseline_on_the_selection_set(geometry):
+    settings = pl.PlacementSettings(steps=6, learning_rate=0.03, batch=128, probes=64)
+    p = de.place_nominals(jax.random.key(3), geometry, WS, 4, samples=SMALL, settings=settings, starts=2)
+    best = min(p.selection_scores.values())
+    assert p.selection_worst <= best
+    if not p.chosen.startswith("optimised"):  # a baseline is returned as it is
+        np.testing.assert_array_equal(np.asarray(p.nominals), np.asarray(p.baselines[p.chosen]))
+    # The returned nominals score as reported on the selection set (no probes: a lower bound).
+    sel = SMALL.selection_set(jax.random.key(3), WS, geometry.stylus_length)
+    assert float(jnp.max(pl.hard_values_fn(geometry)(p.nominals, sel))) <= p.selection_worst + 1e-12
+
+
 @pytest.mark.slow
 def test_evaluate_nominals_is_finite_and_consistent(geometry):
     x = hj.sample_workspace(jax.random.key(3), WS, 300, 145.0)
