@@ -137,40 +137,20 @@ def rho_objective(geometry, nominals, x, e0, smooth: Smooth = Smooth(), iters: i
     return smooth_max(unrolled_contraction(geometry, nominals, x, e0, iters), smooth)
 
 
-def _rho_radius(geometry, nominal, r, d):
-    """``γ(r) r + ε(r, d)`` of one nominal (the Theorem's ρ at α = 1)."""
-    return _bounds.gamma(geometry, r, nominal) * r + _bounds.epsilon(geometry, r, d, nominal)
-
-
-def r_star(geometry, rho_target, d, nominal=None, *, bisections: int = 60) -> jax.Array:
+def r_star(geometry, rho_target, d, nominal=None) -> jax.Array:
     """Guaranteed radius ``r*(ρ*, d)``: the largest ``r`` with ``γ(r) r + ε(r, d) <= ρ*``
     (MATH.md §5), mm, ``(...)`` for ``(..., 6)`` nominals; 0 where even ``ε(0, d) > ρ*``.
 
-    A private, differentiable stand-in (the bounds module will own the public one): the root
-    ``f(r) = γ(r) r + ε(r, d) - ρ* = 0`` is bracketed in ``[0, min l_i0)`` and bisected
-    without gradient; the gradient is the implicit one, ``dr*/dθ = -f_θ / f_r``, supplied by
-    one Newton correction whose value is zero.
+    The root and its implicit-function gradient are those of :func:`hapjax.bounds.r_star`
+    (at ``α = 1``); unlike it, an unattainable target gives 0 instead of an error, so that an
+    optimiser can pass through such a geometry.
     """
     nominal = geometry.nominal if nominal is None else nominal
     dtype = geometry.stylus_length.dtype
     rho_target, d = jnp.asarray(rho_target, dtype), jnp.asarray(d, dtype)
-    batch = nominal.shape[:-1]
-    f = lambda g, nom, r: _rho_radius(g, nom, r, d) - rho_target  # noqa: E731
-    g0, nom0 = jax.lax.stop_gradient((geometry, nominal))
-    hi0 = 0.999 * jnp.min(_bounds.nominal_rod_lengths(g0, nom0), axis=-1)
-
-    def bisect(_, bracket):
-        lo, hi = bracket
-        mid = 0.5 * (lo + hi)
-        below = f(g0, nom0, mid) <= 0
-        return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
-
-    lo, _ = jax.lax.fori_loop(0, bisections, bisect, (jnp.zeros(batch, dtype), hi0))
-    slope = jax.vmap(jax.grad(lambda r, nom: f(g0, nom, r)))(lo.reshape(-1), nom0.reshape(-1, 6)).reshape(batch)
-    slope = jnp.where(slope > 0, slope, 1.0)  # f increases in r; guard the division
-    value = f(geometry, nominal, lo)
-    r = lo - (value - jax.lax.stop_gradient(value)) / slope
-    return jnp.where(f(g0, nom0, jnp.zeros(batch, dtype)) > 0, jnp.zeros(batch, dtype), r)
+    r = _bounds._r_star(geometry, nominal, rho_target, d, 1.0)
+    unattainable = jax.lax.stop_gradient(_bounds.rho(geometry, 0.0, d, 1.0, nominal)) > rho_target
+    return jnp.where(unattainable, jnp.zeros_like(r), r)
 
 
 def rstar_objective(geometry, nominals, rho_target=0.5, d=1.0, smooth: Smooth = Smooth("lse", 0.1)) -> jax.Array:
