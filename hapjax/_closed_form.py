@@ -10,16 +10,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._kinematics import safe_norm
-
 #: Relative slack on the trilateration discriminant before lengths count as infeasible
 #: (in units of ``eps * r^2``), so that round-off at a tangency is not reported as infeasible.
 DISCRIMINANT_SLACK = 256.0
 
 
-def _unit(v):
-    n = safe_norm(v, keepdims=True)
-    return v / jnp.where(n > 0, n, 1.0), n[..., 0]
+def _split(v):
+    return tuple(v[..., k] for k in range(3))
 
 
 def trilaterate(c1, c2, c3, r1, r2, r3, reference):
@@ -36,28 +33,60 @@ def trilaterate(c1, c2, c3, r1, r2, r3, reference):
         ``c1 + X e_x + Y e_y ± Z e_z`` with ``X = (r1² - r2² + d²)/(2d)``,
         ``Y = (r1² - r3² + i² + j²)/(2j) - i X / j`` and ``Z² = r1² - X² - Y²``.
         ``discriminant_ok`` is false where ``Z² < 0`` beyond round-off (no real root);
-        ``degenerate`` where the centres are (nearly) collinear.
+        ``degenerate`` where the centres are (nearly) collinear. The arithmetic is that of
+        :func:`trilaterate_rows`.
     """
-    ex, d = _unit(c2 - c1)
-    v3 = c3 - c1
-    i = jnp.sum(ex * v3, axis=-1)
-    ey, j = _unit(v3 - i[..., None] * ex)
-    ez = jnp.cross(ex, ey)
-    eps = jnp.finfo(ex.dtype).eps
+    point, ok, degenerate = trilaterate_rows(_split(c1), _split(c2), _split(c3), r1, r2, r3, _split(reference))
+    return jnp.stack(jnp.broadcast_arrays(*point), axis=-1), ok, degenerate
+
+
+def trilaterate_rows(c1, c2, c3, r1, r2, r3, reference):
+    """:func:`trilaterate` on rows: points are 3-tuples of scalars or ``(...)`` arrays, radii
+    ``(...)``. Written elementwise, so per-sample terms vectorise across a batch and
+    geometry-only terms (scalar centres) are computed once.
+    Returns ``(point (3-tuple), discriminant_ok (...), degenerate (...))``."""
+
+    def sub(a, b):
+        return tuple(a[k] - b[k] for k in range(3))
+
+    def dot(a, b):
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    def unit(v):
+        s = dot(v, v)
+        n = jnp.where(s > 0, jnp.sqrt(jnp.where(s > 0, s, 1.0)), 0.0)
+        safe = jnp.where(n > 0, n, 1.0)
+        return tuple(vk / safe for vk in v), n
+
+    ex, d = unit(sub(c2, c1))
+    v3 = sub(c3, c1)
+    i = dot(ex, v3)
+    ey, j = unit(tuple(v3[k] - i * ex[k] for k in range(3)))
+    ez = (ex[1] * ey[2] - ex[2] * ey[1], ex[2] * ey[0] - ex[0] * ey[2], ex[0] * ey[1] - ex[1] * ey[0])
+    eps = jnp.finfo(r1.dtype).eps
     degenerate = (d <= eps * (r1 + r2)) | (jnp.abs(j) <= 1e3 * eps * jnp.maximum(d, jnp.abs(i)))
-    d_safe = jnp.where(degenerate, 1.0, d)  # keep the unused branch finite under grad
+    d_safe = jnp.where(degenerate, 1.0, d)
     j_safe = jnp.where(degenerate, 1.0, j)
     X = (r1**2 - r2**2 + d_safe**2) / (2 * d_safe)
     Y = (r1**2 - r3**2 + i**2 + j_safe**2) / (2 * j_safe) - i * X / j_safe
     z2 = r1**2 - X**2 - Y**2
     ok = z2 >= -DISCRIMINANT_SLACK * eps * (r1**2 + d_safe**2 + i**2 + j_safe**2)
-    z2_pos = jnp.maximum(z2, 0.0)
-    # sqrt'(0) is inf: feed the sqrt a safe value at the tangency and pick 0 there.
-    Z = jnp.where(z2_pos > 0, jnp.sqrt(jnp.where(z2_pos > 0, z2_pos, 1.0)), 0.0)
-    base = c1 + X[..., None] * ex + Y[..., None] * ey
-    side = jnp.sign(jnp.sum((reference - base) * ez, axis=-1))
+    Z = jnp.where(z2 > 0, jnp.sqrt(jnp.where(z2 > 0, z2, 1.0)), 0.0)
+    base = tuple(c1[k] + X * ex[k] + Y * ey[k] for k in range(3))
+    side = jnp.sign(dot(sub(reference, base), ez))
     side = jnp.where(side == 0, 1.0, side)
-    return base + (side * Z)[..., None] * ez, ok, degenerate
+    return tuple(base[k] + side * Z * ez[k] for k in range(3)), ok, degenerate
+
+
+def feasible_rows(base_points, lm_b, reference):
+    """``(B,)`` bool: "real roots or a degenerate trilateration" for ``(B, 6)`` lengths, with
+    the centres as scalars; ``reference`` ``(6,)`` picks the roots."""
+    c = [tuple(base_points[k, i] for i in range(3)) for k in range(5)]
+    l = [lm_b[:, i] for i in range(6)]
+    ref_p, ref_q = tuple(reference[i] for i in range(3)), tuple(reference[i] for i in range(3, 6))
+    q, ok_q, deg_q = trilaterate_rows(c[2], c[3], c[4], l[3], l[4], l[5], ref_q)
+    _, ok_p, deg_p = trilaterate_rows(c[0], c[1], q, l[1], l[2], l[0], ref_p)
+    return (ok_q & ok_p) | deg_q | deg_p
 
 
 def closed_form(base_points, lengths, reference):

@@ -200,61 +200,12 @@ def _fixed_jacobian_jit(geometry, lengths, x_init, nominal, alpha, iters, tol, r
     return Solution(x=x_n.T.reshape(shape + (6,)), status=status.reshape(shape), residual=res.reshape(shape), history=history)
 
 
-def _trilaterate_rows(c1, c2, c3, r1, r2, r3, reference):
-    """:func:`hapjax._closed_form.trilaterate` on rows: points are 3-tuples of scalars or
-    ``(B,)`` arrays, radii ``(B,)``. The same formulas, elementwise (so per-sample vectors
-    vectorise across the batch and geometry-only terms are computed once).
-    Returns ``(point (3-tuple), discriminant_ok (B,), degenerate (B,))``."""
-
-    def sub(a, b):
-        return tuple(a[k] - b[k] for k in range(3))
-
-    def dot(a, b):
-        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-    def unit(v):
-        s = dot(v, v)
-        n = jnp.where(s > 0, jnp.sqrt(jnp.where(s > 0, s, 1.0)), 0.0)
-        safe = jnp.where(n > 0, n, 1.0)
-        return tuple(vk / safe for vk in v), n
-
-    ex, d = unit(sub(c2, c1))
-    v3 = sub(c3, c1)
-    i = dot(ex, v3)
-    ey, j = unit(tuple(v3[k] - i * ex[k] for k in range(3)))
-    ez = (ex[1] * ey[2] - ex[2] * ey[1], ex[2] * ey[0] - ex[0] * ey[2], ex[0] * ey[1] - ex[1] * ey[0])
-    eps = jnp.finfo(r1.dtype).eps
-    degenerate = (d <= eps * (r1 + r2)) | (jnp.abs(j) <= 1e3 * eps * jnp.maximum(d, jnp.abs(i)))
-    d_safe = jnp.where(degenerate, 1.0, d)
-    j_safe = jnp.where(degenerate, 1.0, j)
-    X = (r1**2 - r2**2 + d_safe**2) / (2 * d_safe)
-    Y = (r1**2 - r3**2 + i**2 + j_safe**2) / (2 * j_safe) - i * X / j_safe
-    z2 = r1**2 - X**2 - Y**2
-    ok = z2 >= -_closed_form.DISCRIMINANT_SLACK * eps * (r1**2 + d_safe**2 + i**2 + j_safe**2)
-    Z = jnp.where(z2 > 0, jnp.sqrt(jnp.where(z2 > 0, z2, 1.0)), 0.0)
-    base = tuple(c1[k] + X * ex[k] + Y * ey[k] for k in range(3))
-    side = jnp.sign(dot(sub(reference, base), ez))
-    side = jnp.where(side == 0, 1.0, side)
-    return tuple(base[k] + side * Z * ez[k] for k in range(3)), ok, degenerate
-
-
-def _feasible_rows(base_points, lm_b, reference):
-    """``(B,)`` bool: the closed form's "real roots or degenerate" for ``(B, 6)`` lengths,
-    computed on rows (see :func:`_feasible`); ``reference`` ``(6,)`` picks the roots."""
-    c = [tuple(base_points[k, i] for i in range(3)) for k in range(5)]
-    l = [lm_b[:, i] for i in range(6)]
-    ref_p, ref_q = tuple(reference[i] for i in range(3)), tuple(reference[i] for i in range(3, 6))
-    q, ok_q, deg_q = _trilaterate_rows(c[2], c[3], c[4], l[3], l[4], l[5], ref_q)
-    _, ok_p, deg_p = _trilaterate_rows(c[0], c[1], q, l[1], l[2], l[0], ref_p)
-    return (ok_q & ok_p) | deg_q | deg_p
-
-
 def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
     """Shared nominal, no history: the whole solve, status included, per block of the
     ``(n, 6)`` rows in :func:`_kernel.fixed_jacobian_aos` (sharded over the devices only
     when :data:`hapjax._kernel.SHARD` is on). Returns ``(x_N (n, 6), (status (n,), residual (n,)))``.
 
-    The feasibility test (two trilaterations, :func:`_feasible_rows`) only decides the
+    The feasibility test (two trilaterations, :func:`_closed_form.feasible_rows`) only decides the
     status of samples that did not converge, so a block evaluates it only when it holds one.
     """
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
@@ -264,7 +215,7 @@ def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
         # Rows vectorise across a large block; for a few samples the (equal) array form
         # compiles to fewer kernels, which is what the latency of small calls is made of.
         if isinstance(geometry, Geometry) and lm_b.shape[0] > _kernel.SMALL:
-            return _feasible_rows(geometry.base_points, lm_b, nominal)
+            return _closed_form.feasible_rows(geometry.base_points, lm_b, nominal)
         return _feasible(geometry, lm_b, jnp.broadcast_to(nominal, lm_b.shape))
 
     def epilogue(lm_b, x_b, res0, res, finite_it):

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import hapjax as hj
-from hapjax import Status, _kernel, _solvers
+from hapjax import Status, _closed_form, _kernel, _solvers
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -160,7 +160,7 @@ def test_row_feasibility_equals_the_closed_form(dtype):
     # Lengths perturbed by up to ±60 mm each: about half of them reach no pose.
     lm = lm + jax.random.uniform(jax.random.key(7), lm.shape, dtype, -60.0, 60.0)
     g = g.astype(dtype)
-    rows = jax.jit(_solvers._feasible_rows)(g.base_points, lm, g.nominal)
+    rows = jax.jit(_closed_form.feasible_rows)(g.base_points, lm, g.nominal)
     aos = jax.jit(_solvers._feasible)(g, lm, jnp.broadcast_to(g.nominal, lm.shape))
     assert 0.2 < float(jnp.mean(rows)) < 0.8
     np.testing.assert_array_equal(rows, aos)
