@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _bounds
+from ._contraction import roundoff_floor
 from ._kinematics import safe_norm
 from ._pose import nearest_nominal
 
@@ -117,7 +118,7 @@ def unrolled_contraction(geometry, nominals, x, e0, iters: int = 4) -> jax.Array
     idx, _ = nearest_nominal(jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals))
     jinv = jinv[idx][:, None]  # (n, 1, 6, 6)
     lm = geometry.lengths(x)[:, None]  # (n, 1, 6)
-    floor = 1e3 * jnp.finfo(x.dtype).eps * jnp.max(jnp.abs(x), axis=-1)[:, None]
+    floor = roundoff_floor(x.T)[:, None]
     xh = x[:, None] + e0
     e_prev = safe_norm(e0)
     worst = jnp.zeros_like(e_prev)
