@@ -8,16 +8,13 @@ from __future__ import annotations
 
 import os
 
+from ._plots import pyplot
+
 
 def _pyplot():
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = pyplot()
+    if plt is None:
         print("matplotlib is not installed: skipping the figures (pip install 'hapjax[plot]')")
-        return None
     return plt
 
 

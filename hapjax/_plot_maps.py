@@ -1,4 +1,4 @@
-"""Heatmaps of a convergence map (matplotlib, imported only here).
+"""Heatmaps of a convergence map (matplotlib, imported only when they are drawn).
 
 One PNG per quantity: worst-case ``ρ̂``, median ``ρ̂``, divergence fraction and the
 guaranteed rate ``ρ_analytic``; on each, the cells where the guarantee holds for every
@@ -12,6 +12,7 @@ import os
 
 import numpy as np
 
+from ._plots import pyplot
 from ._pose import WORKSPACE_AXES, WORKSPACE_UNITS
 
 #: (file stem, statistic, title, log colour scale)
@@ -42,10 +43,7 @@ def write_heatmaps(stats: dict, edges: list, axes: tuple, outdir: str, subtitle:
     Returns:
         The paths written.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.colors import LogNorm, Normalize
 
     shape = tuple(len(e) - 1 for e in edges)

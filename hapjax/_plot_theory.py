@@ -3,16 +3,7 @@ time). matplotlib is optional: without it the functions return ``False`` and dra
 
 from __future__ import annotations
 
-
-def _pyplot():
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
-    return plt
+from ._plots import pyplot as _pyplot
 
 
 def _title_geometry(result: dict) -> str:
