@@ -24,7 +24,7 @@ def _common(p: argparse.ArgumentParser, out: str) -> None:
     p.add_argument("--learning-rate", type=float, default=None, help="Adam step size")
     p.add_argument("--smooth", choices=("lse", "cvar"), default="lse", help="smooth worst case: log-sum-exp or CVaR")
     p.add_argument("--smooth-parameter", type=float, default=None,
-                   help="final log-sum-exp temperature (default 0.005) or CVaR level (default 0.99)")
+                   help="final log-sum-exp temperature (default 0.003 for nominals, 0.005 for geometry) or CVaR level (default 0.99)")
     p.add_argument("--held-out-factor", type=int, default=5, help="held-out samples per training sample (>= 5)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip the figures")
@@ -38,16 +38,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     n.add_argument("--objective", choices=("sigma", "rho"), default="sigma",
                    help="minimise the worst sigma(E) (default) or the unrolled measured rate at d")
     n.add_argument("--starts", type=int, default=2, help="optimiser starts from the best baselines (default 2)")
-    n.add_argument("--assignment", choices=("soft", "hard"), default="soft",
-                   help="training-time assignment: soft (annealed to the nearest-nominal rule) or hard")
+    n.add_argument("--assignment", choices=("robust", "soft", "hard"), default="robust",
+                   help="training-time assignment, annealed to the nearest-nominal rule: robust (default; worst "
+                        "of the nearest nominals, penalised by their extra distance), soft (softmin average) or hard")
     n.add_argument("--n-base", type=int, default=4096, help="uniform training samples always in the batch")
-    n.add_argument("--n-selection", type=int, default=32768,
+    n.add_argument("--n-selection", type=int, default=65536,
                    help="samples that pick the result among the runs' iterates and the baselines")
     n.add_argument("--probes", type=int, default=1024,
                    help="worst selection poses refined by local ascent when scoring (default 1024; 0: plain samples)")
-    n.add_argument("--n-pool", type=int, default=8192, help="fresh samples mined for hard poses each round")
-    n.add_argument("--n-hard", type=int, default=1024, help="hard poses kept for training")
-    n.add_argument("--rounds", type=int, default=6, help="mining rounds (default 6)")
+    n.add_argument("--n-pool", type=int, default=32768, help="fresh samples mined for hard poses each round")
+    n.add_argument("--n-hard", type=int, default=4096, help="hard poses kept for training")
+    n.add_argument("--rounds", type=int, default=10, help="mining rounds (default 10)")
     n.add_argument("--batch", type=int, default=8192, help="samples per step (minibatch when the training set is larger)")
     n.add_argument("--search-count", action="store_true",
                    help="also find the smallest M whose held-out worst measured rate is <= the target (slow)")
@@ -95,7 +96,9 @@ def run(args) -> int:
 
     import hapjax as hj
 
+    from . import _geometry_opt as go
     from . import _objectives as obj
+    from . import _placement as pl
 
     if args.held_out_factor < 5:
         raise ValueError(f"--held-out-factor must be at least 5, got {args.held_out_factor}")
@@ -104,7 +107,8 @@ def run(args) -> int:
     geometry = hj.load_geometry(args.geometry) if args.geometry else hj.default_geometry()
     workspace = hj.default_workspace()
     if args.smooth == "lse":
-        smooth = obj.Smooth("lse", 0.005 if args.smooth_parameter is None else args.smooth_parameter)
+        default_t = pl.PlacementSettings.smooth.parameter if args.target == "nominals" else go.GeometrySettings.smooth.parameter
+        smooth = obj.Smooth("lse", default_t if args.smooth_parameter is None else args.smooth_parameter)
     else:
         smooth = obj.Smooth("cvar", 0.99 if args.smooth_parameter is None else args.smooth_parameter)
     os.makedirs(args.out, exist_ok=True)

@@ -4,10 +4,14 @@ A nominal is parametrised by its normalised workspace coordinates ``u (5,)``: ce
 ``m = c + h u_{0:3}`` (mm) and direction angles ``φ, θ = mid + half u_{3:5}`` (degrees), so
 that ``|p0 - q0| = L`` holds by construction (:func:`hapjax.pose_from_centre`). The optimiser
 (Adam, :mod:`optax`) minimises a smooth worst case (:mod:`hapjax._objectives`) of the
-per-pose value (``σ(E)`` by default). During training a pose is assigned softly to its
-nearest nominals (a softmin over the Theorem's metric ``max(|p - p0_j|, |q - q0_j|)`` whose
-scale τ is annealed towards 0, i.e. towards the nearest-nominal rule), so that a nominal
-feels the poses it could take over; the log-sum-exp temperature is annealed too. The
+per-pose value (``σ(E)`` by default). During training a pose is assigned *pessimistically*
+to its nearest nominals: its value is ``max_j σ_j - (r_j - r_min) / τ`` over the few nominals
+nearest in the Theorem's metric ``r_j = max(|p - p0_j|, |q - q0_j|)``, an upper bound of the
+nearest-nominal value that equals it as τ -> 0 (τ is annealed towards 0). A pose near a cell
+boundary thus counts against every nominal that a small move could hand it to, so a step
+cannot lower the worst case by pushing a peak across a boundary; the log-sum-exp temperature
+is annealed too. (A softmin *average* over the nearest nominals, ``assignment="soft"``, is a
+lower bound instead and leaves such peaks in place.) The
 training set is the base sample plus a buffer of hard poses mined from fresh pools every
 round and refined by local ascent (an exchange method for the semi-infinite min-max). The
 iterate kept is the one with the lowest *hard* (nearest-nominal) worst case on a separate
@@ -32,6 +36,8 @@ from ._pose import WORKSPACE_AXES, Workspace, poses_from_coordinates, sample_wor
 
 #: Per-pose values a placement can minimise the smooth worst case of.
 OBJECTIVES = ("sigma", "rho")
+#: Training-time assignments of poses to nominals (see :class:`PlacementSettings`).
+ASSIGNMENTS = ("robust", "soft", "hard")
 
 
 def _scales(workspace: Workspace) -> tuple[np.ndarray, np.ndarray]:
@@ -162,29 +168,34 @@ class PlacementSettings:
         batch: samples per step (a minibatch drawn from the training set when it is larger).
         d: initial error size for ``"rho"``, mm; rho_iters: unrolled iterations; rho_dirs:
             random directions per pose (plus the worst linear one).
-        assignment: ``"soft"`` (softmin over the ``soft_k`` nearest nominals with a distance
-            scale τ annealed from ``tau_start`` to ``tau_end`` mm) or ``"hard"`` (nearest only).
+        assignment: how a pose is assigned to nominals while training, over its ``soft_k``
+            nearest with a distance scale τ annealed from ``tau_start`` to ``tau_end`` mm:
+            ``"robust"`` (default; :func:`robust_sigma_e`, an upper bound of the
+            nearest-nominal value), ``"soft"`` (:func:`soft_sigma_e`, a softmin average) or
+            ``"hard"`` (nearest only). Every reported figure uses the nearest-nominal rule.
         probes: worst selection poses refined by local ascent when scoring an iterate; 0 scores
             the plain sampled worst case (which ranks placements worse on the held-out set:
             σ(E) has narrow peaks that the selection set's samples miss).
     """
 
     objective: str = "sigma"
-    smooth: obj.Smooth = obj.Smooth("lse", 0.005)
-    temperature_start: float = 0.05
+    smooth: obj.Smooth = obj.Smooth("lse", 0.003)
+    temperature_start: float = 0.02
     steps: int = 300
-    learning_rate: float = 0.005
+    learning_rate: float = 0.002
     batch: int = 8192
     d: float = 1.0
     rho_iters: int = 4
     rho_dirs: int = 1
-    assignment: str = "soft"
+    assignment: str = "robust"
     soft_k: int = 4
-    tau_start: float = 20.0
-    tau_end: float = 0.5
+    tau_start: float = 5.0
+    tau_end: float = 0.2
     probes: int = 1024
 
     def __post_init__(self):
+        if self.assignment not in ASSIGNMENTS:
+            raise ValueError(f"assignment must be one of {ASSIGNMENTS}, got {self.assignment!r}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
         if self.steps < 0 or self.batch < 1 or self.probes < 0:
@@ -193,25 +204,47 @@ class PlacementSettings:
             raise ValueError("learning_rate, temperature_start and d must be positive")
 
 
-def soft_sigma_e(geometry, nominals, x, tau, k: int) -> jax.Array:
-    """``(n,)`` ``Σ_j w_j σ(E(x; x0_j))`` over the ``k`` nominals nearest ``x`` (Theorem metric
-    ``r_j``), weights ``w = softmax(-r / τ)`` (``τ`` mm). Tends to the nearest-nominal value as
-    ``τ -> 0``; for ``τ > 0`` a nominal feels the poses it could take over from a neighbour."""
+def _nearest_sigmas(geometry, nominals, x, k: int) -> tuple[jax.Array, jax.Array]:
+    """``(σ_j (n, k), r_j (n, k))``: ``σ(E(x; x0_j))`` and the Theorem distance (mm) of the
+    ``k`` nominals nearest each pose, nearest first."""
     diff = x[:, None, :] - nominals[None]
     r = jnp.maximum(safe_norm(diff[..., :3]), safe_norm(diff[..., 3:]))  # (n, M)
     neg, idx = jax.lax.top_k(-r, min(k, nominals.shape[0]))
-    w = jax.nn.softmax(neg / tau, axis=-1)
     jinv = jnp.linalg.inv(geometry.jacobian(nominals))
     e = jnp.eye(6, dtype=x.dtype) - jinv[idx] @ geometry.jacobian(x)[:, None]
-    return jnp.sum(w * obj.top_singular_value(e), axis=-1)
+    return obj.top_singular_value(e), -neg
+
+
+def soft_sigma_e(geometry, nominals, x, tau, k: int) -> jax.Array:
+    """``(n,)`` ``Σ_j w_j σ(E(x; x0_j))`` over the ``k`` nominals nearest ``x`` (Theorem metric
+    ``r_j``), weights ``w = softmax(-r / τ)`` (``τ`` mm). Tends to the nearest-nominal value as
+    ``τ -> 0``; for ``τ > 0`` a nominal feels the poses it could take over from a neighbour.
+    A weighted mean: near a cell boundary it can lie below the nearest-nominal value."""
+    s, r = _nearest_sigmas(geometry, nominals, x, k)
+    return jnp.sum(jax.nn.softmax(-r / tau, axis=-1) * s, axis=-1)
+
+
+def robust_sigma_e(geometry, nominals, x, tau, k: int) -> jax.Array:
+    """``(n,)`` ``max_j [σ(E(x; x0_j)) - (r_j - r_min) / τ]`` over the ``k`` nominals nearest
+    ``x`` (Theorem metric ``r_j``, ``τ`` mm per unit of ``σ``).
+
+    The nearest nominal enters with no penalty, so this is never below the nearest-nominal
+    value and equals it once every other nominal is more than ``τ σ_max`` mm further away
+    (in particular as ``τ -> 0``). A pose that a small move of the nominals could hand to a
+    worse nominal already counts against it, and the gradient through ``r_j`` pushes such a
+    nominal away from poses it serves badly."""
+    s, r = _nearest_sigmas(geometry, nominals, x, k)
+    return jnp.max(s - (r - r[:, :1]) / tau, axis=-1)
 
 
 def per_pose_values(settings: PlacementSettings, geometry, nominals, x, key, tau=None) -> jax.Array:
-    """``(n,)`` the value whose worst case is minimised, each pose with its nominal (softly
-    assigned when ``tau`` is given and the settings ask for it)."""
+    """``(n,)`` the value whose worst case is minimised, each pose with its nominal (assigned
+    robustly or softly when ``tau`` is given and the settings ask for it)."""
     if settings.objective == "sigma":
         if tau is not None and settings.assignment == "soft":
             return soft_sigma_e(geometry, nominals, x, tau, settings.soft_k)
+        if tau is not None and settings.assignment == "robust":
+            return robust_sigma_e(geometry, nominals, x, tau, settings.soft_k)
         return obj.sigma_e_assigned(geometry, nominals, x)
     e0 = _error_directions(geometry, nominals, x, key, settings.d, settings.rho_dirs)
     return obj.unrolled_contraction(geometry, nominals, x, e0, settings.rho_iters)
@@ -275,10 +308,10 @@ class TrainingSamples:
     """
 
     n_base: int = 4096
-    n_selection: int = 32768
-    n_pool: int = 8192
-    n_hard: int = 1024
-    rounds: int = 6
+    n_selection: int = 65536
+    n_pool: int = 32768
+    n_hard: int = 4096
+    rounds: int = 10
 
     def __post_init__(self):
         if min(self.n_base, self.n_selection, self.n_pool, self.n_hard, self.rounds) < 1:
@@ -319,7 +352,7 @@ class PlacementRun:
 
 
 def _schedules(settings: PlacementSettings) -> tuple[np.ndarray, np.ndarray]:
-    """Per-step log-sum-exp temperature and soft-assignment τ (mm), both geometric."""
+    """Per-step log-sum-exp temperature and assignment scale τ (mm), both geometric."""
     t1 = settings.smooth.parameter if settings.smooth.kind == "lse" else settings.temperature_start
     t0 = max(settings.temperature_start, t1)
     frac = np.arange(settings.steps) / max(settings.steps - 1, 1)

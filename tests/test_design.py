@@ -130,8 +130,30 @@ def test_held_out_is_disjoint_from_everything_the_optimiser_sees(geometry):
         de.held_out_set(key, WS, SMALL, L, factor=4)
 
 
+@pytest.mark.parametrize("k", [2, 4])
+def test_training_assignments_bracket_the_nearest_nominal_rule(geometry, poses, k):
+    noms = pl.grid_nominals(WS, (1, 1, 1, 2, 2), geometry.stylus_length)
+    hard = obj.sigma_e_assigned(geometry, noms, poses)
+    for tau in (20.0, 1.0):
+        robust = pl.robust_sigma_e(geometry, noms, poses, tau, k)
+        soft = pl.soft_sigma_e(geometry, noms, poses, tau, k)
+        assert bool(jnp.all(robust >= hard - 1e-12))  # an upper bound of the reported rule
+        if tau == 20.0:  # strict for the poses near a cell boundary
+            assert bool(jnp.any(robust > hard + 1e-3))
+        s, _ = pl._nearest_sigmas(geometry, noms, poses, k)  # a weighted mean of these
+        assert bool(jnp.all((soft >= s.min(-1) - 1e-12) & (soft <= s.max(-1) + 1e-12)))
+        assert bool(jnp.all(robust <= s.max(-1) + 1e-12))
+    # Both tend to the nearest-nominal value as tau -> 0.
+    np.testing.assert_allclose(pl.robust_sigma_e(geometry, noms, poses, 1e-6, k), hard, rtol=1e-12)
+    np.testing.assert_allclose(pl.soft_sigma_e(geometry, noms, poses, 1e-6, k), hard, rtol=1e-9)
+    # Its gradient in the nominals matches finite differences.
+    f = lambda n: jnp.sum(pl.robust_sigma_e(geometry, n, poses, 20.0, k))  # noqa: E731
+    v = jax.random.normal(jax.random.key(9), noms.shape, noms.dtype)
+    np.testing.assert_allclose(jnp.vdot(jax.grad(f)(noms), v), _fd(f, noms, v, 1e-4), rtol=1e-5)
+
+
 def test_placement_step_compiles_once_and_lowers_the_objective(geometry):
-    settings = pl.PlacementSettings(steps=40, learning_rate=0.03, batch=128)
+    settings = pl.PlacementSettings(steps=40, batch=128)
     key = jax.random.key(1)
     start = pl.grid_nominals(WS, (1, 1, 1, 2, 2), geometry.stylus_length)
     optimizer = __import__("optax").adam(settings.learning_rate)
@@ -149,7 +171,7 @@ def test_placement_step_compiles_once_and_lowers_the_objective(geometry):
 
 
 def test_placement_is_never_worse_than_the_best_baseline_on_the_selection_set(geometry):
-    settings = pl.PlacementSettings(steps=6, learning_rate=0.03, batch=128, probes=64)
+    settings = pl.PlacementSettings(steps=6, batch=128, probes=64)
     p = de.place_nominals(jax.random.key(3), geometry, WS, 4, samples=SMALL, settings=settings, starts=2)
     best = min(p.selection_scores.values())
     assert p.selection_worst <= best
