@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     n.add_argument("--count", type=int, default=8, help="number of nominals M (default 8)")
     n.add_argument("--objective", choices=("sigma", "rho"), default="sigma",
                    help="minimise the worst sigma(E) (default) or the unrolled measured rate at d")
-    n.add_argument("--starts", type=int, default=2, help="optimiser starts from the best baselines (default 2)")
+    n.add_argument("--starts", type=int, default=3,
+                   help="optimiser starts, from the baselines with the lowest top-1%% sigma(E) (default 3)")
     n.add_argument("--assignment", choices=("robust", "soft", "hard"), default="robust",
                    help="training-time assignment, annealed to the nearest-nominal rule: robust (default; worst "
                         "of the nearest nominals, penalised by their extra distance), soft (softmin average) or hard")
@@ -150,8 +151,8 @@ def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
     grids = [k for k in placement.baselines if k.startswith("grid")]
     ranked = sorted(grids, key=placement.selection_scores.get)
     # At M = 8 every 2x2x2 grid (three of the five axes at their quarter points), then the
-    # three grids that scored best on the selection set.
-    chosen = [k for k in grids if k.startswith("grid 2x2x2 ")] + ranked[:3]
+    # three grids that scored best on the selection set and the optimiser's starts.
+    chosen = [k for k in grids if k.startswith("grid 2x2x2 ")] + ranked[:3] + [k for k in placement.starts if k in grids]
     for label in list(dict.fromkeys(chosen)) + (["k-means"] if "k-means" in placement.baselines else []):
         results[label] = de.evaluate_nominals(geometry, placement.baselines[label], held, ekey)
         print(f"  {label}: {_fmt(results[label])}")
@@ -175,6 +176,7 @@ def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
         "held_out_samples": int(held.shape[0]),
         "held_out": results,
         "chosen": placement.chosen,
+        "starts": list(placement.starts),
         "chosen_selection_worst": placement.selection_worst,
         "best_baseline": best,
         "gain_worst_sigma_e_percent": gain,

@@ -50,10 +50,10 @@ def _pad(a: jax.Array, size: int) -> jax.Array:
 def _chunk_figures(geometry, nominals, x, key, d, iters, random_directions):
     """``σ(E) (n,)``, worst-direction ``ρ̂ (n,)`` (inf where it diverged) and ``r (n,)`` of a chunk."""
     e = obj.jacobian_error_assigned(geometry, nominals, x)
-    _, s, vt = jnp.linalg.svd(e)
+    v = obj.top_right_singular_vector(e)
     idx, r = nearest_nominal(x, nominals)
     jinv = jnp.moveaxis(jnp.linalg.inv(geometry.jacobian(nominals))[idx], 0, -1)
-    dirs = [d * vt[:, 0, :]]
+    dirs = [d * v]
     for k in range(random_directions):
         z = jax.random.normal(jax.random.fold_in(key, k), x.shape, x.dtype)
         dirs.append(d * z / jnp.linalg.norm(z, axis=-1, keepdims=True))
@@ -61,7 +61,7 @@ def _chunk_figures(geometry, nominals, x, key, d, iters, random_directions):
     for e0 in dirs:
         out = _contraction.contraction_soa(geometry.lengths_soa, x.T, (x + e0).T, jinv, jnp.ones((), x.dtype), iters)
         worst = jnp.maximum(worst, jnp.where(out.diverged | ~jnp.isfinite(out.rho_max), jnp.inf, out.rho_max))
-    return s[:, 0], worst, r
+    return jnp.linalg.norm(jnp.einsum("nij,nj->ni", e, v), axis=-1), worst, r
 
 
 def _stats(v: np.ndarray) -> dict:
@@ -126,7 +126,8 @@ class Placement:
     """Outcome of :func:`place_nominals`: the chosen nominals ``(M, 6)``, the candidate
     baselines ``{label: (M, 6)}``, their selection-set scores, the optimiser's history, and
     which candidate was chosen (``"optimised from <label>"`` or a baseline's label) with its
-    selection-set score (never above the best baseline's)."""
+    selection-set score (never above the best baseline's), and the baselines the optimiser
+    started from."""
 
     nominals: jax.Array
     baselines: dict
@@ -134,6 +135,7 @@ class Placement:
     history: dict
     chosen: str = ""
     selection_worst: float = float("nan")
+    starts: tuple = ()
 
 
 def _balanced(shape, max_factor: int) -> bool:
@@ -166,13 +168,14 @@ def baseline_candidates(key, geometry, workspace: Workspace, x_train, count: int
 
 def place_nominals(
     key, geometry, workspace: Workspace, count: int, *, samples: pl.TrainingSamples = pl.TrainingSamples(),
-    settings: pl.PlacementSettings = pl.PlacementSettings(), starts: int = 2, grids: bool = True,
+    settings: pl.PlacementSettings = pl.PlacementSettings(), starts: int = 3, grids: bool = True,
     max_grid_factor: int | None = None, progress=None,
 ) -> Placement:
     """Place ``count`` nominals: score the baselines on the selection set
-    (:func:`hapjax._placement.selection_score`), start the optimiser from the ``starts`` best
-    of them (ranked on that set), and return the lowest-scoring of every run's best iterate *and every baseline*, so the result
-    is never worse than the best baseline on the selection set (a tie keeps the baseline).
+    (:func:`hapjax._placement.selection_score`), start the optimiser from the ``starts``
+    baselines with the lowest upper tail there (mean of the top 1 % of ``σ(E)``), and return
+    the lowest-scoring of every run's best iterate *and every baseline*, so the result is
+    never worse than the best baseline on the selection set (a tie keeps the baseline).
 
     ``progress`` (optional): a callable ``total -> tqdm-like bar``.
     """
@@ -188,11 +191,17 @@ def place_nominals(
     hard, ascend = pl.hard_values_fn(geometry), pl.ascent_fn(geometry, workspace)
     scores = {label: pl.selection_score(hard, ascend, noms, selection, settings.probes) for label, noms in cands.items()}
     order = sorted(scores, key=scores.get)
+    # Starts: the lowest upper tail (mean of the top 1 % of σ(E) on the selection set). The
+    # optimiser lowers peaks well but cannot repair a poor bulk, and a sampled maximum is
+    # too noisy to rank placements that differ mainly in their peaks.
+    tail = obj.Smooth("cvar", 0.99)
+    tails = {label: float(obj.smooth_max(hard(noms, selection), tail)) for label, noms in cands.items()}
+    start_order = sorted(tails, key=tails.get)
     optimizer = optax.adam(settings.learning_rate)
     step = pl.make_step(settings, geometry, workspace, optimizer)
     bar = progress(starts * settings.steps) if progress is not None else None
     best, history = None, {}
-    for i, label in enumerate(order[:starts]):
+    for i, label in enumerate(start_order[:starts]):
         if bar is not None:
             bar.set_description(f"M={count} from {label}")
         run = pl.run_placement(jax.random.fold_in(key, 100 + i), geometry, workspace, samples, cands[label], settings,
@@ -207,7 +216,7 @@ def place_nominals(
     if best.best_worst < worst:
         chosen, nominals, worst = f"optimised from {best_label}", best.nominals, best.best_worst
     history["chosen"] = chosen
-    return Placement(nominals, cands, scores, history, chosen, worst)
+    return Placement(nominals, cands, scores, history, chosen, worst, tuple(start_order[:starts]))
 
 
 def r_star_and_k(geometry, nominal=None, rho_target: float = RHO_TARGET, d: float = ERROR_MM, step_mm: float = STEP_MM):

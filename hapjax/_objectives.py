@@ -79,9 +79,15 @@ def top_singular_value(a: jax.Array) -> jax.Array:
     ``σ = |a v|`` with ``v`` the top right singular vector held constant: the value is exact
     and, by the envelope theorem, so is the gradient ``u^T da v`` wherever ``σ`` is simple (at
     a repeated or zero ``σ`` it is a subgradient, never NaN, unlike ``svd``'s own rule).
+    ``v`` is the top eigenvector of ``a^T a`` (half the cost of an SVD; squaring the matrix
+    costs no accuracy at the top of the spectrum).
     """
-    _, _, vt = jnp.linalg.svd(jax.lax.stop_gradient(a))
-    return safe_norm(jnp.einsum("...ij,...j->...i", a, vt[..., 0, :]))
+    return safe_norm(jnp.einsum("...ij,...j->...i", a, top_right_singular_vector(jax.lax.stop_gradient(a))))
+
+
+def top_right_singular_vector(a: jax.Array) -> jax.Array:
+    """``(..., k)`` unit top right singular vector of ``(..., k, k)`` matrices (sign arbitrary)."""
+    return jnp.linalg.eigh(jnp.swapaxes(a, -1, -2) @ a)[1][..., :, -1]
 
 
 def bottom_singular_value(a: jax.Array) -> jax.Array:

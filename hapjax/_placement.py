@@ -254,7 +254,7 @@ def _error_directions(geometry, nominals, x, key, d, k):
     """``(n, k + 1, 6)`` fixed initial errors of size ``d``: the worst linear direction (top
     right singular vector of ``E``, held constant) and ``k`` random ones."""
     e = jax.lax.stop_gradient(obj.jacobian_error_assigned(geometry, nominals, x))
-    worst = jnp.linalg.svd(e)[2][:, 0, :] * d
+    worst = obj.top_right_singular_vector(e) * d
     z = jax.random.normal(key, (x.shape[0], k, 6), x.dtype)
     rand = d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)
     return jnp.concatenate([worst[:, None], rand], axis=1)

@@ -175,6 +175,7 @@ def test_placement_is_never_worse_than_the_best_baseline_on_the_selection_set(ge
     p = de.place_nominals(jax.random.key(3), geometry, WS, 4, samples=SMALL, settings=settings, starts=2)
     best = min(p.selection_scores.values())
     assert p.selection_worst <= best
+    assert len(p.starts) == 2 and set(p.starts) <= set(p.baselines)
     if not p.chosen.startswith("optimised"):  # a baseline is returned as it is
         np.testing.assert_array_equal(np.asarray(p.nominals), np.asarray(p.baselines[p.chosen]))
     # The returned nominals score as reported on the selection set (no probes: a lower bound).
