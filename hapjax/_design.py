@@ -189,13 +189,14 @@ def place_nominals(
     cands = baseline_candidates(jax.random.fold_in(key, 7), geometry, workspace, base, count, grids=grids,
                                 max_grid_factor=max_grid_factor)
     hard, ascend = pl.hard_values_fn(geometry), pl.ascent_fn(geometry, workspace)
-    scores = {label: pl.selection_score(hard, ascend, noms, selection, settings.probes) for label, noms in cands.items()}
+    values = {label: hard(noms, selection) for label, noms in cands.items()}
+    scores = {label: pl.selection_score(hard, ascend, noms, selection, settings.probes, values[label])
+              for label, noms in cands.items()}
     order = sorted(scores, key=scores.get)
     # Starts: the lowest upper tail (mean of the top 1 % of σ(E) on the selection set). The
     # optimiser lowers peaks well but cannot repair a poor bulk, and a sampled maximum is
     # too noisy to rank placements that differ mainly in their peaks.
-    tail = obj.Smooth("cvar", 0.99)
-    tails = {label: float(obj.smooth_max(hard(noms, selection), tail)) for label, noms in cands.items()}
+    tails = {label: float(obj.smooth_max(v, obj.Smooth("cvar", 0.99))) for label, v in values.items()}
     start_order = sorted(tails, key=tails.get)
     optimizer = optax.adam(settings.learning_rate)
     step = pl.make_step(settings, geometry, workspace, optimizer)

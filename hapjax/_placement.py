@@ -10,8 +10,8 @@ nearest in the Theorem's metric ``r_j = max(|p - p0_j|, |q - q0_j|)``, an upper 
 nearest-nominal value that equals it as τ -> 0 (τ is annealed towards 0). A pose near a cell
 boundary thus counts against every nominal that a small move could hand it to, so a step
 cannot lower the worst case by pushing a peak across a boundary; the log-sum-exp temperature
-is annealed too. (A softmin *average* over the nearest nominals, ``assignment="soft"``, is a
-lower bound instead and leaves such peaks in place.) The
+is annealed too. (A softmin *average* over the nearest nominals, ``assignment="soft"``, can
+lie below the nearest-nominal value near a boundary and leaves such peaks in place.) The
 training set is the base sample plus a buffer of hard poses mined from fresh pools every
 round and refined by local ascent (an exchange method for the semi-infinite min-max). The
 iterate kept is the one with the lowest *hard* (nearest-nominal) worst case on a separate
@@ -391,11 +391,12 @@ def ascent_fn(geometry, workspace: Workspace, steps: int = 24, size: float = 0.0
     return functools.partial(_ascend, geometry, workspace=workspace, steps=steps, size=size)
 
 
-def selection_score(hard, ascend, nominals, selection, probes: int) -> float:
+def selection_score(hard, ascend, nominals, selection, probes: int, values=None) -> float:
     """Hard (nearest-nominal) worst ``σ(E)`` of ``nominals`` over the selection set; with
     ``probes > 0`` the worst ``probes`` poses are also refined by local ascent (an estimate of
-    the continuous worst case rather than of a sampled one like the held-out table's)."""
-    v = hard(nominals, selection)
+    the continuous worst case rather than of a sampled one like the held-out table's).
+    ``values``: ``hard(nominals, selection)`` when the caller has it already."""
+    v = hard(nominals, selection) if values is None else values
     w = jnp.max(v)
     n = min(probes, selection.shape[0])
     if n > 0:
