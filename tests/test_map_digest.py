@@ -1,0 +1,51 @@
+"""The stylus's maps are pinned bit for bit: digests of small maps taken on this code base
+before the mechanism protocol existed. A change that alters any per-sample arithmetic,
+random draw or aggregate of the stylus fails here."""
+
+import hashlib
+
+import jax
+import numpy as np
+import pytest
+
+import hapjax as hj
+from hapjax._maps import MapSpec, run_map
+
+
+def _digest(stats) -> str:
+    h = hashlib.sha256()
+    for k in sorted(stats):
+        h.update(k.encode())
+        v = stats[k]
+        if k == "edges":
+            for e in v:
+                h.update(np.asarray(e, np.float64).tobytes())
+        else:
+            h.update(np.ascontiguousarray(np.asarray(v)).tobytes())
+    return h.hexdigest()
+
+
+CASES = {
+    "box_az_el": (dict(samples=20000, axes=("azimuth", "elevation"), bins=6), 4096,
+                  "2932cc4536bd74693ca6e8cb1358854cc98c7edda55a4ab6416c3207bd9b6729"),
+    "ball_worst": (dict(kind="ball", r=6.0, samples=8000, worst_direction=True, axes=("x", "y"), bins=5), 2**20,
+                   "56027bb827966abe4f55c6d48a3d0380b1c9db6822dcf992fac5c801c90e5e70"),
+    "grid_f32": (dict(poses="grid", samples=4000, dtype="float32", axes=("z",), bins=4), 2**20,
+                 "7b2efe20a09a0fe813c4feac04833e7efd739caf8b3657678205aa441a673d77"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_stylus_map_digest_is_pinned(name):
+    kw, chunk, want = CASES[name]
+    g = hj.default_geometry()
+    stats = run_map(MapSpec(**kw), g, chunk_size=chunk, devices=[jax.devices()[0]])
+    assert _digest(stats) == want
+
+
+def test_stylus_map_digest_with_several_nominals():
+    g = hj.default_geometry()
+    noms = np.asarray(g.nominal) + np.array([[0.0] * 6, [10, 0, 0, 10, 0, 0], [0, -10, 5, 0, -10, 5]])
+    stats = run_map(MapSpec(samples=12000, axes=("x", "y", "z"), bins=3), g, noms, chunk_size=8192,
+                    devices=[jax.devices()[0]])
+    assert _digest(stats) == "73c0a50ee810fd0de46aa82b31f9a0b109d1569bd0cff4772374e28ad44f144d"
