@@ -56,7 +56,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 import hapjax as hj  # noqa: E402
-from hapjax import _pose  # noqa: E402
+from hapjax.mechanisms import _workspace as _pose  # noqa: E402
 
 DEFAULT_OUT = os.path.join(HERE, "results", "estimator_throughput.json")
 C_SOURCE = os.path.join(HERE, "c_reference", "fixed_jacobian.c")

@@ -4,7 +4,7 @@ Each size runs in a fresh subprocess (so its peak RSS is its own) with one XLA C
 per core, the default map settings (float64, 8 iterations, 4 errors per pose, x-y cells)
 and the CLI's chunk size. In the same process, chunk by chunk and interleaved with the
 map's chunks (so both see the same machine load), the raw kernel
-``hapjax._kernel.fixed_jacobian`` iterates the same number of samples, in chunks of the
+``hapjax.estimator._kernel.fixed_jacobian`` iterates the same number of samples, in chunks of the
 same size on the same devices (as calls of ``RAW_BATCH`` samples per device), from
 precomputed lengths and initial estimates; its buffers count in the peak RSS, so that
 figure is an upper bound on the map's. Reported:
@@ -35,7 +35,8 @@ def child(n: int, chunk: int) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     import hapjax as hj
-    from hapjax import _kernel, _maps
+    from hapjax.estimator import _kernel
+    from hapjax.maps import _maps
 
     g = hj.default_geometry()
     spec = _maps.MapSpec(samples=n)

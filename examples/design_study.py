@@ -18,8 +18,8 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import hapjax as hj  # noqa: E402
-from hapjax import _design as de  # noqa: E402
-from hapjax import _placement as pl  # noqa: E402
+from hapjax.design import _design as de  # noqa: E402
+from hapjax.design import _placement as pl  # noqa: E402
 
 
 def main(small: bool = False, counts=(1, 4, 8)) -> list[dict]:

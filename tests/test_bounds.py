@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 import hapjax as hj
 from hapjax import bounds
-from hapjax import _numerical_bounds as nb
+from hapjax.theory import _numerical_bounds as nb
 
 V, T = 2000.0, 0.25e-3  # the paper's rod speed (mm/s) and sensor interval (s)
 

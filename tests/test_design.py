@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 import hapjax as hj
-from hapjax import _bounds
-from hapjax import _design as de
-from hapjax import _geometry_opt as go
-from hapjax import _objectives as obj
-from hapjax import _placement as pl
+from hapjax.theory import _bounds
+from hapjax.design import _design as de
+from hapjax.design import _geometry_opt as go
+from hapjax.design import _objectives as obj
+from hapjax.design import _placement as pl
 
 WS = hj.default_workspace()
 SMALL = pl.TrainingSamples(n_base=256, n_selection=512, n_pool=512, n_hard=64, rounds=2)
@@ -246,7 +246,7 @@ def _cli(argv):
     subcommand, some of which other work provides)."""
     import argparse
 
-    from hapjax import _cli_optimize
+    from hapjax.cli import _optimize as _cli_optimize
 
     parser = argparse.ArgumentParser()
     _cli_optimize.add_arguments(parser)

@@ -13,7 +13,10 @@ import numpy as np
 import pytest
 
 import hapjax as hj
-from hapjax import Status, _closed_form, _kernel, _solvers
+from hapjax import Status
+from hapjax.mechanisms import _stylus_fk as _closed_form
+from hapjax.estimator import _kernel
+from hapjax.estimator import _solvers
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -198,7 +201,8 @@ def test_sharded_matches_unsharded_on_two_devices():
         jax.config.update("jax_enable_x64", True)
         import jax.numpy as jnp, numpy as np
         import hapjax as hj
-        from hapjax import _kernel, _solvers
+        from hapjax.estimator import _kernel
+        from hapjax.estimator import _solvers
         assert len(jax.devices()) == 2
         g = hj.default_geometry()
         n = 301  # odd: the shards are padded
@@ -262,7 +266,7 @@ def test_benchmark_quick_run(tmp_path):
 def test_demo_runs_and_reports_every_solver(capsys):
     import argparse
 
-    from hapjax import _cli_demo
+    from hapjax.cli import _demo as _cli_demo
 
     parser = argparse.ArgumentParser()
     _cli_demo.add_arguments(parser)

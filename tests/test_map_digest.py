@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import hapjax as hj
-from hapjax._maps import MapSpec, run_map
+from hapjax.maps._maps import MapSpec, run_map
 
 
 def _digest(stats) -> str:

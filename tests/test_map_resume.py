@@ -11,11 +11,12 @@ import time
 import numpy as np
 
 import hapjax as hj
-from hapjax import _cli_map, _maps
+from hapjax.cli import _map as _cli_map
+from hapjax.maps import _maps
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLI = (
-    "import sys; from hapjax import cli; cli.SUBCOMMANDS = {'map': 'hapjax._cli_map'}; "
+    "import sys; from hapjax import cli; cli.SUBCOMMANDS = {'map': 'hapjax.cli._map'}; "
     "sys.exit(cli.main(['map'] + sys.argv[1:]))"
 )
 ARGS = ["--samples", "1200000", "--axes", "azimuth,z", "--bins", "5", "--seed", "7", "--chunk-size", "30000",
@@ -95,7 +96,8 @@ def test_interrupted_map_with_other_arguments_is_refused(tmp_path):
     g = hj.default_geometry()
     out = tmp_path / "m"
     out.mkdir()
-    from hapjax import _aggregate, _checkpoint
+    from hapjax.maps import _aggregate
+    from hapjax.maps import _checkpoint
 
     _checkpoint.save(str(out), _aggregate.empty(4, 1), 10, _checkpoint.fingerprint({"spec": "something else"}))
     code, _, err = cli(["--samples", "1000", "--out", str(out)])

@@ -11,15 +11,16 @@ import numpy as np
 import pytest
 
 import hapjax as hj
-from hapjax import _aggregate, _maps
-from hapjax._status import Status
+from hapjax.maps import _aggregate
+from hapjax.maps import _maps
+from hapjax.estimator._status import Status
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 #: Runs ``hapjax map`` through the real front end with only the map subcommand registered,
 #: so that this test does not depend on the other subcommands.
 CLI = (
-    "import sys; from hapjax import cli; cli.SUBCOMMANDS = {'map': 'hapjax._cli_map'}; "
+    "import sys; from hapjax import cli; cli.SUBCOMMANDS = {'map': 'hapjax.cli._map'}; "
     "sys.exit(cli.main(['map'] + sys.argv[1:]))"
 )
 
@@ -245,7 +246,7 @@ def test_device_count_and_chunk_size_invariance(tmp_path):
 def test_bad_arguments_are_clear_errors(monkeypatch, capsys, tmp_path, args, message):
     from hapjax import cli
 
-    monkeypatch.setattr(cli, "SUBCOMMANDS", {"map": "hapjax._cli_map"})
+    monkeypatch.setattr(cli, "SUBCOMMANDS", {"map": "hapjax.cli._map"})
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") or "--xla_force_host_platform_device_count=1")
     assert main_code(cli, ["map", "--out", str(tmp_path / "m"), "--samples", "100", *args]) == 2
     err = capsys.readouterr().err
@@ -255,7 +256,7 @@ def test_bad_arguments_are_clear_errors(monkeypatch, capsys, tmp_path, args, mes
 def test_bad_nominal_files(monkeypatch, capsys, tmp_path):
     from hapjax import cli
 
-    monkeypatch.setattr(cli, "SUBCOMMANDS", {"map": "hapjax._cli_map"})
+    monkeypatch.setattr(cli, "SUBCOMMANDS", {"map": "hapjax.cli._map"})
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") or "--xla_force_host_platform_device_count=1")
     g = hj.default_geometry()
     cases = {
@@ -276,7 +277,7 @@ def test_bad_nominal_files(monkeypatch, capsys, tmp_path):
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_lean_contraction_matches_contraction_soa(dtype):
     """_maps.contract keeps contraction_soa's definitions (ρ̂, geometric mean, floor, tol)."""
-    from hapjax import _contraction
+    from hapjax.estimator import _contraction
 
     g = hj.default_geometry().astype(dtype)
     x = hj.sample_workspace(jax.random.key(0), hj.default_workspace(), 2000, 145.0, dtype=jnp.dtype(dtype)).T

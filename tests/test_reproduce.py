@@ -6,7 +6,9 @@ import math
 
 import pytest
 
-from hapjax import _cli_reproduce, _reproduce
+from hapjax.cli import _reproduce as _cli_reproduce
+
+from hapjax.theory import _reproduce
 
 REQUIRED = ("v_mm_per_s", "T_s", "d_mm", "rho_target", "sigma_J0inv", "r_star_mm", "K_intervals",
             "r_star_certified_mm", "K_certified", "guaranteed_over_measured", "rows")

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 import hapjax as hj
-from hapjax import _cli_track, _tracking, bounds
+from hapjax import bounds
+from hapjax.cli import _track as _cli_track
+from hapjax.theory import _tracking
 
 MOTION = _tracking.MotionSettings()
 D = float(bounds.initial_error(MOTION.v, MOTION.T))

@@ -17,10 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _closed_form, _kernel
-from ._checks import as_poses, batch_shape, float_dtype, is_concrete
-from ._geometry import MAX_NOMINAL_CONDITION, Geometry, nominal_jacobians, validate_geometry
-from ._status import STATUS_DTYPE, Status
+from ..mechanisms import _stylus_fk as _closed_form
+
+from ..estimator import _kernel
+from .._checks import as_poses, batch_shape, float_dtype, is_concrete
+from ..mechanisms._stylus import MAX_NOMINAL_CONDITION, Geometry, nominal_jacobians, validate_geometry
+from ..estimator._status import STATUS_DTYPE, Status
 
 #: Default length tolerance ``tol`` (mm) of the iterative solvers, by dtype.
 DEFAULT_TOL_MM = {np.dtype(np.float32): 1e-3, np.dtype(np.float64): 1e-6}
@@ -141,7 +143,7 @@ def fk_fixed_jacobian(
 
     ``J_0^{-1}`` is formed once per call (once per sample for per-sample nominals) and
     reused by every iteration. The iterations run in the structure-of-arrays kernel of
-    :mod:`hapjax._kernel`, in blocks, sharded over ``jax.devices()`` for large batches.
+    :mod:`hapjax.estimator._kernel`, in blocks, sharded over ``jax.devices()`` for large batches.
 
     Args:
         geometry: a :class:`~hapjax.Geometry`; its leaves are cast to the lengths' dtype.
@@ -203,7 +205,7 @@ def _fixed_jacobian_jit(geometry, lengths, x_init, nominal, alpha, iters, tol, r
 def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
     """Shared nominal, no history: the whole solve, status included, per block of the
     ``(n, 6)`` rows in :func:`_kernel.fixed_jacobian_aos` (sharded over the devices only
-    when :data:`hapjax._kernel.SHARD` is on). Returns ``(x_N (n, 6), (status (n,), residual (n,)))``.
+    when :data:`hapjax.estimator._kernel.SHARD` is on). Returns ``(x_N (n, 6), (status (n,), residual (n,)))``.
 
     The feasibility test (two trilaterations, :func:`_closed_form.feasible_rows`) only decides the
     status of samples that did not converge, so a block evaluates it only when it holds one.

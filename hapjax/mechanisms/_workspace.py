@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._geometry import DEFAULT_NOMINAL_CENTRE_MM, centre_direction, pose_from_centre
+from ..mechanisms._stylus import DEFAULT_NOMINAL_CENTRE_MM, centre_direction, pose_from_centre
 
 #: Names and units of the five workspace coordinates, in order.
 WORKSPACE_AXES = ("x", "y", "z", "azimuth", "elevation")

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._status import Status
+from ..estimator._status import Status
 
 HIST_BINS = 256
 HIST_LO, HIST_HI = 1e-6, 1e2

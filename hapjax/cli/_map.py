@@ -106,9 +106,9 @@ def _maybe_distributed() -> None:
 
 def _inputs(args):
     """Geometry, nominals, spec and whether the geometry is the reconstructed default."""
-    from . import _maps
-    from ._geometry import default_geometry, geometry_to_dict, load_geometry
-    from ._pose import Workspace
+    from ..maps import _maps
+    from ..mechanisms._stylus import default_geometry, geometry_to_dict, load_geometry
+    from ..mechanisms._workspace import Workspace
 
     default = default_geometry()
     g = default if args.geometry is None else load_geometry(args.geometry)
@@ -138,7 +138,7 @@ def _inputs(args):
 
 
 def _settings(g, nominals, spec) -> dict:
-    from ._geometry import geometry_to_dict
+    from ..mechanisms._stylus import geometry_to_dict
 
     noms = None if nominals is None else np.asarray(nominals).tolist()
     return {"spec": spec.to_dict(), "geometry": geometry_to_dict(g), "nominals": noms}
@@ -154,11 +154,11 @@ def _read_json(path):
 
 def _global_figures(merged: dict, nominals: int) -> dict:
     """Whole-map figures from the merged aggregate (all cells folded into one)."""
-    from . import _aggregate
+    from ..maps import _aggregate
 
     total = {k: (v.max(axis=0, keepdims=True) if k == "fmax" else v.sum(axis=0, keepdims=True)) for k, v in merged.items()}
     s = _aggregate.statistics(total, nominals)
-    from ._status import Status
+    from ..estimator._status import Status
 
     return {
         "rho_max": float(s["rho_max"][0]),
@@ -180,8 +180,8 @@ def _global_figures(merged: dict, nominals: int) -> dict:
 
 
 def _write_map(path: str, stats: dict, edges, axes) -> None:
-    from . import _aggregate
-    from ._checkpoint import write_atomic
+    from ..maps import _aggregate
+    from ..maps._checkpoint import write_atomic
 
     arrays = {k: v.reshape(tuple(len(e) - 1 for e in edges) + v.shape[1:]) for k, v in stats.items()}
     arrays.update({f"edges_{a}": e for a, e in zip(axes, edges)})
@@ -196,8 +196,8 @@ def _plots(out, merged, prob, spec, is_default, n_samples) -> list[str]:
     except ImportError:
         print("hapjax map: matplotlib is not installed; skipping the PNG heatmaps", file=sys.stderr)
         return []
-    from . import _aggregate
-    from ._plot_maps import write_heatmaps
+    from ..maps import _aggregate
+    from ..plots._plot_maps import write_heatmaps
 
     axes, edges = list(spec.axes), list(prob.edges)
     fold = ""
@@ -216,7 +216,11 @@ def run(args) -> int:
     _maybe_distributed()
     import jax
 
-    from . import _aggregate, _checkpoint, _maps
+    from ..maps import _aggregate
+
+    from ..maps import _checkpoint
+
+    from ..maps import _maps
 
     if not args.checkpoint_seconds > 0:
         raise ValueError(f"--checkpoint-seconds must be positive, got {args.checkpoint_seconds}")
@@ -312,7 +316,7 @@ def run(args) -> int:
         "arguments": {k_: v for k_, v in vars(args).items() if not k_.startswith("_")},
         "fingerprint": fp,
     }
-    from ._checkpoint import write_atomic
+    from ..maps._checkpoint import write_atomic
 
     write_atomic(os.path.join(out, "summary.json"), lambda f: f.write((json.dumps(summary, indent=2, default=str) + "\n").encode()))
     print(f"hapjax map: {spec.n_samples:,} samples over {run_.prob.cells} cells in {wall:.1f} s "

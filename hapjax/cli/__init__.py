@@ -14,11 +14,11 @@ import os
 import sys
 
 SUBCOMMANDS = {
-    "demo": "hapjax._cli_demo",
-    "reproduce": "hapjax._cli_reproduce",
-    "track": "hapjax._cli_track",
-    "map": "hapjax._cli_map",
-    "optimize": "hapjax._cli_optimize",
+    "demo": "hapjax.cli._demo",
+    "reproduce": "hapjax.cli._reproduce",
+    "track": "hapjax.cli._track",
+    "map": "hapjax.cli._map",
+    "optimize": "hapjax.cli._optimize",
 }
 
 

@@ -18,7 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _kernel, _kinematics
+from ..estimator import _kernel
+
+from ..mechanisms import _rods as _kinematics
 
 #: Base-point angles of the default geometry, degrees from +x towards +y, rods 2..6.
 DEFAULT_BASE_ANGLES_DEG = (120.0, 240.0, 300.0, 0.0, 60.0)

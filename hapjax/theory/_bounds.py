@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import is_concrete
+from .._checks import is_concrete
 
 
 def _nominal(geometry, nominal):

@@ -97,9 +97,9 @@ def run(args) -> int:
 
     import hapjax as hj
 
-    from . import _geometry_opt as go
-    from . import _objectives as obj
-    from . import _placement as pl
+    from ..design import _geometry_opt as go
+    from ..design import _objectives as obj
+    from ..design import _placement as pl
 
     if args.held_out_factor < 5:
         raise ValueError(f"--held-out-factor must be at least 5, got {args.held_out_factor}")
@@ -125,9 +125,9 @@ def run(args) -> int:
 def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
     import numpy as np
 
-    from . import _design as de
-    from . import _placement as pl
-    from . import _plot_design as plot
+    from ..design import _design as de
+    from ..design import _placement as pl
+    from ..plots import _plot_design as plot
 
     t0 = time.perf_counter()
     samples = pl.TrainingSamples(args.n_base, args.n_selection, args.n_pool, args.n_hard, args.rounds)
@@ -202,9 +202,9 @@ def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
 
 
 def _run_geometry(args, jax, hj, geometry, workspace, smooth) -> int:
-    from . import _design as de
-    from . import _geometry_opt as go
-    from . import _plot_design as plot
+    from ..design import _design as de
+    from ..design import _geometry_opt as go
+    from ..plots import _plot_design as plot
 
     t0 = time.perf_counter()
     c = go.GeometryConstraints(mode=args.mode, radius_max=args.radius_max, z_range=tuple(args.z_range),

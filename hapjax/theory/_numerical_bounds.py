@@ -24,9 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _bounds
-from ._checks import is_concrete
-from ._pose import sample_ball, theorem_distance
+from ..theory import _bounds
+from .._checks import is_concrete
+from ..mechanisms._workspace import sample_ball, theorem_distance
 
 #: Cells evaluated per jitted batch of the certified covering.
 CHUNK = 8192

@@ -3,7 +3,7 @@
 A nominal is parametrised by its normalised workspace coordinates ``u (5,)``: centre
 ``m = c + h u_{0:3}`` (mm) and direction angles ``φ, θ = mid + half u_{3:5}`` (degrees), so
 that ``|p0 - q0| = L`` holds by construction (:func:`hapjax.pose_from_centre`). The optimiser
-(Adam, :mod:`optax`) minimises a smooth worst case (:mod:`hapjax._objectives`) of the
+(Adam, :mod:`optax`) minimises a smooth worst case (:mod:`hapjax.design._objectives`) of the
 per-pose value (``σ(E)`` by default). During training a pose is assigned *pessimistically*
 to its nearest nominals: its value is ``max_j σ_j - (r_j - r_min) / τ`` over the few nominals
 nearest in the Theorem's metric ``r_j = max(|p - p0_j|, |q - q0_j|)``, an upper bound of the
@@ -30,9 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _objectives as obj
-from ._kinematics import safe_norm
-from ._pose import WORKSPACE_AXES, Workspace, poses_from_coordinates, sample_workspace, workspace_coordinates
+from ..design import _objectives as obj
+from ..mechanisms._rods import safe_norm
+from ..mechanisms._workspace import WORKSPACE_AXES, Workspace, poses_from_coordinates, sample_workspace, workspace_coordinates
 
 #: Per-pose values a placement can minimise the smooth worst case of.
 OBJECTIVES = ("sigma", "rho")

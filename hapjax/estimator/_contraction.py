@@ -5,7 +5,7 @@ track ``|e_k| = |x̂_k - x|``. A per-step ratio ``ρ_k = |e_{k+1}| / |e_k|`` is 
 while ``|e_k|`` is above the round-off floor ``1e3 · eps · max|x|`` (about 1e-10 mm in
 float64, 5e-2 mm in float32): below it the ratio measures round-off, not the estimator.
 The metrics are computed inside the iteration loop (nothing per-step is stored), in the
-structure-of-arrays layout of :mod:`hapjax._kernel`, elementwise per sample.
+structure-of-arrays layout of :mod:`hapjax.estimator._kernel`, elementwise per sample.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from . import _kernel
+from ..estimator import _kernel
 
 #: The round-off floor is ``FLOOR_FACTOR * eps * max|x|``.
 FLOOR_FACTOR = 1e3

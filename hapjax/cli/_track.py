@@ -32,8 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from . import _plot_theory, _reproduce, _tracking
-    from ._geometry import default_geometry, load_geometry
+    from ..plots import _plot_theory
+    from ..theory import _reproduce
+    from ..theory import _tracking
+    from ..mechanisms._stylus import default_geometry, load_geometry
 
     t0 = time.perf_counter()
     geometry = load_geometry(args.geometry) if args.geometry else default_geometry()

@@ -12,8 +12,8 @@ import os
 
 import numpy as np
 
-from ._plots import pyplot
-from ._pose import WORKSPACE_AXES, WORKSPACE_UNITS
+from ..plots._plots import pyplot
+from ..mechanisms._workspace import WORKSPACE_AXES, WORKSPACE_UNITS
 
 #: (file stem, statistic, title, log colour scale)
 PANELS = (
@@ -34,7 +34,7 @@ def write_heatmaps(stats: dict, edges: list, axes: tuple, outdir: str, subtitle:
     """Write the PNGs of :data:`PANELS` for a 1- or 2-axis map into ``outdir``.
 
     Args:
-        stats: per-cell statistics (:func:`hapjax._aggregate.statistics`), cells flattened
+        stats: per-cell statistics (:func:`hapjax.maps._aggregate.statistics`), cells flattened
             with the last axis fastest.
         edges: one edge array per axis.
         axes: the axis names.

@@ -18,10 +18,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _bounds, _numerical_bounds
-from ._contraction import measure_contraction
-from ._geometry import default_geometry, geometry_to_dict, validate_geometry
-from ._pose import random_directions, sample_ball
+from ..theory import _bounds
+
+from ..theory import _numerical_bounds
+from ..estimator._contraction import measure_contraction
+from ..mechanisms._stylus import default_geometry, geometry_to_dict, validate_geometry
+from ..mechanisms._workspace import random_directions, sample_ball
 
 #: Radii of the table and the figure, mm (MATH.md §5 uses r = 6 as its example).
 DEFAULT_RADII_MM = (0.5, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 15.0, 20.0, 30.0, 40.0)
@@ -280,7 +282,7 @@ def format_table(result: dict) -> str:
 
 def plot_figure5(result: dict, path: str) -> bool:
     """Figure 5: rates against ``r``. Returns ``False`` (and writes nothing) without matplotlib."""
-    from . import _plot_theory
+    from ..plots import _plot_theory
 
     return _plot_theory.plot_rates(result, path)
 

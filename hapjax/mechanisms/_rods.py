@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._checks import as_poses
+from .._checks import as_poses
 
 
 def safe_norm(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:

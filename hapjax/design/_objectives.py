@@ -18,10 +18,10 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from . import _bounds
-from ._contraction import roundoff_floor
-from ._kinematics import safe_norm
-from ._pose import nearest_nominal
+from ..theory import _bounds
+from ..estimator._contraction import roundoff_floor
+from ..mechanisms._rods import safe_norm
+from ..mechanisms._workspace import nearest_nominal
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,7 +118,7 @@ def unrolled_contraction(geometry, nominals, x, e0, iters: int = 4) -> jax.Array
     estimator ``x̂_{k+1} = x̂_k + J0^{-1} (l(x) - l(x̂_k))`` (α = 1, eq. 2) unrolled ``iters``
     times so that it differentiates; ``e0 (n, k, 6)`` are ``k`` initial errors per pose (mm,
     held fixed) and the worst over them is returned. Steps with ``|e_k|`` under the round-off
-    floor ``1e3 eps max|x|`` are not counted (ratio 0), as in :mod:`hapjax._contraction`.
+    floor ``1e3 eps max|x|`` are not counted (ratio 0), as in :mod:`hapjax.estimator._contraction`.
     """
     jinv = jnp.linalg.inv(geometry.jacobian(nominals))
     idx, _ = nearest_nominal(jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals))

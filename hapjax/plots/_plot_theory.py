@@ -3,7 +3,7 @@ time). matplotlib is optional: without it the functions return ``False`` and dra
 
 from __future__ import annotations
 
-from ._plots import pyplot as _pyplot
+from ..plots._plots import pyplot as _pyplot
 
 
 def _title_geometry(result: dict) -> str:

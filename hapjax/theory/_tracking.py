@@ -21,11 +21,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _bounds, _numerical_bounds
-from ._contraction import roundoff_floor
-from ._geometry import pose_from_centre, validate_geometry
-from ._pose import theorem_distance
-from ._reproduce import is_default_geometry
+from ..theory import _bounds
+
+from ..theory import _numerical_bounds
+from ..estimator._contraction import roundoff_floor
+from ..mechanisms._stylus import pose_from_centre, validate_geometry
+from ..mechanisms._workspace import theorem_distance
+from ..theory._reproduce import is_default_geometry
 
 
 @dataclasses.dataclass(frozen=True)

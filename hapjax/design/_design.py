@@ -18,10 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _contraction
-from . import _objectives as obj
-from . import _placement as pl
-from ._pose import Workspace, nearest_nominal, sample_workspace
+from ..estimator import _contraction
+from ..design import _objectives as obj
+from ..design import _placement as pl
+from ..mechanisms._workspace import Workspace, nearest_nominal, sample_workspace
 
 #: The paper's design values (MATH.md §5): contraction target, error size d = 2 v T (mm),
 #: rod speed times sensor interval v T (mm).
@@ -85,7 +85,7 @@ def evaluate_nominals(
     """Held-out figures of a nominal set ``(M, 6)`` on poses ``x (n, 6)``.
 
     Each pose uses its nearest nominal (Theorem metric). ``σ(E)`` is exact (SVD). ``ρ̂`` is the
-    measured contraction of :func:`hapjax._contraction.contraction_soa` (α = 1, ``iters``
+    measured contraction of :func:`hapjax.estimator._contraction.contraction_soa` (α = 1, ``iters``
     iterations) from initial errors of size ``d`` mm: the worst linear direction and
     ``random_directions`` random ones from ``key``, the worst of them per pose. A non-finite
     ``ρ̂`` (divergence) counts as ``inf``: worst becomes ``inf`` and the pose fails the target.
@@ -150,7 +150,7 @@ def _balanced(shape, max_factor: int) -> bool:
 def baseline_candidates(key, geometry, workspace: Workspace, x_train, count: int, *, grids: bool = True,
                         max_grid_factor: int | None = None) -> dict:
     """``{label: (count, 6)}``: the workspace centre (``count == 1``), every product grid of
-    ``count`` points (:func:`hapjax._placement.grid_shapes`; with ``max_grid_factor``, only the
+    ``count`` points (:func:`hapjax.design._placement.grid_shapes`; with ``max_grid_factor``, only the
     balanced ones, see :func:`_balanced`) and k-means of ``x_train``."""
     L = geometry.stylus_length
     dtype = x_train.dtype
@@ -172,7 +172,7 @@ def place_nominals(
     max_grid_factor: int | None = None, progress=None,
 ) -> Placement:
     """Place ``count`` nominals: score the baselines on the selection set
-    (:func:`hapjax._placement.selection_score`), start the optimiser from the ``starts``
+    (:func:`hapjax.design._placement.selection_score`), start the optimiser from the ``starts``
     baselines with the lowest upper tail there (mean of the top 1 % of ``σ(E)``), and return
     the lowest-scoring of every run's best iterate *and every baseline*, so the result is
     never worse than the best baseline on the selection set (a tie keeps the baseline).

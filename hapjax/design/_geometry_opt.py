@@ -31,10 +31,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _objectives as obj
-from ._geometry import Geometry, validate_geometry
-from ._placement import nominals_from_params, params_from_nominals
-from ._pose import Workspace, poses_from_coordinates, sample_workspace
+from ..design import _objectives as obj
+from ..mechanisms._stylus import Geometry, validate_geometry
+from ..design._placement import nominals_from_params, params_from_nominals
+from ..mechanisms._workspace import Workspace, poses_from_coordinates, sample_workspace
 
 MODES = ("plane", "ring", "free")
 OBJECTIVES = ("sigma", "rho", "rstar", "conditioning")

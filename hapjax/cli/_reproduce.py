@@ -32,8 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from . import _reproduce
-    from ._geometry import load_geometry
+    from ..theory import _reproduce
+    from ..mechanisms._stylus import load_geometry
 
     t0 = time.perf_counter()
     geometry = load_geometry(args.geometry) if args.geometry else None

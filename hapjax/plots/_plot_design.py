@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 
-from ._plots import pyplot
+from ..plots._plots import pyplot
 
 
 def _pyplot():

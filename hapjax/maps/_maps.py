@@ -9,9 +9,9 @@ errors per pose (+1 for the worst linear direction). Sample ``s`` belongs to pos
   ``(global index, stream · 2^16 + word block)`` (:func:`_words`), so no key is split per
   sample and a sample's numbers do not depend on the chunk or device that draws it;
 - the per-sample arithmetic is elementwise in the structure-of-arrays layout of
-  :mod:`hapjax._kernel` (including the worst direction, by an elementwise power iteration
+  :mod:`hapjax.estimator._kernel` (including the worst direction, by an elementwise power iteration
   instead of a batched SVD), computed in blocks of a fixed size;
-- the per-cell aggregates (:mod:`hapjax._aggregate`) are integer sums and maxima.
+- the per-cell aggregates (:mod:`hapjax.maps._aggregate`) are integer sums and maxima.
 
 Hence the aggregates are bit-identical whatever the chunk size and device count. A chunk
 is one jitted ``shard_map`` over every device of ``jax.devices()`` (several CPU devices, a
@@ -34,11 +34,13 @@ from jax.extend.random import threefry2x32_p
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from . import _aggregate as agg_
-from . import _bounds, _contraction, _kernel
-from ._geometry import Geometry, validate_geometry
-from ._pose import WORKSPACE_AXES, Workspace
-from ._status import Status
+from ..maps import _aggregate as agg_
+from ..theory import _bounds
+from ..estimator import _contraction
+from ..estimator import _kernel
+from ..mechanisms._stylus import Geometry, validate_geometry
+from ..mechanisms._workspace import WORKSPACE_AXES, Workspace
+from ..estimator._status import Status
 
 #: Samples per block (rounded to whole poses): the unit of per-sample work.
 BLOCK_SAMPLES = 16384
@@ -406,7 +408,7 @@ def worst_direction_soa(base, jinv, x, d, squarings: int = 5) -> jax.Array:
 
 
 def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol) -> _contraction.Contraction:
-    """The metrics of :func:`hapjax._contraction.contraction_soa` (MATH.md §7), same
+    """The metrics of :func:`hapjax.estimator._contraction.contraction_soa` (MATH.md §7), same
     definitions and round-off floor, for one block ``(6, n)`` without re-blocking, at the
     cost of the raw estimator: the geometric mean accumulates the product of the counted
     ratios (rescaled by ``2^500`` when it gets small, counted in an integer) and takes one
@@ -586,7 +588,7 @@ def cell_index(prob: _Problem, coords) -> jax.Array:
 
 def block_contributions(prob: _Problem, s: dict):
     """``(cell, rho_bin, isum_cols, fmax_cols)`` of per-sample metrics for
-    :func:`hapjax._aggregate.update`; invalid samples go to the dropped cell."""
+    :func:`hapjax.maps._aggregate.update`; invalid samples go to the dropped cell."""
     cell = jnp.where(s["valid"], cell_index(prob, s["coords"]), prob.cells)
     one = lambda b: b.astype(jnp.int64)  # noqa: E731
     cols = [jnp.ones(cell.shape, jnp.int64)]
@@ -748,7 +750,7 @@ def prepare(
 def run_map(spec: MapSpec, geometry: Geometry, nominals=None, *, chunk_size: int = 2**20, block_samples_: int = BLOCK_SAMPLES,
             devices=None) -> dict[str, np.ndarray]:
     """Compute a whole map in memory and return its per-cell statistics
-    (:func:`hapjax._aggregate.statistics`) with ``edges`` (a list per map axis)."""
+    (:func:`hapjax.maps._aggregate.statistics`) with ``edges`` (a list per map axis)."""
     run = prepare(spec, geometry, nominals, chunk_size=chunk_size, block_samples_=block_samples_, devices=devices)
     for first in range(0, spec.n_poses, run.chunk_poses):
         run.run_chunk(first)

@@ -31,7 +31,7 @@ def _initial_errors(key, indices, d, dtype):
     """``(n, 6)`` vectors of length ``d``; row ``i`` depends only on ``(key, indices[i])``."""
     import jax
 
-    from ._pose import random_directions
+    from ..mechanisms._workspace import random_directions
 
     return jax.vmap(lambda i: random_directions(jax.random.fold_in(key, i), (), d, dtype))(indices)
 
@@ -42,10 +42,10 @@ def run(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from . import _pose
-    from ._geometry import default_geometry
-    from ._solvers import fk_closed_form, fk_fixed_jacobian, fk_newton
-    from ._status import status_counts
+    from ..mechanisms import _workspace as _pose
+    from ..mechanisms._stylus import default_geometry
+    from ..estimator._solvers import fk_closed_form, fk_fixed_jacobian, fk_newton
+    from ..estimator._status import status_counts
 
     if args.poses < 1:
         raise ValueError(f"--poses must be positive, got {args.poses}")

@@ -1,0 +1,225 @@
+"""The mechanism protocol: what every parallel mechanism supplies to hapjax.
+
+A mechanism is a frozen dataclass registered as a pytree (its float leaves differentiable),
+subclassing :class:`Mechanism`. The estimator sees it only through its actuator rows
+:meth:`Mechanism.lengths_soa` and its Jacobian at a nominal pose; the bounds through its
+Jacobian, metric and Lipschitz data; the maps through its workspace chart and metric ball.
+See ``docs/mechanisms.md`` for the contract and ``docs/theory.md`` for the metric.
+
+Conventions:
+
+- a pose is an ``(..., n)`` array in the mechanism's chart (``pose_names``, ``pose_units``);
+  a step ``dx`` is applied additively, ``x + dx``;
+- actuator coordinates ``q(x)`` are ``(..., n)`` (rod lengths in mm, motor angles in rad);
+- the Theorem's metric is the largest displacement (mm) of the moving body's attachment
+  points, :meth:`Mechanism.distance`;
+- every per-sample function is elementwise over the batch (no matrix products across the
+  batch axis), so that a sample's result does not depend on the batch it is computed in.
+
+A new mechanism is one module: a subclass with the class attributes below, ``lengths``,
+``attachment_points``, ``validate``, ``to_dict``/``from_dict`` and a ``default``, registered
+with :func:`register`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+#: name -> mechanism class, filled by :func:`register`.
+REGISTRY: dict[str, type] = {}
+
+
+def register(cls):
+    """Class decorator: make ``cls`` loadable by its ``name`` (JSON ``"mechanism"`` field)."""
+    REGISTRY[cls.name] = cls
+    return cls
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    """A box workspace in a mechanism's map coordinates.
+
+    Attributes:
+        lower: lower corner, one entry per coordinate of ``Mechanism.workspace_axes``.
+        upper: upper corner, same units (``Mechanism.workspace_units``).
+    """
+
+    lower: tuple
+    upper: tuple
+
+    def __post_init__(self):
+        lo, hi = np.asarray(self.lower, np.float64), np.asarray(self.upper, np.float64)
+        if lo.ndim != 1 or lo.shape != hi.shape or lo.size == 0:
+            raise ValueError(f"Box.lower and Box.upper must be 1-D of one length, got {self.lower!r}, {self.upper!r}")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError(f"Box corners must be finite, got {self.lower!r}, {self.upper!r}")
+        if np.any(lo > hi):
+            i = int(np.argmax(lo > hi))
+            raise ValueError(f"Box coordinate {i} has lower {lo[i]} > upper {hi[i]}")
+        object.__setattr__(self, "lower", tuple(float(v) for v in lo))
+        object.__setattr__(self, "upper", tuple(float(v) for v in hi))
+
+    @property
+    def lo(self) -> np.ndarray:
+        return np.asarray(self.lower, np.float64)
+
+    @property
+    def hi(self) -> np.ndarray:
+        return np.asarray(self.upper, np.float64)
+
+
+class Mechanism:
+    """Base class of the mechanisms (see the module docstring for the contract).
+
+    Class attributes a subclass sets:
+        name: JSON ``"mechanism"`` value.
+        pose_names, pose_units: the chart's coordinates.
+        actuator_names, actuator_units: the actuator coordinates ``q``.
+        workspace_axes, workspace_units: the map coordinates (:meth:`coordinates`).
+        design_parameters: the float fields that geometry optimisation may move.
+        has_closed_form: whether :meth:`closed_form` is implemented.
+    """
+
+    name: ClassVar[str] = "mechanism"
+    pose_names: ClassVar[tuple] = ()
+    pose_units: ClassVar[tuple] = ()
+    actuator_names: ClassVar[tuple] = ()
+    actuator_units: ClassVar[tuple] = ()
+    workspace_axes: ClassVar[tuple] = ()
+    workspace_units: ClassVar[tuple] = ()
+    design_parameters: ClassVar[tuple] = ()
+    has_closed_form: ClassVar[bool] = False
+
+    # --- the chart ---------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        """Degrees of freedom: pose and actuator width."""
+        return len(self.pose_names)
+
+    # --- inverse kinematics --------------------------------------------------------------
+    def lengths(self, x: jax.Array) -> jax.Array:
+        """Actuator coordinates ``q(x)``, ``(..., n) -> (..., n)``."""
+        raise NotImplementedError
+
+    def jacobian(self, x: jax.Array) -> jax.Array:
+        """``∂q/∂x``, ``(..., n) -> (..., n, n)``; by default forward-mode autodiff."""
+        x = jnp.asarray(x)
+        f = jax.jacfwd(self.lengths)
+        for _ in range(x.ndim - 1):
+            f = jax.vmap(f)
+        return f(x)
+
+    def lengths_soa(self, x: jax.Array) -> list[jax.Array]:
+        """``q`` of structure-of-arrays poses ``(n, B)``: a list of ``n`` rows ``(B,)``.
+        The fast kernel's only access to the mechanism; override with per-row formulas."""
+        q = self.lengths(jnp.moveaxis(x, 0, -1))
+        return [q[..., i] for i in range(self.n)]
+
+    def astype(self, dtype):
+        """The same mechanism with every leaf cast to ``dtype``."""
+        return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), self)
+
+    # --- the Theorem's metric --------------------------------------------------------------
+    def attachment_points(self, x: jax.Array) -> jax.Array:
+        """``(..., k, 3)`` mm: the moving body's attachment points at poses ``x``."""
+        raise NotImplementedError
+
+    def distance(self, x, y) -> jax.Array:
+        """``max_i |P_i(x) - P_i(y)|``, mm, ``(...)``: the metric of the Theorem."""
+        d = self.attachment_points(x) - self.attachment_points(y)
+        return jnp.sqrt(jnp.max(jnp.sum(d * d, axis=-1), axis=-1))
+
+    def metric_scale(self, x0, direction) -> jax.Array:
+        """``s`` with ``distance(x0 + s u, x0) ≈ 1`` mm to first order along ``u = direction``
+        (``(..., n)``), from the attachment points' directional derivative."""
+        _, dp = jax.jvp(self.attachment_points, (x0,), (direction,))
+        return 1.0 / jnp.sqrt(jnp.max(jnp.sum(dp * dp, axis=-1), axis=-1))
+
+    def on_sphere(self, x0, direction, r, steps: int = 40) -> jax.Array:
+        """The pose ``x0 + s u`` at metric distance ``r`` from ``x0`` along the chart direction
+        ``u``: ``s`` by bisection (``steps`` halvings) on ``[0, 4 s_1]``, ``s_1`` the linear
+        estimate. Elementwise over ``(..., n)``; a ray that stays inside gets ``4 s_1``."""
+        x0, direction = jnp.asarray(x0), jnp.asarray(direction)
+        r = jnp.asarray(r, direction.dtype)
+        s1 = r * self.metric_scale(x0, direction)
+        lo, hi = jnp.zeros_like(s1), 4.0 * s1
+
+        def body(_, bounds):
+            lo, hi = bounds
+            mid = 0.5 * (lo + hi)
+            inside = self.distance(x0 + mid[..., None] * direction, x0) <= r
+            return jnp.where(inside, mid, lo), jnp.where(inside, hi, mid)
+
+        lo, _ = jax.lax.fori_loop(0, steps, body, (lo, hi))
+        return x0 + lo[..., None] * direction
+
+    def ball_from_normals(self, x0, normals, uniform, r) -> jax.Array:
+        """Poses in the metric ball of radius ``r`` about ``x0`` from standard normals
+        ``(..., n)`` (the chart direction) and uniforms ``(...)`` in ``[0, 1)`` (the radius
+        fraction ``u^(1/n)`` along the ray to the sphere). Star-shaped: it covers the ball
+        (every point of it is reachable), which is what the sampled bounds need."""
+        sphere = self.on_sphere(x0, normals, r)
+        frac = jnp.asarray(uniform) ** (1.0 / self.n)
+        return x0 + frac[..., None] * (sphere - x0)
+
+    # --- workspace ---------------------------------------------------------------------------
+    def coordinates(self, x: jax.Array) -> jax.Array:
+        """Map coordinates (``workspace_axes``) of poses ``(..., n)``; default: the chart."""
+        return jnp.asarray(x)
+
+    def poses_from_coordinates(self, c: jax.Array) -> jax.Array:
+        """Inverse of :meth:`coordinates`."""
+        return jnp.asarray(c)
+
+    def default_workspace(self) -> Box:
+        """A box of map coordinates centred on the nominal pose."""
+        raise NotImplementedError
+
+    # --- validation and JSON ------------------------------------------------------------------
+    def validate(self):
+        """Return ``self`` or raise ``ValueError`` naming the problem (skipped when traced)."""
+        return self
+
+    def to_dict(self) -> dict:
+        raise NotImplementedError
+
+    @classmethod
+    def from_dict(cls, data: dict, *, validate: bool = True):
+        raise NotImplementedError
+
+    # --- optional ------------------------------------------------------------------------------
+    def closed_form(self, q, reference):
+        """Exact forward kinematics ``(x, ok, degenerate)``, where the mechanism has one."""
+        raise ValueError(f"the {self.name} mechanism has no closed-form forward kinematics; use fk_newton")
+
+    def feasible(self, q, reference) -> jax.Array:
+        """Whether actuator coordinates ``q`` ``(..., n)`` are reachable; by default those that
+        are finite (and, for mechanisms with a closed form, that it finds real roots)."""
+        if self.has_closed_form:
+            _, ok, deg = self.closed_form(q, reference)
+            return ok | deg
+        return jnp.all(jnp.isfinite(q), axis=-1)
+
+    def jacobian_lipschitz(self, x0, radius) -> float:
+        """``H`` with ``‖J(x) - J(y)‖₂ ≤ H · distance(x, y)`` for ``x, y`` in the metric ball
+        of ``radius`` about ``x0`` (per mm); used by the certified covering."""
+        raise NotImplementedError
+
+
+def is_mechanism(obj) -> bool:
+    return isinstance(obj, Mechanism)
+
+
+def check_mechanism(obj, what: str = "geometry"):
+    """``ValueError`` unless ``obj`` is a hapjax mechanism; returns it validated."""
+    if not isinstance(obj, Mechanism):
+        raise ValueError(
+            f"{what} must be a hapjax mechanism (hj.default_geometry(), hj.load_geometry(path)), "
+            f"got {type(obj).__name__}"
+        )
+    return obj.validate()
