@@ -4,22 +4,27 @@ Analysis should run in float64: ``jax.config.update("jax_enable_x64", True)`` be
 (the command line does this). Units are millimetres, radians and seconds.
 """
 
+from .mechanisms._base import Box as Box
+from .mechanisms._base import Mechanism as Mechanism
+from .mechanisms._io import actuator_jacobian as actuator_jacobian
+from .mechanisms._io import default_geometry as default_geometry
+from .mechanisms._io import geometry_from_dict as geometry_from_dict
+from .mechanisms._io import geometry_to_dict as geometry_to_dict
+from .mechanisms._io import inverse_kinematics as inverse_kinematics
+from .mechanisms._io import load_geometry as load_geometry
+from .mechanisms._io import mechanism_names as mechanism_names
+from .mechanisms._io import rod_jacobian as rod_jacobian
+from .mechanisms._io import rod_lengths as rod_lengths
+from .mechanisms._io import save_geometry as save_geometry
 from .mechanisms._stylus import Geometry as Geometry
 from .mechanisms._stylus import centre_direction as centre_direction
-from .mechanisms._stylus import default_geometry as default_geometry
-from .mechanisms._stylus import geometry_from_dict as geometry_from_dict
-from .mechanisms._stylus import geometry_to_dict as geometry_to_dict
 from .mechanisms._stylus import hexagonal_geometry as hexagonal_geometry
-from .mechanisms._stylus import load_geometry as load_geometry
 from .mechanisms._stylus import nominal_pose as nominal_pose
 from .mechanisms._stylus import pose_from_centre as pose_from_centre
-from .mechanisms._stylus import save_geometry as save_geometry
 from .mechanisms._stylus import validate_geometry as validate_geometry
 from .estimator._contraction import Contraction as Contraction
 from .estimator._contraction import measure_contraction as measure_contraction
 from .estimator._contraction import roundoff_floor as roundoff_floor
-from .mechanisms._rods import rod_jacobian as rod_jacobian
-from .mechanisms._rods import rod_lengths as rod_lengths
 from .mechanisms._workspace import Workspace as Workspace
 from .mechanisms._workspace import default_workspace as default_workspace
 from .mechanisms._workspace import grid_workspace as grid_workspace

@@ -6,12 +6,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._strict import real_array
+
 FLOAT_DTYPES = (jnp.float32, jnp.float64)
 
 
-def float_dtype(*arrays) -> np.dtype:
-    """The floating dtype that results follow: that of the first array, ints promoted."""
-    dtype = jnp.result_type(arrays[0])
+def float_dtype(*arrays, name: str = "input") -> np.dtype:
+    """The floating dtype that results follow: that of the first array, ints promoted.
+    Python sequences are arrays; complex and boolean input is a ``ValueError``."""
+    dtype = jnp.result_type(real_array(name, arrays[0]))
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
     if dtype not in FLOAT_DTYPES:
@@ -21,6 +24,7 @@ def float_dtype(*arrays) -> np.dtype:
 
 def as_poses(name: str, x, dtype=None, width: int = 6) -> jax.Array:
     """``x`` as a ``(..., width)`` floating array, or a ``ValueError`` naming ``name``."""
+    x = real_array(name, x)
     if dtype is None:
         dtype = float_dtype(x)
     try:

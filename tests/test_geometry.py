@@ -32,7 +32,8 @@ def test_json_round_trip(geometry, tmp_path):
     path = tmp_path / "g.json"
     hj.save_geometry(geometry, path)
     data = json.loads(path.read_text())
-    assert set(data) == {"base_points_mm", "stylus_length_mm", "nominal_pose_mm"}
+    assert set(data) == {"mechanism", "base_points_mm", "stylus_length_mm", "nominal_pose_mm"}
+    assert data["mechanism"] == "stylus"
     g2 = hj.load_geometry(path)
     for a, b in zip(jax.tree_util.tree_leaves(geometry), jax.tree_util.tree_leaves(g2)):
         np.testing.assert_array_equal(a, b)
@@ -89,3 +90,85 @@ def test_centre_direction_round_trip():
     np.testing.assert_allclose(m2, m, atol=1e-12)
     np.testing.assert_allclose(az2, az, atol=1e-12)
     np.testing.assert_allclose(el2, el, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"stylus_lenght_mm": 145.0}, "unknown key 'stylus_lenght_mm'.*did you mean 'stylus_length_mm'"),
+        ({"colour": "red"}, "unknown key 'colour'"),
+        ({"stylus_length_mm": "145"}, "stylus_length_mm must hold JSON numbers, got '145'"),
+        ({"stylus_length_mm": True}, "stylus_length_mm must hold JSON numbers, got True"),
+        ({"stylus_length_mm": None}, "stylus_length_mm must hold JSON numbers, got None"),
+        ({"base_points_mm": [[1e308, 0, 0]] + [[0, 400, 0], [-400, 0, 0], [0, -400, 0], [300, 300, 0]]}, "within"),
+        ({"mechanism": "stylus2"}, "expected mechanism 'stylus'|unknown mechanism"),
+    ],
+)
+def test_geometry_json_is_strict(changes, message):
+    with pytest.raises(ValueError, match=message):
+        hj.geometry_from_dict(_bad(**changes))
+
+
+def test_file_without_mechanism_field_is_a_stylus(tmp_path, geometry):
+    d = hj.geometry_to_dict(geometry)
+    del d["mechanism"]
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(d))
+    g = hj.load_geometry(path)
+    assert isinstance(g, hj.Geometry)
+    np.testing.assert_array_equal(g.base_points, geometry.base_points)
+
+
+def test_unreadable_geometry_paths_are_value_errors(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        hj.load_geometry(tmp_path / "missing.json")
+    with pytest.raises(ValueError, match="directory"):
+        hj.load_geometry(tmp_path)
+    (tmp_path / "list.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="JSON object"):
+        hj.load_geometry(tmp_path / "list.json")
+
+
+def test_stylus_protocol(geometry):
+    """The stylus through the mechanism protocol: chart, metric, workspace coordinates."""
+    assert geometry.n == 6 and geometry.name == "stylus"
+    rng = np.random.default_rng(1)
+    x = np.asarray(geometry.nominal) + rng.normal(0, 5, (50, 6))
+    y = np.asarray(geometry.nominal) + rng.normal(0, 5, (50, 6))
+    want = np.maximum(np.linalg.norm(x[:, :3] - y[:, :3], axis=-1), np.linalg.norm(x[:, 3:] - y[:, 3:], axis=-1))
+    np.testing.assert_allclose(geometry.distance(x, y), want, rtol=1e-14)
+    np.testing.assert_allclose(hj.theorem_distance(x, y), want, rtol=1e-14)
+    on = hj.pose_from_centre(rng.uniform(-30, 30, (50, 3)) + [0, 0, 400], rng.uniform(-1, 1, 50), rng.uniform(-1, 1, 50), 145.0)
+    c = geometry.coordinates(on)
+    np.testing.assert_allclose(geometry.poses_from_coordinates(c), on, atol=1e-11)
+    np.testing.assert_allclose(c, hj.workspace_coordinates(on), atol=1e-12)
+    ws = geometry.default_workspace()
+    assert ws == hj.default_workspace()  # the default geometry's box is the documented one
+    moved = hj.hexagonal_geometry(nominal_centre=(10.0, -5.0, 380.0), nominal_azimuth_deg=12.0)
+    ws = moved.default_workspace()
+    np.testing.assert_allclose(ws.centre, (10.0, -5.0, 380.0), atol=1e-12)
+    np.testing.assert_allclose(ws.azimuth_deg, (-18.0, 42.0), atol=1e-12)
+
+
+def test_inverse_kinematics_and_jacobian_take_sequences(geometry):
+    x = [-72.5, 0, 400, 72.5, 0, 400]
+    np.testing.assert_array_equal(hj.inverse_kinematics(geometry, x), hj.rod_lengths(geometry, np.asarray(x)))
+    J = hj.actuator_jacobian(geometry, x)
+    np.testing.assert_allclose(J, jax.jacfwd(geometry.lengths)(jnp.asarray(x, jnp.float64)), atol=1e-14)
+    for bad, message in [(np.asarray(x) + 0j, "complex"), (np.ones(6, bool), "boolean"), ([1, 2, 3], r"\(\.\.\., 6\)")]:
+        with pytest.raises(ValueError, match=message):
+            hj.inverse_kinematics(geometry, bad)
+    for bad in (None, {}, "stylus"):
+        with pytest.raises(ValueError, match="mechanism"):
+            hj.inverse_kinematics(bad, x)
+    with pytest.raises(ValueError, match="unknown mechanism 'stewart'"):
+        hj.default_geometry("stewart")
+
+
+def test_negative_lengths_are_infeasible(geometry):
+    l = hj.rod_lengths(geometry, geometry.nominal)
+    for solve in (lambda q: hj.fk_closed_form(geometry, q), lambda q: hj.fk_fixed_jacobian(geometry, q, geometry.nominal),
+                  lambda q: hj.fk_newton(geometry, q, geometry.nominal)):
+        assert int(solve(-l).status) == int(hj.Status.INFEASIBLE)
+        assert int(solve(l.at[2].set(0.0)).status) == int(hj.Status.INFEASIBLE)
+        assert int(solve(l).status) == int(hj.Status.OK)

@@ -14,7 +14,7 @@ import pytest
 
 import hapjax as hj
 from hapjax import Status
-from hapjax.mechanisms import _stylus_fk as _closed_form
+from hapjax.mechanisms import _stylus as _closed_form
 from hapjax.estimator import _kernel
 from hapjax.estimator import _solvers
 

@@ -43,7 +43,7 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from ..mechanisms import _workspace as _pose
-    from ..mechanisms._stylus import default_geometry
+    from ..mechanisms._io import default_geometry
     from ..estimator._solvers import fk_closed_form, fk_fixed_jacobian, fk_newton
     from ..estimator._status import status_counts
 

@@ -107,7 +107,7 @@ def _maybe_distributed() -> None:
 def _inputs(args):
     """Geometry, nominals, spec and whether the geometry is the reconstructed default."""
     from ..maps import _maps
-    from ..mechanisms._stylus import default_geometry, geometry_to_dict, load_geometry
+    from ..mechanisms._io import default_geometry, geometry_to_dict, load_geometry
     from ..mechanisms._workspace import Workspace
 
     default = default_geometry()
@@ -138,7 +138,7 @@ def _inputs(args):
 
 
 def _settings(g, nominals, spec) -> dict:
-    from ..mechanisms._stylus import geometry_to_dict
+    from ..mechanisms._io import geometry_to_dict
 
     noms = None if nominals is None else np.asarray(nominals).tolist()
     return {"spec": spec.to_dict(), "geometry": geometry_to_dict(g), "nominals": noms}

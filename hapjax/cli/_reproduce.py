@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from ..theory import _reproduce
-    from ..mechanisms._stylus import load_geometry
+    from ..mechanisms._io import load_geometry
 
     t0 = time.perf_counter()
     geometry = load_geometry(args.geometry) if args.geometry else None

@@ -35,7 +35,7 @@ def run(args) -> int:
     from ..plots import _plot_theory
     from ..theory import _reproduce
     from ..theory import _tracking
-    from ..mechanisms._stylus import default_geometry, load_geometry
+    from ..mechanisms._io import default_geometry, load_geometry
 
     t0 = time.perf_counter()
     geometry = load_geometry(args.geometry) if args.geometry else default_geometry()

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from ..theory import _bounds
 from ..estimator._contraction import roundoff_floor
-from ..mechanisms._rods import safe_norm
+from ..mechanisms._base import safe_norm
 from ..mechanisms._workspace import nearest_nominal
 
 

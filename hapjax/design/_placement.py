@@ -31,7 +31,7 @@ import numpy as np
 import optax
 
 from ..design import _objectives as obj
-from ..mechanisms._rods import safe_norm
+from ..mechanisms._base import safe_norm
 from ..mechanisms._workspace import WORKSPACE_AXES, Workspace, poses_from_coordinates, sample_workspace, workspace_coordinates
 
 #: Per-pose values a placement can minimise the smooth worst case of.

@@ -1,9 +1,10 @@
 """The fast batched fixed-Jacobian estimator shared by the solvers, the maps and the design.
 
-Layout: structure of arrays. A batch of ``n`` poses is a ``(6, n)`` array whose rows are
-``px, py, pz, qx, qy, qz``; lengths are ``(6, n)`` likewise. Every operation below is
-elementwise across the batch, written out per row (the 6x6 product ``J0^-1 r`` as 36
-scalar multiply-adds), so that
+Layout: structure of arrays. A batch of ``n`` poses of a mechanism with ``m`` degrees of
+freedom is an ``(m, n)`` array whose rows are the chart's coordinates (for the stylus
+``px, py, pz, qx, qy, qz``); actuator coordinates are ``(m, n)`` likewise. Every operation
+below is elementwise across the batch, written out per row (the ``m x m`` product
+``J0^-1 r`` as ``m^2`` scalar multiply-adds), so that
 
 - XLA fuses one iteration into a single loop over the batch, vectorised across samples;
 - a sample's arithmetic does not depend on the batch size or on where the batch is cut
@@ -13,8 +14,8 @@ The batch is processed in column blocks of :data:`BLOCK` samples (``lax.map``), 
 iterations of one block run in cache; the iterations are a ``fori_loop``, never unrolled
 (unrolling them inside ``lax.map`` makes XLA compile for minutes).
 
-:func:`fixed_jacobian_aos` is the same estimator for row-major ``(n, 6)`` arrays, as users
-pass them: each block of :data:`AOS_BLOCK` rows is transposed to six ``(B,)`` rows in
+:func:`fixed_jacobian_aos` is the same estimator for row-major ``(n, m)`` arrays, as users
+pass them: each block of :data:`AOS_BLOCK` rows is transposed to ``m`` ``(B,)`` rows in
 cache, iterated (the first step peeled off, as it yields the starting residual), and its
 per-sample epilogue (the solver's status) is computed there too, so the whole solve is one
 pass over memory. XLA:CPU runs each kernel of that loop on all cores of the device.
@@ -40,23 +41,12 @@ import numpy as np
 BLOCK = 16384
 
 
-def soa_lengths(base_points: jax.Array, x: jax.Array) -> list[jax.Array]:
-    """Rod lengths of the stylus mechanism for SoA poses: ``x (6, n) -> [6 rows of (n,)]``,
-    stylus first (:meth:`hapjax.Geometry.lengths_soa`; the kernel only ever calls that)."""
-    px, py, pz, qx, qy, qz = (x[i] for i in range(6))
-    c = base_points
-    rows = [jnp.sqrt((px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2)]
-    rows += [jnp.sqrt((px - c[i, 0]) ** 2 + (py - c[i, 1]) ** 2 + (pz - c[i, 2]) ** 2) for i in (0, 1)]
-    rows += [jnp.sqrt((qx - c[i, 0]) ** 2 + (qy - c[i, 1]) ** 2 + (qz - c[i, 2]) ** 2) for i in (2, 3, 4)]
-    return rows
-
-
 def soa_matvec(m: jax.Array, v: Sequence[jax.Array]) -> list[jax.Array]:
-    """``m @ v`` for SoA vectors, elementwise: ``m`` is ``(6, 6)`` or ``(6, 6, n)``."""
+    """``m @ v`` for SoA vectors, elementwise: ``m`` is ``(k, k)`` or ``(k, k, n)``."""
     out = []
-    for i in range(6):
+    for i in range(len(v)):
         acc = m[i, 0] * v[0]
-        for j in range(1, 6):
+        for j in range(1, len(v)):
             acc = acc + m[i, j] * v[j]
         out.append(acc)
     return out
@@ -65,21 +55,21 @@ def soa_matvec(m: jax.Array, v: Sequence[jax.Array]) -> list[jax.Array]:
 def soa_step(lengths_soa: Callable, lm, x, jinv, alpha) -> tuple[jax.Array, jax.Array]:
     """One estimator step ``x + α J0^-1 (l_m - l(x))`` (MATH.md eq. 2) on SoA arrays.
 
-    ``lengths_soa`` maps ``(6, n)`` poses to a list of 6 length rows (the mechanism's
-    inverse kinematics). Returns ``(x_next (6, n), max_i |l_m - l(x)|_i (n,))``: the
-    residual is that of the input ``x``.
+    ``lengths_soa`` maps ``(m, n)`` poses to a list of ``m`` actuator rows (the
+    mechanism's inverse kinematics). Returns ``(x_next (m, n), max_i |l_m - l(x)|_i (n,))``:
+    the residual is that of the input ``x``.
     """
     lx = lengths_soa(x)
-    r = [lm[j] - lx[j] for j in range(6)]
+    r = [lm[j] - lx[j] for j in range(len(lx))]
     dx = soa_matvec(jinv, r)
     res = jnp.max(jnp.abs(jnp.stack(r)), axis=0)
-    return jnp.stack([x[i] + alpha * dx[i] for i in range(6)]), res
+    return jnp.stack([x[i] + alpha * dx[i] for i in range(len(dx))]), res
 
 
 def soa_residual(lengths_soa: Callable, lm, x) -> jax.Array:
     """``max_i |l_m - l(x)|_i`` for SoA arrays, ``(n,)`` mm."""
     lx = lengths_soa(x)
-    return jnp.max(jnp.abs(jnp.stack([lm[j] - lx[j] for j in range(6)])), axis=0)
+    return jnp.max(jnp.abs(jnp.stack([lm[j] - lx[j] for j in range(len(lx))])), axis=0)
 
 
 def blocked(fn: Callable, *arrays: jax.Array, block: int = BLOCK):
@@ -113,14 +103,14 @@ def fixed_jacobian(lengths_soa: Callable, lm, x, jinv, alpha, iters: int, *, blo
 
     Args:
         lengths_soa: the mechanism's SoA inverse kinematics, see :func:`soa_step`.
-        lm: ``(6, n)`` measured lengths, mm.
-        x: ``(6, n)`` initial estimates, mm.
-        jinv: ``(6, 6)`` shared ``J0^-1`` or ``(6, 6, n)`` one per sample.
+        lm: ``(m, n)`` measured actuator coordinates.
+        x: ``(m, n)`` initial estimates.
+        jinv: ``(m, m)`` shared ``J0^-1`` or ``(m, m, n)`` one per sample.
         alpha: step size, scalar.
         iters: number of iterations (static).
 
     Returns:
-        ``(x_N (6, n), residual_0 (n,), residual_N (n,), all_finite (n,))``: the final
+        ``(x_N (m, n), residual_0 (n,), residual_N (n,), all_finite (n,))``: the final
         estimate, the length residual ``max_i |l_m - l(x)|_i`` at the start and at the end,
         and whether every iterate stayed finite.
     """
@@ -166,15 +156,15 @@ SMALL = 64
 
 
 def _rows_step(lengths_soa, lm, x, jinv, alpha):
-    """One step on rows (tuples of 6 ``(B,)`` arrays): ``(x_next, r = l_m - l(x))``."""
+    """One step on rows (tuples of ``m`` ``(B,)`` arrays): ``(x_next, r = l_m - l(x))``."""
     lx = lengths_soa(jnp.stack(x))
-    r = tuple(lm[j] - lx[j] for j in range(6))
+    r = tuple(lm[j] - lx[j] for j in range(len(lx)))
     if lm[0].shape[0] > SMALL:
         # Materialise r once: without the barrier XLA recomputes the six square roots for
         # every row of the product.
         r = jax.lax.optimization_barrier(r)
     dx = soa_matvec(jinv, r)
-    return tuple(x[i] + alpha * dx[i] for i in range(6)), r
+    return tuple(x[i] + alpha * dx[i] for i in range(len(dx))), r
 
 
 def _max_abs(r):
@@ -182,9 +172,10 @@ def _max_abs(r):
 
 
 def _solve_block(lengths_soa, lm_b, x_b, jinv, alpha, iters, epilogue):
-    """The iterations for one ``(B, 6)`` block, transposed to rows in cache."""
-    lm = tuple(lm_b[:, i] for i in range(6))
-    x = tuple(x_b[:, i] for i in range(6))
+    """The iterations for one ``(B, m)`` block, transposed to rows in cache."""
+    m = lm_b.shape[1]
+    lm = tuple(lm_b[:, i] for i in range(m))
+    x = tuple(x_b[:, i] for i in range(m))
     if iters == 0:
         xn = x
         res0 = resn = _max_abs(_rows_step(lengths_soa, lm, x, jinv, alpha)[1])
@@ -197,7 +188,7 @@ def _solve_block(lengths_soa, lm_b, x_b, jinv, alpha, iters, epilogue):
             step = lambda k, xs: jnp.stack(_rows_step(lengths_soa, lm, tuple(xs), jinv, alpha)[0])  # noqa: E731
             xn = tuple(jax.lax.fori_loop(1, iters, step, jnp.stack(x1)))
         lxn = lengths_soa(jnp.stack(xn))
-        resn = _max_abs([lm[j] - lxn[j] for j in range(6)])
+        resn = _max_abs([lm[j] - lxn[j] for j in range(m)])
     xn = jnp.stack(xn, axis=-1)
     # A non-finite coordinate stays non-finite (inf + finite is inf, inf - inf is NaN, NaN
     # stays NaN), so a finite x_N means that every iterate was finite.
@@ -206,7 +197,7 @@ def _solve_block(lengths_soa, lm_b, x_b, jinv, alpha, iters, epilogue):
 
 
 def fixed_jacobian_aos(lengths_soa, lm, x, jinv, alpha, iters: int, epilogue=None, *, block: int = AOS_BLOCK):
-    """:func:`fixed_jacobian` for row-major ``(n, 6)`` arrays, with a per-block epilogue.
+    """:func:`fixed_jacobian` for row-major ``(n, m)`` arrays, with a per-block epilogue.
 
     The batch runs in blocks of ``block`` samples; each block is transposed to rows, iterated
     and transposed back while it is in cache, and ``epilogue`` turns its per-sample results
@@ -216,14 +207,14 @@ def fixed_jacobian_aos(lengths_soa, lm, x, jinv, alpha, iters: int, epilogue=Non
 
     Args:
         lengths_soa, alpha, iters: as for :func:`fixed_jacobian`.
-        lm: ``(n, 6)`` measured lengths, mm.
-        x: ``(n, 6)`` initial estimates, mm.
-        jinv: ``(6, 6)`` ``J0^-1``, shared.
-        epilogue: ``(lm_b (B, 6), x_b (B, 6), residual_0 (B,), residual_N (B,),
+        lm: ``(n, m)`` measured actuator coordinates.
+        x: ``(n, m)`` initial estimates.
+        jinv: ``(m, m)`` ``J0^-1``, shared.
+        epilogue: ``(lm_b (B, m), x_b (B, m), residual_0 (B,), residual_N (B,),
             all_finite (B,)) -> pytree of (B, ...) arrays``; default: those three arrays.
 
     Returns:
-        ``(x_N (n, 6), epilogue outputs (n, ...))``.
+        ``(x_N (n, m), epilogue outputs (n, ...))``.
     """
     if epilogue is None:
         epilogue = lambda lm_b, x_b, res0, resn, finite: (res0, resn, finite)  # noqa: E731

@@ -17,12 +17,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..mechanisms import _stylus_fk as _closed_form
-
-from ..estimator import _kernel
 from .._checks import as_poses, batch_shape, float_dtype, is_concrete
-from ..mechanisms._stylus import MAX_NOMINAL_CONDITION, Geometry, nominal_jacobians, validate_geometry
-from ..estimator._status import STATUS_DTYPE, Status
+from ..mechanisms._base import check_mechanism
+from ..mechanisms._stylus import MAX_NOMINAL_CONDITION
+from . import _kernel
+from ._status import STATUS_DTYPE, Status
 
 #: Default length tolerance ``tol`` (mm) of the iterative solvers, by dtype.
 DEFAULT_TOL_MM = {np.dtype(np.float32): 1e-3, np.dtype(np.float64): 1e-6}
@@ -34,10 +33,11 @@ class Solution:
     """Result of a forward-kinematics solve.
 
     Attributes:
-        x: ``(..., 6)`` estimated pose ``(p, q)``, mm.
+        x: ``(..., n)`` estimated pose in the mechanism's chart (stylus: ``(p, q)`` mm).
         status: ``(...)`` ``int8`` codes of :class:`~hapjax.Status`.
-        residual: ``(...)`` final length residual ``max_i |l_i - l_i(x)|``, mm.
-        history: ``(..., iters + 1, 6)`` iterates ``x̂_0 ... x̂_N`` when asked for with
+        residual: ``(...)`` final actuator residual ``max_i |q_i - q_i(x)|`` (mm for rods,
+            rad for motor angles).
+        history: ``(..., iters + 1, n)`` iterates ``x̂_0 ... x̂_N`` when asked for with
             ``return_history=True``, else ``None``.
     """
 
@@ -73,12 +73,13 @@ def _check_nominal_jacobian(geometry, nominal) -> None:
     """``ValueError`` if a concrete nominal has a singular or badly conditioned Jacobian."""
     if not is_concrete(geometry, nominal):
         return
-    nom = np.asarray(nominal, np.float64).reshape(-1, 6)
+    nom = np.asarray(nominal, np.float64).reshape(-1, geometry.n)
     nom = nom[np.all(np.isfinite(nom), axis=-1)]
     if nom.size == 0:
         return
     nom = np.unique(nom, axis=0)
-    cond = np.linalg.cond(nominal_jacobians(geometry.base_points, geometry.stylus_length, nom))
+    with np.errstate(all="ignore"):
+        cond = np.linalg.cond(geometry.nominal_jacobians(nom))
     worst = int(np.argmax(np.where(np.isfinite(cond), cond, np.inf)))
     if not np.isfinite(cond[worst]) or cond[worst] > MAX_NOMINAL_CONDITION:
         raise ValueError(
@@ -89,15 +90,15 @@ def _check_nominal_jacobian(geometry, nominal) -> None:
 
 def _prepare(geometry, lengths, x_init, nominal=None, *, need_nominal=False):
     """Shared argument handling: dtype, shapes, casting, validation before tracing."""
-    if isinstance(geometry, Geometry):
-        validate_geometry(geometry)
-    dtype = float_dtype(lengths)
-    lengths = as_poses("lengths", lengths, dtype)
-    x_init = as_poses("x_init", x_init, dtype)
+    check_mechanism(geometry)
+    dtype = float_dtype(lengths, name="lengths")
+    n = geometry.n
+    lengths = as_poses("lengths", lengths, dtype, width=n)
+    x_init = as_poses("x_init", x_init, dtype, width=n)
     named = [("lengths", lengths.shape[:-1]), ("x_init", x_init.shape[:-1])]
     if need_nominal:
         nominal = geometry.nominal if nominal is None else nominal
-        nominal = as_poses("nominal", nominal, dtype)
+        nominal = as_poses("nominal", nominal, dtype, width=n)
         if nominal.ndim > 1:
             named.append(("nominal", nominal.shape[:-1]))
         _check_nominal_jacobian(geometry, nominal)
@@ -120,10 +121,7 @@ def _iterative_status(finite_input, residual0, residual, finite_iterates, feasib
 
 
 def _feasible(geometry, lengths, reference):
-    if not isinstance(geometry, Geometry):
-        return jnp.ones(lengths.shape[:-1], bool)  # other mechanisms: no closed form here
-    _, ok, deg = _closed_form.closed_form(geometry.base_points, lengths, reference)
-    return ok | deg
+    return geometry.feasible(lengths, jnp.broadcast_to(reference, lengths.shape))
 
 
 def fk_fixed_jacobian(
@@ -146,22 +144,25 @@ def fk_fixed_jacobian(
     :mod:`hapjax.estimator._kernel`, in blocks, sharded over ``jax.devices()`` for large batches.
 
     Args:
-        geometry: a :class:`~hapjax.Geometry`; its leaves are cast to the lengths' dtype.
-        lengths: ``(..., 6)`` measured lengths ``l_m`` (stylus, rods 2..6), mm. float32 or
-            float64 (analysis should enable x64: ``jax.config.update("jax_enable_x64", True)``).
-        x_init: ``(..., 6)`` initial estimates ``x̂_0``, mm.
-        nominal: ``(6,)`` or ``(..., 6)`` (broadcasting against the batch) nominal poses;
+        geometry: any mechanism (:func:`hapjax.default_geometry`, :func:`hapjax.load_geometry`);
+            its leaves are cast to the lengths' dtype.
+        lengths: ``(..., n)`` measured actuator coordinates ``q_m`` (stylus: ``|p - q|`` then
+            rods 2..6, mm). float32 or float64 (analysis should enable x64:
+            ``jax.config.update("jax_enable_x64", True)``). Python sequences are accepted.
+        x_init: ``(..., n)`` initial estimates ``x̂_0`` in the mechanism's chart.
+        nominal: ``(n,)`` or ``(..., n)`` (broadcasting against the batch) nominal poses;
             ``None`` for the geometry's nominal.
         alpha: step size ``α > 0``.
         iters: number of iterations ``N``.
-        tol: residual tolerance (mm) for ``Status.OK``; default 1e-3 (float32), 1e-6 (float64).
+        tol: residual tolerance (actuator units) for ``Status.OK``; default 1e-3 (float32),
+            1e-6 (float64).
         return_history: also return the iterates in ``Solution.history``.
 
     Returns:
         A :class:`Solution`; ``status`` follows :class:`~hapjax.Status`.
 
     Raises:
-        ValueError: trailing dimension other than 6, shapes that do not broadcast, a bad
+        ValueError: not a mechanism, trailing dimension other than ``n``, complex or boolean input, shapes that do not broadcast, a bad
             ``alpha``/``iters``/``tol``, an invalid geometry or a singular nominal Jacobian.
     """
     iters = _check_iters(iters)
@@ -174,11 +175,12 @@ def fk_fixed_jacobian(
 @functools.partial(jax.jit, static_argnums=(5, 6, 7, 8))
 def _fixed_jacobian_jit(geometry, lengths, x_init, nominal, alpha, iters, tol, return_history, shape):
     n = int(np.prod(shape, dtype=np.int64))
-    lm = jnp.broadcast_to(lengths, shape + (6,)).reshape(n, 6)
-    x = jnp.broadcast_to(x_init, shape + (6,)).reshape(n, 6)
+    m = geometry.n
+    lm = jnp.broadcast_to(lengths, shape + (m,)).reshape(n, m)
+    x = jnp.broadcast_to(x_init, shape + (m,)).reshape(n, m)
     if nominal.ndim == 1 and not return_history:
         x_n, (status, res) = _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol)
-        return Solution(x=x_n.reshape(shape + (6,)), status=status.reshape(shape), residual=res.reshape(shape))
+        return Solution(x=x_n.reshape(shape + (m,)), status=status.reshape(shape), residual=res.reshape(shape))
     finite_input = _finite_rows(lm) & _finite_rows(x)
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
     if nominal.ndim == 1:
@@ -186,29 +188,29 @@ def _fixed_jacobian_jit(geometry, lengths, x_init, nominal, alpha, iters, tol, r
         jinv_soa = jinv
         reference = nominal
     else:
-        nom = jnp.broadcast_to(nominal, shape + (6,)).reshape(n, 6)
+        nom = jnp.broadcast_to(nominal, shape + (m,)).reshape(n, m)
         finite_input &= _finite_rows(nom)
-        jinv_soa = jnp.moveaxis(jnp.broadcast_to(jinv, shape + (6, 6)).reshape(n, 6, 6), 0, -1)
+        jinv_soa = jnp.moveaxis(jnp.broadcast_to(jinv, shape + (m, m)).reshape(n, m, m), 0, -1)
         reference = nom
     if return_history:
         hist, res0, res, finite_it = _history(geometry, lm.T, x.T, jinv_soa, alpha, iters)
         x_n = hist[-1]
-        history = jnp.moveaxis(hist, -1, 0).reshape(shape + (iters + 1, 6))
+        history = jnp.moveaxis(hist, -1, 0).reshape(shape + (iters + 1, m))
     else:
         x_n, res0, res, finite_it = _kernel.fixed_jacobian(geometry.lengths_soa, lm.T, x.T, jinv_soa, alpha, iters)
         history = None
     feasible = _feasible(geometry, lm, reference)
     status = _iterative_status(finite_input, res0, res, finite_it, feasible, tol)
-    return Solution(x=x_n.T.reshape(shape + (6,)), status=status.reshape(shape), residual=res.reshape(shape), history=history)
+    return Solution(x=x_n.T.reshape(shape + (m,)), status=status.reshape(shape), residual=res.reshape(shape), history=history)
 
 
 def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
     """Shared nominal, no history: the whole solve, status included, per block of the
-    ``(n, 6)`` rows in :func:`_kernel.fixed_jacobian_aos` (sharded over the devices only
-    when :data:`hapjax.estimator._kernel.SHARD` is on). Returns ``(x_N (n, 6), (status (n,), residual (n,)))``.
+    ``(n, m)`` rows in :func:`_kernel.fixed_jacobian_aos` (sharded over the devices only
+    when :data:`hapjax.estimator._kernel.SHARD` is on). Returns ``(x_N (n, m), (status (n,), residual (n,)))``.
 
-    The feasibility test (two trilaterations, :func:`_closed_form.feasible_rows`) only decides the
-    status of samples that did not converge, so a block evaluates it only when it holds one.
+    The feasibility test (for the stylus two trilaterations) only decides the status of
+    samples that did not converge, so a block evaluates it only when it holds one.
     """
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
     nominal_finite = jnp.all(jnp.isfinite(nominal))
@@ -216,9 +218,9 @@ def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
     def feasible_of(lm_b):
         # Rows vectorise across a large block; for a few samples the (equal) array form
         # compiles to fewer kernels, which is what the latency of small calls is made of.
-        if isinstance(geometry, Geometry) and lm_b.shape[0] > _kernel.SMALL:
-            return _closed_form.feasible_rows(geometry.base_points, lm_b, nominal)
-        return _feasible(geometry, lm_b, jnp.broadcast_to(nominal, lm_b.shape))
+        if hasattr(geometry, "feasible_rows") and lm_b.shape[0] > _kernel.SMALL:
+            return geometry.feasible_rows(lm_b, nominal)
+        return _feasible(geometry, lm_b, nominal)
 
     def epilogue(lm_b, x_b, res0, res, finite_it):
         finite_input = _finite_rows(lm_b) & _finite_rows(x_b) & nominal_finite
@@ -233,7 +235,7 @@ def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
 
 
 def _history(geometry, lm, x, jinv, alpha, iters):
-    """Like :func:`_kernel.fixed_jacobian` but keeps every iterate: ``(iters + 1, 6, n)``."""
+    """Like :func:`_kernel.fixed_jacobian` but keeps every iterate: ``(iters + 1, m, n)``."""
 
     def body(carry, _):
         x_k, finite = carry
@@ -250,7 +252,7 @@ def _history(geometry, lm, x, jinv, alpha, iters):
 def fk_newton(geometry, lengths, x_init, iters: int = 8, *, tol: Optional[float] = None, return_history: bool = False) -> Solution:
     """Full Newton-Raphson: ``x̂_{k+1} = x̂_k + J(x̂_k)^{-1} (l_m - l(x̂_k))``.
 
-    The Jacobian is re-evaluated (and a 6x6 system solved) at every iteration; converges
+    The Jacobian is re-evaluated (and an ``n x n`` system solved) at every iteration; converges
     quadratically near a solution, at several times the cost of :func:`fk_fixed_jacobian`
     per iteration. Arguments, shapes, dtypes and status as for :func:`fk_fixed_jacobian`.
     """
@@ -262,8 +264,8 @@ def fk_newton(geometry, lengths, x_init, iters: int = 8, *, tol: Optional[float]
 
 @functools.partial(jax.jit, static_argnums=(3, 4, 5, 6))
 def _newton_jit(geometry, lengths, x_init, iters, tol, return_history, shape):
-    lm = jnp.broadcast_to(lengths, shape + (6,))
-    x0 = jnp.broadcast_to(x_init, shape + (6,))
+    lm = jnp.broadcast_to(lengths, shape + (geometry.n,))
+    x0 = jnp.broadcast_to(x_init, shape + (geometry.n,))
     finite_input = _finite_rows(lm) & _finite_rows(x0)
 
     def residual(x):
@@ -284,38 +286,44 @@ def _newton_jit(geometry, lengths, x_init, iters, tol, return_history, shape):
 
 
 def fk_closed_form(geometry, lengths, reference=None) -> Solution:
-    """Exact forward kinematics by two trilaterations (MATH.md §3).
+    """Exact forward kinematics, for the mechanisms that have one (``ValueError`` otherwise).
 
-    ``q`` is the intersection of the spheres about ``c_4, c_5, c_6`` with radii ``l_4, l_5,
-    l_6``; ``p`` that of the spheres about ``c_2, c_3, q`` with radii ``l_2, l_3, l_1``. Of the
-    two mirror roots of each, the one nearest ``reference`` is taken: nearest the nominal
-    pose is correct over the whole default workspace; nearest a previous estimate is correct
-    while its ``p`` is within about 44 mm of the true ``p``.
+    Stylus: two trilaterations. ``q`` is the intersection of the spheres about ``c_4, c_5,
+    c_6`` with radii ``l_4, l_5, l_6``; ``p`` that of the spheres about ``c_2, c_3, q`` with
+    radii ``l_2, l_3, l_1``. Of the two mirror roots of each, the one nearest ``reference``
+    is taken: nearest the nominal pose is correct over the whole default workspace; nearest a
+    previous estimate is correct while its ``p`` is within about 44 mm of the true ``p``.
+    Delta: the intersection of three spheres about the shifted elbows, the root nearest
+    ``reference``. See each mechanism's page in ``docs/``.
 
     Args:
-        geometry: a :class:`~hapjax.Geometry`.
-        lengths: ``(..., 6)`` measured lengths, mm.
-        reference: ``(6,)`` or ``(..., 6)`` pose choosing the roots; ``None``: the nominal.
+        geometry: a mechanism with ``has_closed_form``.
+        lengths: ``(..., n)`` measured actuator coordinates.
+        reference: ``(n,)`` or ``(..., n)`` pose choosing the roots; ``None``: the nominal.
 
     Returns:
         A :class:`Solution`: ``OK`` where real roots exist, ``INFEASIBLE`` where they do not
-        (``x`` is then the nearest real point of the degenerate intersection),
-        ``NOT_CONVERGED`` for a degenerate (collinear) trilateration, ``NONFINITE_INPUT``.
+        (``x`` is then the nearest real point of the degenerate intersection) or where a rod
+        length is not positive, ``NOT_CONVERGED`` for a degenerate (collinear) intersection,
+        ``NONFINITE_INPUT``.
     """
-    dtype = float_dtype(lengths)
-    lengths = as_poses("lengths", lengths, dtype)
-    reference = as_poses("reference", geometry.nominal if reference is None else reference, dtype)
+    check_mechanism(geometry)
+    if not geometry.has_closed_form:
+        raise ValueError(f"the {geometry.name} mechanism has no closed-form forward kinematics; use fk_newton")
+    dtype = float_dtype(lengths, name="lengths")
+    n = geometry.n
+    lengths = as_poses("lengths", lengths, dtype, width=n)
+    reference = as_poses("reference", geometry.nominal if reference is None else reference, dtype, width=n)
     shape = batch_shape(("lengths", lengths.shape[:-1]), ("reference", reference.shape[:-1]))
-    validate_geometry(geometry)
     return _closed_form_jit(geometry.astype(dtype), lengths, reference, shape)
 
 
 @functools.partial(jax.jit, static_argnums=(3,))
 def _closed_form_jit(geometry, lengths, reference, shape):
-    lm = jnp.broadcast_to(lengths, shape + (6,))
-    ref = jnp.broadcast_to(reference, shape + (6,))
+    lm = jnp.broadcast_to(lengths, shape + (geometry.n,))
+    ref = jnp.broadcast_to(reference, shape + (geometry.n,))
     finite_input = _finite_rows(lm) & _finite_rows(ref)
-    x, ok, degenerate = _closed_form.closed_form(geometry.base_points, lm, ref)
+    x, ok, degenerate = geometry.closed_form(lm, ref)
     res = jnp.max(jnp.abs(lm - geometry.lengths(x)), axis=-1)
     status = jnp.where(ok, Status.OK, Status.INFEASIBLE)
     status = jnp.where(degenerate, Status.NOT_CONVERGED, status)

@@ -30,6 +30,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+def safe_norm(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
+    """Euclidean norm whose gradient is finite (zero) at ``v = 0``."""
+    s = jnp.sum(v * v, axis=axis, keepdims=keepdims)
+    positive = s > 0
+    # Guard the sqrt's input too, or its gradient at 0 is inf and poisons grad through where.
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, s, 1.0)), 0.0)
+
+
 #: name -> mechanism class, filled by :func:`register`.
 REGISTRY: dict[str, type] = {}
 
@@ -215,11 +223,12 @@ def is_mechanism(obj) -> bool:
     return isinstance(obj, Mechanism)
 
 
-def check_mechanism(obj, what: str = "geometry"):
-    """``ValueError`` unless ``obj`` is a hapjax mechanism; returns it validated."""
+def check_mechanism(obj, what: str = "geometry", *, validate: bool = True):
+    """``ValueError`` unless ``obj`` is a hapjax mechanism; returns it (validated unless
+    ``validate=False``)."""
     if not isinstance(obj, Mechanism):
         raise ValueError(
             f"{what} must be a hapjax mechanism (hj.default_geometry(), hj.load_geometry(path)), "
             f"got {type(obj).__name__}"
         )
-    return obj.validate()
+    return obj.validate() if validate else obj

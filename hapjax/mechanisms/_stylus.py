@@ -9,18 +9,165 @@ base points ``c_2 ... c_6``; rods 2 and 3 end at the stylus's left end point ``p
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
-from typing import Sequence
+from typing import ClassVar, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..estimator import _kernel
+from .._strict import check_keys, number_array
+from ._base import Mechanism, register, safe_norm
 
-from ..mechanisms import _rods as _kinematics
+# --- inverse kinematics (array and structure-of-arrays forms) ---------------------------
+
+def _rod_vectors(base_points: jax.Array, stylus_length: jax.Array, x: jax.Array) -> jax.Array:
+    """``(..., 6, 3)`` rod vectors: ``p - q``, ``p - c_2``, ``p - c_3``, ``q - c_4..6``."""
+    p, q = x[..., None, :3], x[..., None, 3:]
+    return jnp.concatenate([p - q, p - base_points[:2], q - base_points[2:]], axis=-2)
+
+
+def lengths(base_points: jax.Array, stylus_length: jax.Array, x: jax.Array) -> jax.Array:
+    """``l(x) = (|p - q|, |p - c_2|, |p - c_3|, |q - c_4|, |q - c_5|, |q - c_6|)``, mm.
+
+    ``x`` is ``(..., 6)``; the result ``(..., 6)``. ``stylus_length`` is unused (the first
+    entry is measured, so that a pose off the constraint shows its stylus residual) but kept
+    in the signature for mechanisms whose lengths depend on it.
+    """
+    del stylus_length
+    return safe_norm(_rod_vectors(base_points, None, x))
+
+
+def jacobian(base_points: jax.Array, stylus_length: jax.Array, x: jax.Array) -> jax.Array:
+    """Closed-form ``J(x) = ∂l/∂x``, ``(..., 6, 6)``, dimensionless (MATH.md §1).
+
+    Rows are unit vectors: row 1 ``[u, -u]`` with ``u = (p - q)/|p - q|``; rows 2, 3
+    ``[a_i, 0]`` with ``a_i = (p - c_i)/|p - c_i|``; rows 4-6 ``[0, b_i]`` likewise for ``q``.
+    """
+    v = _rod_vectors(base_points, stylus_length, x)
+    n = safe_norm(v, keepdims=True)
+    u = v / jnp.where(n > 0, n, 1.0)  # a zero rod has a zero row rather than NaNs
+    zero = jnp.zeros_like(u[..., :1, :])
+    row1 = jnp.concatenate([u[..., :1, :], -u[..., :1, :]], axis=-1)
+    rows_p = jnp.concatenate([u[..., 1:3, :], jnp.broadcast_to(zero, u[..., 1:3, :].shape)], axis=-1)
+    rows_q = jnp.concatenate([jnp.broadcast_to(zero, u[..., 3:, :].shape), u[..., 3:, :]], axis=-1)
+    return jnp.concatenate([row1, rows_p, rows_q], axis=-2)
+
+
+def soa_lengths(base_points: jax.Array, x: jax.Array) -> list[jax.Array]:
+    """Rod lengths of the stylus mechanism for SoA poses: ``x (6, n) -> [6 rows of (n,)]``,
+    stylus first (:meth:`Geometry.lengths_soa`)."""
+    px, py, pz, qx, qy, qz = (x[i] for i in range(6))
+    c = base_points
+    rows = [jnp.sqrt((px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2)]
+    rows += [jnp.sqrt((px - c[i, 0]) ** 2 + (py - c[i, 1]) ** 2 + (pz - c[i, 2]) ** 2) for i in (0, 1)]
+    rows += [jnp.sqrt((qx - c[i, 0]) ** 2 + (qy - c[i, 1]) ** 2 + (qz - c[i, 2]) ** 2) for i in (2, 3, 4)]
+    return rows
+
+
+# --- exact forward kinematics: two trilaterations ----------------------------------------
+
+#: Relative slack on the trilateration discriminant before lengths count as infeasible
+#: (in units of ``eps * r^2``), so that round-off at a tangency is not reported as infeasible.
+DISCRIMINANT_SLACK = 256.0
+
+
+def _split(v):
+    return tuple(v[..., k] for k in range(3))
+
+
+def trilaterate(c1, c2, c3, r1, r2, r3, reference):
+    """Intersection of three spheres nearest ``reference``.
+
+    Args:
+        c1, c2, c3: ``(..., 3)`` centres, mm.
+        r1, r2, r3: ``(...)`` radii, mm.
+        reference: ``(..., 3)`` point that picks one of the two mirror roots.
+
+    Returns:
+        ``(point (..., 3), discriminant_ok (...), degenerate (...))``. In the frame with
+        ``e_x`` along ``c2 - c1`` and ``e_y`` towards ``c3`` in their plane, the roots are
+        ``c1 + X e_x + Y e_y ± Z e_z`` with ``X = (r1² - r2² + d²)/(2d)``,
+        ``Y = (r1² - r3² + i² + j²)/(2j) - i X / j`` and ``Z² = r1² - X² - Y²``.
+        ``discriminant_ok`` is false where ``Z² < 0`` beyond round-off (no real root);
+        ``degenerate`` where the centres are (nearly) collinear. The arithmetic is that of
+        :func:`trilaterate_rows`.
+    """
+    point, ok, degenerate = trilaterate_rows(_split(c1), _split(c2), _split(c3), r1, r2, r3, _split(reference))
+    return jnp.stack(jnp.broadcast_arrays(*point), axis=-1), ok, degenerate
+
+
+def trilaterate_rows(c1, c2, c3, r1, r2, r3, reference):
+    """:func:`trilaterate` on rows: points are 3-tuples of scalars or ``(...)`` arrays, radii
+    ``(...)``. Written elementwise, so per-sample terms vectorise across a batch and
+    geometry-only terms (scalar centres) are computed once.
+    Returns ``(point (3-tuple), discriminant_ok (...), degenerate (...))``."""
+
+    def sub(a, b):
+        return tuple(a[k] - b[k] for k in range(3))
+
+    def dot(a, b):
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    def unit(v):
+        s = dot(v, v)
+        n = jnp.where(s > 0, jnp.sqrt(jnp.where(s > 0, s, 1.0)), 0.0)
+        safe = jnp.where(n > 0, n, 1.0)
+        return tuple(vk / safe for vk in v), n
+
+    ex, d = unit(sub(c2, c1))
+    v3 = sub(c3, c1)
+    i = dot(ex, v3)
+    ey, j = unit(tuple(v3[k] - i * ex[k] for k in range(3)))
+    ez = (ex[1] * ey[2] - ex[2] * ey[1], ex[2] * ey[0] - ex[0] * ey[2], ex[0] * ey[1] - ex[1] * ey[0])
+    eps = jnp.finfo(r1.dtype).eps
+    degenerate = (d <= eps * (r1 + r2)) | (jnp.abs(j) <= 1e3 * eps * jnp.maximum(d, jnp.abs(i)))
+    d_safe = jnp.where(degenerate, 1.0, d)
+    j_safe = jnp.where(degenerate, 1.0, j)
+    X = (r1**2 - r2**2 + d_safe**2) / (2 * d_safe)
+    Y = (r1**2 - r3**2 + i**2 + j_safe**2) / (2 * j_safe) - i * X / j_safe
+    z2 = r1**2 - X**2 - Y**2
+    ok = z2 >= -DISCRIMINANT_SLACK * eps * (r1**2 + d_safe**2 + i**2 + j_safe**2)
+    Z = jnp.where(z2 > 0, jnp.sqrt(jnp.where(z2 > 0, z2, 1.0)), 0.0)
+    base = tuple(c1[k] + X * ex[k] + Y * ey[k] for k in range(3))
+    side = jnp.sign(dot(sub(reference, base), ez))
+    side = jnp.where(side == 0, 1.0, side)
+    return tuple(base[k] + side * Z * ez[k] for k in range(3)), ok, degenerate
+
+
+def feasible_rows(base_points, lm_b, reference):
+    """``(B,)`` bool: "real roots or a degenerate trilateration" for ``(B, 6)`` lengths, with
+    the centres as scalars; ``reference`` ``(6,)`` picks the roots."""
+    c = [tuple(base_points[k, i] for i in range(3)) for k in range(5)]
+    l = [lm_b[:, i] for i in range(6)]
+    ref_p, ref_q = tuple(reference[i] for i in range(3)), tuple(reference[i] for i in range(3, 6))
+    q, ok_q, deg_q = trilaterate_rows(c[2], c[3], c[4], l[3], l[4], l[5], ref_q)
+    _, ok_p, deg_p = trilaterate_rows(c[0], c[1], q, l[1], l[2], l[0], ref_p)
+    return (ok_q & ok_p) | deg_q | deg_p
+
+
+def closed_form(base_points, lengths, reference):
+    """Both trilaterations for ``(..., 6)`` lengths; see :func:`hapjax.fk_closed_form`.
+
+    Returns ``(x (..., 6), feasible (...), degenerate (...))``.
+    """
+    c = base_points
+    shape = lengths.shape[:-1]
+
+    def centre(i):
+        return jnp.broadcast_to(c[i], shape + (3,))
+
+    l = lengths
+    q, ok_q, deg_q = trilaterate(centre(2), centre(3), centre(4), l[..., 3], l[..., 4], l[..., 5], reference[..., 3:])
+    p, ok_p, deg_p = trilaterate(centre(0), centre(1), q, l[..., 1], l[..., 2], l[..., 0], reference[..., :3])
+    return jnp.concatenate([p, q], axis=-1), ok_q & ok_p, deg_q | deg_p
+
+
+def feasible(base_points, lengths) -> jax.Array:
+    """``(...)`` bool: some pose has these lengths (both discriminants non-negative)."""
+    _, ok, _ = closed_form(base_points, lengths, jnp.zeros_like(lengths))
+    return ok
+
 
 #: Base-point angles of the default geometry, degrees from +x towards +y, rods 2..6.
 DEFAULT_BASE_ANGLES_DEG = (120.0, 240.0, 300.0, 0.0, 60.0)
@@ -28,15 +175,25 @@ DEFAULT_RING_RADIUS_MM = 400.0
 DEFAULT_STYLUS_LENGTH_MM = 145.0
 DEFAULT_NOMINAL_CENTRE_MM = (0.0, 0.0, 400.0)
 
+#: Largest coordinate (mm) that validation accepts: a kilometre is not a haptic device, and
+#: beyond it the checks below would overflow.
+MAX_COORDINATE_MM = 1e6
 #: Largest condition number of the nominal Jacobian that validation accepts.
 MAX_NOMINAL_CONDITION = 1e6
 
 
+@register
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class Geometry:
-    """A 5-DOF stylus mechanism. A pytree: every field is a float leaf that can be
-    differentiated (geometry optimisation does) and batched.
+class Geometry(Mechanism):
+    """The 5-DOF stylus mechanism (the paper's device). A pytree: every field is a float
+    leaf that can be differentiated (geometry optimisation does) and batched.
+
+    Pose chart: ``x = (p, q)``, the stylus's two end points in mm, with the constraint
+    ``|p - q| = L`` measured as the first "rod", so that poses and actuator coordinates are
+    both 6-vectors. Metric: ``max(|p - p'|, |q - q'|)`` (the end points are the attachment
+    points). Map coordinates: centre ``(x, y, z)`` mm, azimuth and elevation in degrees
+    (``docs/stylus.md``).
 
     Attributes:
         base_points: ``(5, 3)`` mm, the pivots ``c_2 ... c_6`` of rods 2..6 in that order.
@@ -52,22 +209,78 @@ class Geometry:
     stylus_length: jax.Array
     nominal: jax.Array
 
+    name: ClassVar[str] = "stylus"
+    pose_names: ClassVar[tuple] = ("px", "py", "pz", "qx", "qy", "qz")
+    pose_units: ClassVar[tuple] = ("mm",) * 6
+    actuator_names: ClassVar[tuple] = ("stylus", "l2", "l3", "l4", "l5", "l6")
+    actuator_units: ClassVar[tuple] = ("mm",) * 6
+    workspace_axes: ClassVar[tuple] = ("x", "y", "z", "azimuth", "elevation")
+    workspace_units: ClassVar[tuple] = ("mm", "mm", "mm", "deg", "deg")
+    design_parameters: ClassVar[tuple] = ("base_points",)
+    has_closed_form: ClassVar[bool] = True
+    has_lemma_constants: ClassVar[bool] = True
+
     def lengths(self, x: jax.Array) -> jax.Array:
         """Rod lengths ``l(x)``, ``(..., 6) -> (..., 6)`` mm; see :func:`hapjax.rod_lengths`."""
-        return _kinematics.lengths(self.base_points, self.stylus_length, x)
+        return lengths(self.base_points, self.stylus_length, x)
 
     def jacobian(self, x: jax.Array) -> jax.Array:
         """Closed-form ``∂l/∂x``, ``(..., 6) -> (..., 6, 6)``; see :func:`hapjax.rod_jacobian`."""
-        return _kinematics.jacobian(self.base_points, self.stylus_length, x)
+        return jacobian(self.base_points, self.stylus_length, x)
 
     def lengths_soa(self, x: jax.Array) -> list[jax.Array]:
         """Rod lengths of structure-of-arrays poses ``(6, n)``: a list of 6 rows ``(n,)``.
         The fast estimator kernel's only access to the mechanism."""
-        return _kernel.soa_lengths(self.base_points, x)
+        return soa_lengths(self.base_points, x)
 
-    def astype(self, dtype) -> "Geometry":
-        """The same geometry with every leaf cast to ``dtype``."""
-        return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), self)
+    def attachment_points(self, x: jax.Array) -> jax.Array:
+        """``(..., 2, 3)``: the end points ``p`` and ``q``."""
+        x = jnp.asarray(x)
+        return jnp.stack([x[..., :3], x[..., 3:]], axis=-2)
+
+    def coordinates(self, x: jax.Array) -> jax.Array:
+        """``(..., 6)`` poses -> ``(..., 5)`` centre (mm), azimuth and elevation (deg)."""
+        m, az, el = centre_direction(x)
+        return jnp.concatenate([m, jnp.rad2deg(az)[..., None], jnp.rad2deg(el)[..., None]], axis=-1)
+
+    def poses_from_coordinates(self, c: jax.Array) -> jax.Array:
+        """Inverse of :meth:`coordinates`."""
+        c = jnp.asarray(c)
+        return pose_from_centre(c[..., :3], jnp.deg2rad(c[..., 3]), jnp.deg2rad(c[..., 4]), self.stylus_length)
+
+    def default_workspace(self):
+        """Centres within ±40 mm of the nominal centre per axis, azimuth and elevation
+        within ±30° of the nominal's (for the default geometry: the box about (0, 0, 400)
+        with azimuth and elevation in ±30°)."""
+        from ._workspace import Workspace
+
+        c = np.asarray(self.coordinates(np.asarray(self.nominal, np.float64)), np.float64)
+        return Workspace(centre=tuple(c[:3]), azimuth_deg=(c[3] - 30.0, c[3] + 30.0),
+                         elevation_deg=(max(c[4] - 30.0, -90.0), min(c[4] + 30.0, 90.0)))
+
+    def closed_form(self, q, reference):
+        """Two trilaterations, ``(x, ok, degenerate)``; see :func:`hapjax.fk_closed_form`.
+        Non-positive lengths are not ``ok``."""
+        x, ok, deg = closed_form(self.base_points, q, reference)
+        return x, ok & jnp.all(q > 0, axis=-1), deg
+
+    def feasible_rows(self, q_b, reference):
+        """:meth:`feasible` of a ``(B, 6)`` block with a shared ``(6,)`` reference, in rows."""
+        return feasible_rows(self.base_points, q_b, reference) & jnp.all(q_b > 0, axis=-1)
+
+    def nominal_jacobians(self, nominals) -> np.ndarray:
+        """``J`` of concrete poses as float64 NumPy, for checks before tracing."""
+        return nominal_jacobians(self.base_points, self.stylus_length, nominals)
+
+    def validate(self) -> "Geometry":
+        return validate_geometry(self)
+
+    def to_dict(self) -> dict:
+        return geometry_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, *, validate: bool = True) -> "Geometry":
+        return geometry_from_dict(data, validate=validate)
 
 
 def nominal_pose(geometry: Geometry) -> jax.Array:
@@ -189,7 +402,7 @@ def _as_float_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
-_jacobian_jit = jax.jit(_kinematics.jacobian)
+_jacobian_jit = jax.jit(jacobian)
 
 
 def nominal_jacobians(base_points, stylus_length, nominals) -> np.ndarray:
@@ -210,7 +423,7 @@ def validate_geometry(geometry: Geometry, *, max_condition: float = MAX_NOMINAL_
     nominal Jacobian whose condition number is at most ``max_condition``.
     """
     if not isinstance(geometry, Geometry):
-        raise ValueError(f"expected a hapjax Geometry, got {type(geometry).__name__}")
+        raise ValueError(f"expected a hapjax stylus Geometry, got {type(geometry).__name__}")
     if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(geometry)):
         return geometry  # traced: the values are not known here; validate before tracing.
     base = _as_float_array("base_points", geometry.base_points, (5, 3))
@@ -218,6 +431,9 @@ def validate_geometry(geometry: Geometry, *, max_condition: float = MAX_NOMINAL_
     x0 = _as_float_array("nominal", geometry.nominal, (6,))
     if L <= 0:
         raise ValueError(f"stylus_length must be positive, got {L}")
+    for name, v in (("base_points", base), ("stylus_length", L), ("nominal", x0)):
+        if np.max(np.abs(v)) > MAX_COORDINATE_MM:
+            raise ValueError(f"{name} must lie within ±{MAX_COORDINATE_MM:g} mm, got {np.asarray(v).tolist()}")
     gaps = np.where(np.eye(5, dtype=bool), np.inf, np.linalg.norm(base[:, None, :] - base[None, :, :], axis=-1))
     i, j = np.unravel_index(np.argmin(gaps), gaps.shape)
     if gaps[i, j] <= 1e-9 * max(1.0, np.abs(base).max()):
@@ -239,45 +455,28 @@ def validate_geometry(geometry: Geometry, *, max_condition: float = MAX_NOMINAL_
 
 
 def geometry_to_dict(geometry: Geometry) -> dict:
-    """The JSON exchange format: ``{"base_points_mm": [[x, y, z] x 5], "stylus_length_mm": L,
-    "nominal_pose_mm": [p0x, p0y, p0z, q0x, q0y, q0z]}``."""
+    """The JSON exchange format: ``{"mechanism": "stylus", "base_points_mm": [[x, y, z] x 5],
+    "stylus_length_mm": L, "nominal_pose_mm": [p0x, p0y, p0z, q0x, q0y, q0z]}``."""
     return {
+        "mechanism": Geometry.name,
         "base_points_mm": np.asarray(geometry.base_points, np.float64).tolist(),
         "stylus_length_mm": float(geometry.stylus_length),
         "nominal_pose_mm": np.asarray(geometry.nominal, np.float64).tolist(),
     }
 
 
+_KEYS = ("base_points_mm", "stylus_length_mm", "nominal_pose_mm")
+
+
 def geometry_from_dict(data: dict, *, validate: bool = True) -> Geometry:
-    """Inverse of :func:`geometry_to_dict`; raises ``ValueError`` naming a missing or bad key."""
-    if not isinstance(data, dict):
-        raise ValueError(f"a geometry must be a JSON object, got {type(data).__name__}")
-    keys = ("base_points_mm", "stylus_length_mm", "nominal_pose_mm")
-    missing = [k for k in keys if k not in data]
-    if missing:
-        raise ValueError(f"geometry JSON lacks {', '.join(missing)} (expects {', '.join(keys)})")
+    """Inverse of :func:`geometry_to_dict` (the ``"mechanism"`` key is optional); raises
+    ``ValueError`` naming a missing, unknown or badly typed key."""
+    check_keys("a stylus geometry", data, _KEYS, ("mechanism",))
+    if data.get("mechanism", Geometry.name) != Geometry.name:
+        raise ValueError(f"expected mechanism 'stylus', got {data['mechanism']!r}")
     g = Geometry(
-        base_points=jnp.asarray(_as_float_array("base_points_mm", data["base_points_mm"], (5, 3))),
-        stylus_length=jnp.asarray(_as_float_array("stylus_length_mm", data["stylus_length_mm"], ())),
-        nominal=jnp.asarray(_as_float_array("nominal_pose_mm", data["nominal_pose_mm"], (6,))),
+        base_points=jnp.asarray(number_array("base_points_mm", data["base_points_mm"], (5, 3))),
+        stylus_length=jnp.asarray(number_array("stylus_length_mm", data["stylus_length_mm"], ())),
+        nominal=jnp.asarray(number_array("nominal_pose_mm", data["nominal_pose_mm"], (6,))),
     )
     return validate_geometry(g) if validate else g
-
-
-def save_geometry(geometry: Geometry, path: str | os.PathLike) -> None:
-    """Write ``geometry`` to ``path`` as JSON (see :func:`geometry_to_dict`), atomically."""
-    tmp = f"{os.fspath(path)}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(geometry_to_dict(geometry), f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
-def load_geometry(path: str | os.PathLike, *, validate: bool = True) -> Geometry:
-    """Read a geometry JSON file written by :func:`save_geometry` (or by hand)."""
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{os.fspath(path)} is not valid JSON: {err}") from err
-    return geometry_from_dict(data, validate=validate)

@@ -1,0 +1,529 @@
+"""The Gough–Stewart 6-6 platform: six prismatic legs between base and platform joints.
+
+Leg ``i`` joins the base joint ``b_i`` (world frame, mm) to the platform joint ``a_i``
+(platform frame, mm). A pose is ``x = (t, ω)``: the platform origin ``t`` (mm) and the
+rotation vector ``ω`` (rad) of ``R = exp([ω]×)``, both in the world frame, so that the
+joint ``a_i`` sits at ``P_i(x) = t + R a_i`` and the actuator coordinates are the leg
+lengths ``q_i(x) = |P_i(x) - b_i|`` (mm). The Theorem's metric is the largest displacement
+of the six platform joints (:meth:`Mechanism.distance` on :meth:`GoughStewart.attachment_points`).
+
+Every per-sample formula is written elementwise (explicit multiply-adds, no matrix product
+across the batch), so a sample's result never depends on the batch it is computed in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._strict import check_keys, number_array
+from ._base import Box, Mechanism, register
+
+#: Largest condition number of the nominal Jacobian that validation accepts.
+MAX_NOMINAL_CONDITION = 1e6
+#: Largest coordinate (mm) that validation accepts.
+MAX_COORDINATE_MM = 1e6
+#: Half-widths of :meth:`GoughStewart.default_workspace`: translation (mm), rotation-vector
+#: components (degrees).
+DEFAULT_HALF_WIDTH_MM = 30.0
+DEFAULT_HALF_WIDTH_DEG = 10.0
+
+#: The default design (:func:`default_gough_stewart`).
+DEFAULT_BASE_RADIUS_MM = 250.0
+DEFAULT_PLATFORM_RADIUS_MM = 150.0
+DEFAULT_BASE_PAIR_DEG = 20.0
+DEFAULT_PLATFORM_PAIR_DEG = 20.0
+DEFAULT_HEIGHT_MM = 300.0
+
+# --- SO(3): Rodrigues and the left Jacobian, elementwise ----------------------------------
+
+#: ``θ²`` below which the coefficient functions are evaluated by their Taylor series (eight
+#: terms: the first omitted one is below 1e-19 relative at ``θ = 0.5``), above which by
+#: their closed forms (no cancellation worse than ~25 eps there).
+SERIES_THETA2 = 0.25
+
+
+def _series(s, m: int):
+    """``Σ_{k=0}^{7} (-s)^k / (2k + m)!`` by Horner's rule."""
+    coeffs = [(-1.0) ** k / math.factorial(2 * k + m) for k in range(8)]
+    acc = coeffs[-1]
+    for c in reversed(coeffs[:-1]):
+        acc = acc * s + c
+    return acc
+
+
+def so3_coefficients(wx, wy, wz):
+    """``(θ², A, B, C)`` of a rotation vector given by its components (any broadcast shape):
+    ``A = sin θ/θ``, ``B = (1 - cos θ)/θ²``, ``C = (θ - sin θ)/θ³``, ``θ = |ω|``.
+
+    ``R = I + A [ω]× + B [ω]×²`` (Rodrigues) and ``J_l = I + B [ω]× + C [ω]×²`` (the left
+    Jacobian of SO(3)). Exact and NaN-free in value and in every derivative at ``ω = 0``:
+    below ``θ² = SERIES_THETA2`` the series are used and the closed forms see a safe ``θ``
+    (the double-``where`` trick).
+    """
+    s = wx * wx + wy * wy + wz * wz
+    small = s < SERIES_THETA2
+    s_safe = jnp.where(small, jnp.ones_like(s), s)
+    th = jnp.sqrt(s_safe)
+    sin = jnp.sin(th)
+    half = jnp.sin(0.5 * th) / th
+    a = jnp.where(small, _series(s, 1), sin / th)
+    b = jnp.where(small, _series(s, 2), 2.0 * half * half)
+    c = jnp.where(small, _series(s, 3), (th - sin) / (s_safe * th))
+    return s, a, b, c
+
+
+def _cross(u, v):
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+
+def _dot(u, v):
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _rotate(w, s, a_coef, b_coef, v):
+    """``R v = v + A (ω × v) + B (ω (ω·v) - θ² v)``, components."""
+    c = _cross(w, v)
+    wv = _dot(w, v)
+    return tuple(v[k] + a_coef * c[k] + b_coef * (w[k] * wv - s * v[k]) for k in range(3))
+
+
+def _safe_sqrt(s):
+    positive = s > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, s, 1.0)), 0.0)
+
+
+def _legs(base, platform, t, w, *, jacobian: bool = False):
+    """Per leg ``(P_i, q_i)`` or, with ``jacobian``, its Jacobian row (6 components).
+
+    ``base``, ``platform``: ``(6, 3)`` arrays (entries are used as scalars); ``t``, ``w``:
+    3-tuples of arrays of one batch shape.
+    """
+    s, a_coef, b_coef, c_coef = so3_coefficients(*w)
+    out = []
+    for i in range(6):
+        p = _rotate(w, s, a_coef, b_coef, (platform[i, 0], platform[i, 1], platform[i, 2]))
+        attach = tuple(t[k] + p[k] for k in range(3))
+        d = tuple(attach[k] - base[i, k] for k in range(3))
+        length = _safe_sqrt(_dot(d, d))
+        if not jacobian:
+            out.append((attach, length))
+            continue
+        inv = 1.0 / jnp.where(length > 0, length, 1.0)  # a zero leg has a zero row
+        u = tuple(d[k] * inv for k in range(3))
+        m = _cross(p, u)
+        # Row ω-part: m^T J_l(ω) = (J_l^T m)^T, J_l^T m = m - B (ω × m) + C (ω (ω·m) - θ² m).
+        wm = _cross(w, m)
+        wdm = _dot(w, m)
+        v = tuple(m[k] - b_coef * wm[k] + c_coef * (w[k] * wdm - s * m[k]) for k in range(3))
+        out.append(u + v)
+    return out
+
+
+def _np_rotation(w) -> np.ndarray:
+    """``exp([ω]×)`` in float64 NumPy, ``(3,) -> (3, 3)``."""
+    w = np.asarray(w, np.float64)
+    th = float(np.linalg.norm(w))
+    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + k + 0.5 * k @ k
+    return np.eye(3) + math.sin(th) / th * k + (1.0 - math.cos(th)) / th**2 * k @ k
+
+
+def rotation_spread(points, *, faces_n: int = 256) -> float:
+    """A rigorous lower bound ``ρ`` (mm) of ``min_n max_{i<j} |(a_i - a_j)_⊥n|`` over unit
+    axes ``n``: a rotation by angle ``φ`` about ``n`` moves some pair difference by at least
+    ``2 sin(φ/2) ρ``.
+
+    Evaluated on a grid of ``faces_n + 1`` squared nodes on each of three cube faces
+    (``n`` and ``-n`` are equivalent, and every ``±n`` meets one of the faces ``n_k = 1``
+    after scaling by ``1/|n_k|``). The nearest node of a face point is within ``h/√2``
+    (``h = 2/faces_n``), radial projection of the cube's surface onto the sphere is
+    1-Lipschitz, and ``n -> |v_⊥n|`` is ``|v|``-Lipschitz (``‖nnᵀ - n'n'ᵀ‖₂ <= |n - n'|``),
+    so the grid minimum minus ``max|v| h/√2`` is a lower bound. Clipped at zero.
+    """
+    a = np.asarray(points, np.float64)
+    i, j = np.triu_indices(len(a), 1)
+    v = a[i] - a[j]  # (pairs, 3)
+    g = np.linspace(-1.0, 1.0, faces_n + 1)
+    u1, u2 = (c.ravel() for c in np.meshgrid(g, g, indexing="ij"))
+    ones = np.ones_like(u1)
+    faces = [np.stack([ones, u1, u2], -1), np.stack([u1, ones, u2], -1), np.stack([u1, u2, ones], -1)]
+    n = np.concatenate(faces)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    vn = n @ v.T  # (nodes, pairs)
+    perp2 = np.sum(v * v, axis=-1)[None, :] - vn * vn
+    f = np.sqrt(np.maximum(perp2, 0.0)).max(axis=1)
+    h = 2.0 / faces_n
+    return max(0.0, float(f.min()) - float(np.linalg.norm(v, axis=-1).max()) * h / math.sqrt(2.0))
+
+
+def _kappa(angle: float) -> float:
+    """``(φ/2) / sin(φ/2)`` (1 at 0), increasing on ``[0, 2π)``."""
+    half = 0.5 * angle
+    return 1.0 if half < 1e-12 else half / math.sin(half)
+
+
+def _as_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be numeric, got {value!r}") from err
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    if np.abs(arr).max() > MAX_COORDINATE_MM:
+        raise ValueError(f"{name} has a coordinate beyond {MAX_COORDINATE_MM:g} (mm or rad): {arr.tolist()}")
+    return arr
+
+
+def _check_distinct(name: str, pts: np.ndarray) -> None:
+    gaps = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
+    gaps = np.where(np.eye(len(pts), dtype=bool), np.inf, gaps)
+    i, j = np.unravel_index(np.argmin(gaps), gaps.shape)
+    if gaps[i, j] <= 1e-9 * max(1.0, float(np.abs(pts).max())):
+        i, j = sorted((int(i), int(j)))
+        raise ValueError(f"{name} of legs {i + 1} and {j + 1} coincide ({pts[i].tolist()})")
+
+
+@register
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class GoughStewart(Mechanism):
+    """A Gough–Stewart 6-6 platform. A pytree: every field is a float leaf that can be
+    differentiated and batched.
+
+    Attributes:
+        base_points: ``(6, 3)`` mm, the base joints ``b_i`` in the world frame, leg order.
+        platform_points: ``(6, 3)`` mm, the platform joints ``a_i`` in the platform frame.
+        nominal: ``(6,)``, the nominal pose ``x0 = (t0 mm, ω0 rad)`` at which the
+            estimator's fixed Jacobian is taken.
+
+    Chart: ``x = (t, ω)``, ``R = exp([ω]×)``; steps are applied additively. The chart is
+    many-to-one (``ω`` and ``ω + 2πk ω/|ω|`` are one rotation); the principal rotation
+    vectors are those with ``|ω| < π``. Map coordinates: ``t`` (mm) and ``ω`` in degrees.
+
+    Jacobian (:meth:`jacobian`): with ``p_i = R a_i``, ``u_i = (P_i - b_i)/q_i``, and
+    ``d(R a) = -[R a]× J_l(ω) dω`` (``J_l`` the left Jacobian of SO(3)), row ``i`` is
+    ``[u_iᵀ, (p_i × u_i)ᵀ J_l(ω)]``: the first three columns per mm, the last three in mm
+    per rad.
+
+    Build one with :func:`default_gough_stewart`, :func:`dietmaier_gough_stewart` or
+    :meth:`from_dict`.
+    """
+
+    base_points: jax.Array
+    platform_points: jax.Array
+    nominal: jax.Array
+
+    name: ClassVar[str] = "gough_stewart"
+    pose_names: ClassVar[tuple] = ("tx", "ty", "tz", "wx", "wy", "wz")
+    pose_units: ClassVar[tuple] = ("mm",) * 3 + ("rad",) * 3
+    actuator_names: ClassVar[tuple] = ("l1", "l2", "l3", "l4", "l5", "l6")
+    actuator_units: ClassVar[tuple] = ("mm",) * 6
+    workspace_axes: ClassVar[tuple] = ("x", "y", "z", "rx", "ry", "rz")
+    workspace_units: ClassVar[tuple] = ("mm", "mm", "mm", "deg", "deg", "deg")
+    design_parameters: ClassVar[tuple] = ("base_points", "platform_points")
+    has_closed_form: ClassVar[bool] = False
+
+    # --- operands --------------------------------------------------------------------------
+    def _operands(self, x):
+        """``(base, platform, x)`` in the dtype of ``x`` (integers take the geometry's)."""
+        x = jnp.asarray(x)
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            x = x.astype(jnp.asarray(self.base_points).dtype)
+        dt = x.dtype
+        return jnp.asarray(self.base_points, dt), jnp.asarray(self.platform_points, dt), x
+
+    # --- inverse kinematics ------------------------------------------------------------------
+    def lengths(self, x: jax.Array) -> jax.Array:
+        """Leg lengths ``q_i = |t + R a_i - b_i|``, ``(..., 6) -> (..., 6)`` mm."""
+        base, platform, x = self._operands(x)
+        legs = _legs(base, platform, tuple(x[..., k] for k in range(3)), tuple(x[..., k] for k in range(3, 6)))
+        return jnp.stack([q for _, q in legs], axis=-1)
+
+    def lengths_soa(self, x: jax.Array) -> list[jax.Array]:
+        """Leg lengths of structure-of-arrays poses ``(6, B)``: a list of 6 rows ``(B,)``,
+        per-row (elementwise) formulas. The fast estimator kernel's only access."""
+        base, platform, x = self._operands(x)
+        return [q for _, q in _legs(base, platform, (x[0], x[1], x[2]), (x[3], x[4], x[5]))]
+
+    def jacobian(self, x: jax.Array) -> jax.Array:
+        """Closed-form ``∂q/∂x``, ``(..., 6) -> (..., 6, 6)``: row ``i`` is
+        ``[u_iᵀ, (R a_i × u_i)ᵀ J_l(ω)]`` (class docstring)."""
+        base, platform, x = self._operands(x)
+        rows = _legs(base, platform, tuple(x[..., k] for k in range(3)), tuple(x[..., k] for k in range(3, 6)),
+                     jacobian=True)
+        return jnp.stack([jnp.stack(jnp.broadcast_arrays(*row), axis=-1) for row in rows], axis=-2)
+
+    def nominal_jacobians(self, nominals) -> np.ndarray:
+        """``J`` of concrete poses as float64 NumPy (one compiled call, evaluated eagerly
+        even inside a trace), for checks before tracing."""
+        args = (np.asarray(self.base_points, np.float64), np.asarray(self.platform_points, np.float64),
+                np.asarray(nominals, np.float64))
+        with jax.ensure_compile_time_eval():
+            return np.asarray(_jacobian_jit(*args), np.float64)
+
+    # --- the Theorem's metric ------------------------------------------------------------------
+    def attachment_points(self, x: jax.Array) -> jax.Array:
+        """``(..., 6, 3)`` mm: the platform joints ``P_i = t + R a_i`` in the world frame."""
+        base, platform, x = self._operands(x)
+        legs = _legs(base, platform, tuple(x[..., k] for k in range(3)), tuple(x[..., k] for k in range(3, 6)))
+        return jnp.stack([jnp.stack(jnp.broadcast_arrays(*p), axis=-1) for p, _ in legs], axis=-2)
+
+    # --- workspace -------------------------------------------------------------------------------
+    def coordinates(self, x: jax.Array) -> jax.Array:
+        """``(..., 6)`` poses -> map coordinates ``(t mm, ω deg)``."""
+        x = jnp.asarray(x)
+        return jnp.concatenate([x[..., :3], jnp.rad2deg(x[..., 3:])], axis=-1)
+
+    def poses_from_coordinates(self, c: jax.Array) -> jax.Array:
+        """Inverse of :meth:`coordinates`: ``(t mm, ω deg) -> (t mm, ω rad)``."""
+        c = jnp.asarray(c)
+        return jnp.concatenate([c[..., :3], jnp.deg2rad(c[..., 3:])], axis=-1)
+
+    def default_workspace(self) -> Box:
+        """The box centred on the nominal's map coordinates with half-widths ±30 mm on each
+        translation axis and ±10° on each rotation-vector component (about the nominal
+        ``ω0``, in degrees; with ``ω0 = 0`` rotations up to ``10√3 ≈ 17.3°``)."""
+        c0 = np.asarray(self.coordinates(np.asarray(self.nominal, np.float64)), np.float64)
+        half = np.array([DEFAULT_HALF_WIDTH_MM] * 3 + [DEFAULT_HALF_WIDTH_DEG] * 3)
+        return Box(tuple(c0 - half), tuple(c0 + half))
+
+    # --- validation and JSON ------------------------------------------------------------------
+    def validate(self, *, max_condition: float = MAX_NOMINAL_CONDITION) -> "GoughStewart":
+        """Return ``self`` or raise ``ValueError`` naming the problem; skipped when traced.
+
+        Checks: shapes ``(6, 3)``, ``(6, 3)``, ``(6,)``; finite values within
+        ``MAX_COORDINATE_MM``; no two base and no two platform joints coincide; every
+        nominal leg longer than zero; a nominal Jacobian with condition number at most
+        ``max_condition``.
+        """
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(self)):
+            return self  # traced: the values are not known here; validate before tracing.
+        base = _as_array("base_points", self.base_points, (6, 3))
+        platform = _as_array("platform_points", self.platform_points, (6, 3))
+        x0 = _as_array("nominal", self.nominal, (6,))
+        _check_distinct("base points", base)
+        _check_distinct("platform points", platform)
+        legs = np.linalg.norm(x0[:3] + platform @ _np_rotation(x0[3:]).T - base, axis=-1)
+        scale = max(1.0, float(np.abs(base).max()), float(np.abs(platform).max()))
+        if legs.min() <= 1e-9 * scale:
+            raise ValueError(f"nominal pose puts platform joint {int(np.argmin(legs)) + 1} on its base joint "
+                             f"(leg length {legs.min():.3g} mm)")
+        with np.errstate(all="ignore"):
+            cond = float(np.linalg.cond(self.nominal_jacobians(x0)))
+        if not np.isfinite(cond) or cond > max_condition:
+            raise ValueError(
+                f"nominal Jacobian is singular or badly conditioned (condition number {cond:.3g} > "
+                f"{max_condition:.3g}); move the nominal pose or the joints"
+            )
+        return self
+
+    def to_dict(self) -> dict:
+        """``{"mechanism": "gough_stewart", "base_points_mm": [[x, y, z] x 6],
+        "platform_points_mm": [[x, y, z] x 6], "nominal_pose": {"position_mm": [3],
+        "rotation_vector_rad": [3]}}``."""
+        x0 = np.asarray(self.nominal, np.float64)
+        return {
+            "mechanism": self.name,
+            "base_points_mm": np.asarray(self.base_points, np.float64).tolist(),
+            "platform_points_mm": np.asarray(self.platform_points, np.float64).tolist(),
+            "nominal_pose": {"position_mm": x0[:3].tolist(), "rotation_vector_rad": x0[3:].tolist()},
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict, *, validate: bool = True) -> "GoughStewart":
+        """Inverse of :meth:`to_dict`, strict: unknown keys (named with the closest known
+        one), missing keys, strings, booleans and wrong shapes are ``ValueError``s. The
+        ``"mechanism"`` key is optional but must be ``"gough_stewart"`` when present."""
+        what = "gough_stewart geometry"
+        check_keys(what, data, ("base_points_mm", "platform_points_mm", "nominal_pose"), ("mechanism",))
+        if "mechanism" in data and data["mechanism"] != cls.name:
+            raise ValueError(f"{what}: mechanism must be {cls.name!r}, got {data['mechanism']!r}")
+        nominal = check_keys(f"{what} nominal_pose", data["nominal_pose"], ("position_mm", "rotation_vector_rad"))
+        g = cls(
+            base_points=jnp.asarray(number_array("base_points_mm", data["base_points_mm"], (6, 3))),
+            platform_points=jnp.asarray(number_array("platform_points_mm", data["platform_points_mm"], (6, 3))),
+            nominal=jnp.asarray(np.concatenate([
+                number_array("nominal_pose.position_mm", nominal["position_mm"], (3,)),
+                number_array("nominal_pose.rotation_vector_rad", nominal["rotation_vector_rad"], (3,)),
+            ])),
+        )
+        return g.validate() if validate else g
+
+    # --- bounds --------------------------------------------------------------------------------
+    def jacobian_lipschitz(self, x0=None, radius: float = 0.0) -> float:
+        """``H`` (per mm) with ``‖J(x) - J(y)‖₂ <= H · distance(x, y)`` for all ``x, y`` in
+        the metric ball ``distance(·, x0) <= r`` whose rotation vectors are principal
+        (``|ω| < π``; this is the part of the ball connected to ``x0`` when the
+        requirements below hold). ``J`` is in the chart's units (translation columns
+        dimensionless, rotation columns mm per rad), ``distance`` in mm.
+
+        Derivation (``d = distance(x, y)``, ``ℓ_i = q_i(x0) - r``, ``ρ`` =
+        :func:`rotation_spread` of the platform joints, ``φ_xy`` the angle of
+        ``R_x R_yᵀ``):
+
+        1. Rotation. ``(R_x - R_y)(a_i - a_j) = ΔP_i - ΔP_j`` has norm ``<= 2d``, and
+           ``|(Q - I) v| = 2 sin(φ/2) |v_⊥n|`` for a rotation ``Q`` by ``φ`` about ``n``,
+           so ``sin(φ_xy/2) <= d/ρ``. In the ball ``φ_x0 <= φ_max = 2 asin(r/ρ)``, hence
+           ``φ_xy <= 2 φ_max`` and ``φ_xy <= κ(2 φ_max) · 2d/ρ`` with
+           ``κ(Φ) = (Φ/2)/sin(Φ/2)`` (``φ/(2 sin(φ/2))`` increases). Also
+           ``|R_x a_i - R_y a_i| <= 2 sin(φ_xy/2) |a_i| <= 2 |a_i| d/ρ``.
+        2. Chart. ``d/ds log R(s) = J_l(ω)^{-1} ξ`` (``ξ`` the angular velocity) and
+           ``‖J_l(ω)^{-1}‖₂ = κ(|ω|)`` (``J_l`` is normal with singular values 1 and
+           ``sin(θ/2)/(θ/2)``). The geodesic from ``R_y`` to ``R_x`` stays in the ball of
+           angle ``φ_max < π/2`` about ``R0`` (geodesically convex), so within angle
+           ``Θ = |ω0| + φ_max < π`` of the identity, where ``log`` is smooth; thus
+           ``|ω_x - ω_y| <= κ(Θ) φ_xy``.
+        3. ``J(x) = G(x) diag(I, J_l(ω_x))`` with ``G`` rows ``g_i = [u_i, p_i × u_i]``
+           (pose-only) and ``‖J_l‖₂ <= 1``, ``‖J_l(ω) - J_l(ω')‖₂ <= |ω - ω'|/2``
+           (``J_l = ∫₀¹ exp(s[ω]×) ds``). So
+           ``‖ΔJ‖₂ <= ‖ΔG‖_F + ‖G_ω(y)‖_F |ω_x - ω_y|/2``, with ``‖G_ω‖_F <= sqrt(Σ|a_i|²)``.
+        4. Rows. ``|Δu_i| <= 2|ΔP_i|/(q_i(x) + q_i(y)) <= d/ℓ_i`` and
+           ``|Δ(p_i × u_i)| <= |Δp_i| + |a_i| |Δu_i| <= d |a_i| (2/ρ + 1/ℓ_i)``.
+
+        Altogether
+
+            H = sqrt(Σ_i [1/ℓ_i² + |a_i|² (2/ρ + 1/ℓ_i)²]) + sqrt(Σ_i |a_i|²) κ(Θ) κ(2 φ_max) / ρ.
+
+        Requires ``r < min_i q_i(x0)``, ``r < ρ sin(π/4)`` and ``|ω0| + φ_max < π``
+        (``ValueError`` otherwise).
+
+        Args:
+            x0: ``(6,)`` centre pose; default the nominal.
+            radius: ``r`` in mm, ``>= 0``.
+        """
+        x0 = np.asarray(self.nominal if x0 is None else x0, np.float64)
+        if x0.shape != (6,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"x0 must be a finite (6,) pose, got {x0.tolist()}")
+        r = float(radius)
+        if not (math.isfinite(r) and r >= 0):
+            raise ValueError(f"radius must be a non-negative number of mm, got {radius!r}")
+        base = np.asarray(self.base_points, np.float64)
+        a = np.asarray(self.platform_points, np.float64)
+        legs0 = np.linalg.norm(x0[:3] + a @ _np_rotation(x0[3:]).T - base, axis=-1)
+        if r >= legs0.min():
+            raise ValueError(f"radius {r:g} mm must be below the shortest nominal leg, {legs0.min():.6g} mm")
+        rho = rotation_spread(a)
+        if not r < rho * math.sin(math.pi / 4):
+            raise ValueError(f"radius {r:g} mm must be below ρ sin(π/4) = {rho * math.sin(math.pi / 4):.6g} mm "
+                             "(the ball's rotations within 90°)")
+        phi_max = 2.0 * math.asin(r / rho)
+        theta = float(np.linalg.norm(x0[3:])) + phi_max
+        if not theta < math.pi:
+            raise ValueError(f"|ω0| + φ_max = {theta:.6g} rad must be below π (principal rotation vectors)")
+        ell = legs0 - r
+        na = np.linalg.norm(a, axis=-1)
+        rows = math.sqrt(float(np.sum(1.0 / ell**2 + na**2 * (2.0 / rho + 1.0 / ell) ** 2)))
+        chart = math.sqrt(float(np.sum(na**2))) * _kappa(theta) * _kappa(2.0 * phi_max) / rho
+        return rows + chart
+
+
+def _jacobian_fn(base_points, platform_points, x):
+    return GoughStewart(base_points, platform_points, jnp.zeros(6, x.dtype)).jacobian(x)
+
+
+_jacobian_jit = jax.jit(_jacobian_fn)
+
+
+# --- the default design and the Dietmaier instance ---------------------------------------------
+
+
+def symmetric_gough_stewart(
+    base_radius: float = DEFAULT_BASE_RADIUS_MM,
+    platform_radius: float = DEFAULT_PLATFORM_RADIUS_MM,
+    base_pair_deg: float = DEFAULT_BASE_PAIR_DEG,
+    platform_pair_deg: float = DEFAULT_PLATFORM_PAIR_DEG,
+    height: float = DEFAULT_HEIGHT_MM,
+    *,
+    validate: bool = True,
+) -> GoughStewart:
+    """A symmetric 6-6 platform: joints in pairs on two horizontal circles.
+
+    Base joints at ``120° k ∓ base_pair_deg/2`` (radius ``base_radius``, ``z = 0``),
+    platform joints at ``120° k - 60° + platform_pair_deg/2`` and
+    ``120° k + 60° - platform_pair_deg/2`` (radius ``platform_radius``, platform ``z = 0``),
+    ``k = 0, 1, 2``; leg ``2k + 1`` (1-based) joins the base joint at ``120° k - gap/2``
+    to the platform joint at ``120° k - 60° + ...``, so each platform pair sits between two
+    base pairs. Nominal pose ``t0 = (0, 0, height)``, ``ω0 = 0``.
+    """
+    b_ang, a_ang = [], []
+    for k in range(3):
+        b_ang += [120.0 * k - 0.5 * base_pair_deg, 120.0 * k + 0.5 * base_pair_deg]
+        a_ang += [120.0 * k - 60.0 + 0.5 * platform_pair_deg, 120.0 * k + 60.0 - 0.5 * platform_pair_deg]
+    b_ang, a_ang = np.deg2rad(b_ang), np.deg2rad(a_ang)
+    zeros = np.zeros(6)
+    base = np.stack([base_radius * np.cos(b_ang), base_radius * np.sin(b_ang), zeros], -1)
+    platform = np.stack([platform_radius * np.cos(a_ang), platform_radius * np.sin(a_ang), zeros], -1)
+    g = GoughStewart(
+        base_points=jnp.asarray(base),
+        platform_points=jnp.asarray(platform),
+        nominal=jnp.asarray(np.array([0.0, 0.0, float(height), 0.0, 0.0, 0.0])),
+    )
+    return g.validate() if validate else g
+
+
+def default_gough_stewart() -> GoughStewart:
+    """hapjax's default Gough–Stewart platform, a symmetric 6-6 design of haptic size.
+
+    Base joints on a 250 mm circle in pairs 20° apart (centred on 0°, 120°, 240°), platform
+    joints on a 150 mm circle in pairs 20° apart (centred on 60°, 180°, 300°), nominal
+    pose 300 mm above the base centre with ``ω0 = 0`` (:func:`symmetric_gough_stewart`).
+
+    Check values: every nominal leg is 342.851 mm; ``cond J(x0) = 280.03`` (translation
+    columns per mm, rotation columns mm per rad; 2.68 with the rotation columns divided by
+    the platform radius), ``σ(J(x0)^-1) = 1.2318``; :meth:`GoughStewart.jacobian_lipschitz`
+    about the nominal gives ``H = 5.00`` /mm at ``r = 1`` mm and ``5.08`` /mm at ``r = 6`` mm.
+    """
+    return symmetric_gough_stewart()
+
+
+#: Dietmaier's 6-6 instance with 40 real assembly modes (P. Dietmaier, "The Stewart–Gough
+#: platform of general geometry can have 40 real postures", ARK 1998), as published in the
+#: Ibex benchmark ``benchs/solver/polynom/Dietmaier.bch`` and in the fkSGP project
+#: (E. Martyushev, ``python/genSGP.py``, ``sgpType = 100``). Dimensionless in the source;
+#: read here as mm. Base joints (world frame):
+DIETMAIER_BASE_POINTS_MM = (
+    (0.0, 0.0, 0.0),
+    (1.107915, 0.0, 0.0),
+    (0.549094, 0.756063, 0.0),
+    (0.735077, -0.223935, 0.525991),
+    (0.514188, -0.526063, -0.368418),
+    (0.590473, 0.094733, -0.205018),
+)
+#: Platform joints (platform frame).
+DIETMAIER_PLATFORM_POINTS_MM = (
+    (0.0, 0.0, 0.0),
+    (0.542805, 0.0, 0.0),
+    (0.956919, -0.528915, 0.0),
+    (0.665885, -0.353482, 1.402538),
+    (0.478359, 1.158742, 0.107672),
+    (-0.137087, -0.235121, 0.353913),
+)
+#: Leg lengths (the sources give their squares, as ``L**2``).
+DIETMAIER_LEG_LENGTHS_MM = (1.0, 0.645275, 1.086284, 1.503439, 1.281933, 0.771071)
+#: An exact assembly mode of those leg lengths (residual below 1e-15 mm): fkSGP's ground
+#: truth pose (``motionType = 0``) refined by Newton's method, ``(t, ω)``.
+DIETMAIER_NOMINAL = (
+    0.9558680382336192, -0.046995628998318835, -0.2900132830379757,
+    0.1468275177212119, 0.4353271882925947, 1.5533705965419695,
+)
+
+
+def dietmaier_gough_stewart() -> GoughStewart:
+    """Dietmaier's 6-6 platform, whose leg lengths :data:`DIETMAIER_LEG_LENGTHS_MM` have
+    40 real assembly modes; nominal :data:`DIETMAIER_NOMINAL`, one of them. Units as
+    published (dimensionless, read as mm: legs of 0.65-1.5 mm)."""
+    g = GoughStewart(
+        base_points=jnp.asarray(np.array(DIETMAIER_BASE_POINTS_MM)),
+        platform_points=jnp.asarray(np.array(DIETMAIER_PLATFORM_POINTS_MM)),
+        nominal=jnp.asarray(np.array(DIETMAIER_NOMINAL)),
+    )
+    return g.validate()

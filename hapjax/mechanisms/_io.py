@@ -1,0 +1,154 @@
+"""One front door to every mechanism: defaults by name, JSON dispatch on ``"mechanism"``,
+and the inverse kinematics and Jacobian of any mechanism."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+
+import jax
+
+from .._checks import as_poses
+from . import _base
+
+#: mechanism name -> (module, default constructor, {preset name: constructor}).
+_MODULES = {
+    "stylus": ("hapjax.mechanisms._stylus", "default_geometry", {}),
+    "gough_stewart": ("hapjax.mechanisms._gough_stewart", "default_gough_stewart",
+                      {"dietmaier": "dietmaier_gough_stewart"}),
+    "delta": ("hapjax.mechanisms._delta", "default_delta", {}),
+}
+
+
+def mechanism_names() -> tuple[str, ...]:
+    """The names :func:`default_geometry` and the JSON ``"mechanism"`` field accept."""
+    return tuple(_MODULES)
+
+
+def _module(name: str):
+    if name not in _MODULES:
+        from .._strict import closest
+
+        raise ValueError(f"unknown mechanism {name!r}{closest(str(name), _MODULES)}; "
+                         f"choose from {', '.join(_MODULES)}")
+    return importlib.import_module(_MODULES[name][0])
+
+
+def default_geometry(mechanism: str = "stylus", preset: str | None = None):
+    """The default of a mechanism: ``"stylus"`` (the paper's device, a reconstruction of its
+    geometry), ``"gough_stewart"`` (optionally ``preset="dietmaier"``) or ``"delta"``.
+
+    Each default is documented on its mechanism's page (``docs/``), with its check values.
+    """
+    mod = _module(mechanism)
+    _, default, presets = _MODULES[mechanism]
+    if preset is None:
+        return getattr(mod, default)()
+    if preset not in presets:
+        raise ValueError(f"the {mechanism} mechanism has no preset {preset!r}"
+                         + (f"; presets: {', '.join(presets)}" if presets else ""))
+    return getattr(mod, presets[preset])()
+
+
+def geometry_to_dict(mechanism) -> dict:
+    """The JSON form of any mechanism, with its ``"mechanism"`` field."""
+    _base.check_mechanism(mechanism, "mechanism")
+    return mechanism.to_dict()
+
+
+def geometry_from_dict(data, *, validate: bool = True):
+    """The mechanism that ``data["mechanism"]`` names (absent: the stylus)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"a geometry must be a JSON object, got {type(data).__name__}")
+    name = data.get("mechanism", "stylus")
+    if not isinstance(name, str):
+        raise ValueError(f"mechanism must be a string naming one of {', '.join(_MODULES)}, got {name!r}")
+    _module(name)
+    return _base.REGISTRY[name].from_dict(data, validate=validate)
+
+
+def save_geometry(mechanism, path: str | os.PathLike) -> None:
+    """Write a mechanism to ``path`` as JSON, atomically (a unique temporary file in the
+    same folder, then a rename)."""
+    import tempfile
+
+    data = geometry_to_dict(mechanism)
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".geometry-", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_geometry(path: str | os.PathLike, *, validate: bool = True):
+    """Read a mechanism from JSON: the one its ``"mechanism"`` field names (no field: the
+    stylus). ``ValueError`` for a missing, unreadable or malformed file."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise ValueError(f"geometry file {path} is a directory; give the path of a JSON file")
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"geometry file {path} does not exist") from None
+    except PermissionError:
+        raise ValueError(f"geometry file {path} cannot be read (permission denied)") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"geometry file {path} is not a text (JSON) file") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"geometry file {path} is not valid JSON: {err}") from None
+    try:
+        return geometry_from_dict(data, validate=validate)
+    except ValueError as err:
+        raise ValueError(f"geometry file {path}: {err}") from None
+
+
+def inverse_kinematics(mechanism, x) -> jax.Array:
+    """Actuator coordinates ``q(x)`` of any mechanism, ``(..., n) -> (..., n)``, in the
+    dtype of ``x`` (rod lengths in mm, motor angles in rad)."""
+    _base.check_mechanism(mechanism, "mechanism", validate=False)
+    x = as_poses("x", x, width=mechanism.n)
+    return mechanism.astype(x.dtype).lengths(x)
+
+
+def actuator_jacobian(mechanism, x) -> jax.Array:
+    """``∂q/∂x`` of any mechanism, ``(..., n) -> (..., n, n)`` (closed form where the
+    mechanism has one)."""
+    _base.check_mechanism(mechanism, "mechanism", validate=False)
+    x = as_poses("x", x, width=mechanism.n)
+    return mechanism.astype(x.dtype).jacobian(x)
+
+
+def rod_lengths(geometry, x) -> jax.Array:
+    """Inverse kinematics of a rod mechanism: rod lengths ``l(x)``, mm.
+
+    Args:
+        geometry: a stylus :class:`hapjax.Geometry` or a Gough–Stewart platform.
+        x: ``(..., 6)`` poses in the mechanism's chart.
+
+    Returns:
+        ``(..., 6)`` mm (for the stylus: ``|p - q|`` then rods 2..6), in the dtype of ``x``.
+    """
+    _check_rods(geometry)
+    return inverse_kinematics(geometry, x)
+
+
+def rod_jacobian(geometry, x) -> jax.Array:
+    """Closed-form Jacobian ``J(x) = ∂l/∂x`` of :func:`rod_lengths`, ``(..., 6, 6)``."""
+    _check_rods(geometry)
+    return actuator_jacobian(geometry, x)
+
+
+def _check_rods(geometry) -> None:
+    _base.check_mechanism(geometry, validate=False)
+    if not all(u == "mm" for u in geometry.actuator_units):
+        raise ValueError(f"the {geometry.name} mechanism has no rods (its actuators are "
+                         f"{', '.join(geometry.actuator_names)}); use inverse_kinematics")
