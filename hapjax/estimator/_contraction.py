@@ -24,7 +24,7 @@ FLOOR_FACTOR = 1e3
 
 
 def roundoff_floor(x_true_soa: jax.Array) -> jax.Array:
-    """``(n,)`` mm: ``1e3 · eps · max_i |x_i|`` for SoA poses ``(6, n)``."""
+    """``(n,)``: ``1e3 · eps · max_i |x_i|`` for SoA poses ``(m, n)``."""
     eps = jnp.finfo(x_true_soa.dtype).eps
     return FLOOR_FACTOR * eps * jnp.max(jnp.abs(x_true_soa), axis=0)
 
@@ -54,23 +54,28 @@ class Contraction:
     diverged: jax.Array
 
 
-def _norm_soa(a: jax.Array) -> jax.Array:
-    return jnp.sqrt(sum(a[i] * a[i] for i in range(a.shape[0])))
+def _norm_soa(a: jax.Array, weights=None) -> jax.Array:
+    """``|w ⊙ a|`` of SoA rows ``(n, B)``; ``weights`` ``None``: the Euclidean norm."""
+    if weights is None:
+        return jnp.sqrt(sum(a[i] * a[i] for i in range(a.shape[0])))
+    return jnp.sqrt(sum((float(weights[i]) * a[i]) ** 2 for i in range(a.shape[0])))
 
 
 def contraction_soa(
-    lengths_soa: Callable, x_true, x_init, jinv, alpha, iters: int, *, tol=1e-6, block: int = _kernel.BLOCK
+    lengths_soa: Callable, x_true, x_init, jinv, alpha, iters: int, *, tol=1e-6, block: int = _kernel.BLOCK,
+    weights=None,
 ) -> Contraction:
     """Run the estimator on exact lengths of ``x_true`` and measure its contraction.
 
     Args:
         lengths_soa: the mechanism's SoA inverse kinematics (``Geometry.lengths_soa``).
-        x_true: ``(6, n)`` true poses, mm.
-        x_init: ``(6, n)`` initial estimates, mm.
-        jinv: ``(6, 6)`` or ``(6, 6, n)`` inverse nominal Jacobian(s).
+        x_true: ``(m, n)`` true poses in the mechanism's chart.
+        x_init: ``(m, n)`` initial estimates.
+        jinv: ``(m, m)`` or ``(m, m, n)`` inverse nominal Jacobian(s).
         alpha: step size.
         iters: ``N`` (static).
         tol: error (mm) for ``iters_to_tol``.
+        weights: the error norm's per-coordinate weights (``Mechanism.error_weights``).
 
     Returns:
         A :class:`Contraction`.
@@ -82,13 +87,13 @@ def contraction_soa(
         lm = jnp.stack(lengths_soa(xt))
         floor = roundoff_floor(xt)
         n = xt.shape[-1]
-        e0 = _norm_soa(xi - xt)
+        e0 = _norm_soa(xi - xt, weights)
         zeros = jnp.zeros(n, xt.dtype)
 
         def body(k, carry):
             x, e_prev, rmax, logsum, count, first = carry
             x_next, _ = _kernel.soa_step(lengths_soa, lm, x, j, alpha)
-            e_next = _norm_soa(x_next - xt)
+            e_next = _norm_soa(x_next - xt, weights)
             use = (e_prev > floor) & jnp.isfinite(e_next)
             # Guard the division and the log on uncounted steps so they never make NaNs.
             ratio = jnp.where(use, e_next / jnp.where(use, e_prev, 1.0), 0.0)
@@ -110,13 +115,21 @@ def contraction_soa(
 
 
 def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: int = 8, *, tol=1e-6) -> Contraction:
-    """Measured contraction for poses ``x_true (..., 6)`` and initial errors ``e0 (..., 6)``.
+    """Measured contraction for poses ``x_true (..., n)`` and initial errors ``e0 (..., n)``
+    of any mechanism.
 
     Convenience wrapper over :func:`contraction_soa` (which maps and design call directly):
-    flattens the batch, forms ``J_0^{-1}`` at ``nominal`` (``(6,)`` or one per sample) and
-    returns metrics of shape ``(...)``. Follows the dtype of ``x_true``.
+    flattens the batch, forms ``J_0^{-1}`` at ``nominal`` (``(n,)`` or one per sample) and
+    returns metrics of shape ``(...)``. Errors are measured in the mechanism's error norm
+    (``Mechanism.error_weights``; Euclidean in the chart by default). Follows the dtype of
+    ``x_true``.
     """
-    x_true = jnp.asarray(x_true)
+    from .._checks import as_poses
+    from ..mechanisms._base import check_mechanism
+
+    check_mechanism(geometry)
+    x_true = as_poses("x_true", x_true, width=geometry.n)
+    e0 = as_poses("e0", e0, x_true.dtype, width=geometry.n)
     return _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol)
 
 
@@ -127,10 +140,12 @@ def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol):
     e0 = jnp.asarray(e0, dtype)
     shape = jnp.broadcast_shapes(x_true.shape, e0.shape)[:-1]
     nominal = g.nominal if nominal is None else jnp.asarray(nominal, dtype)
-    xt = jnp.broadcast_to(x_true, shape + (6,)).reshape(-1, 6)
-    xi = xt + jnp.broadcast_to(e0, shape + (6,)).reshape(-1, 6)
+    m = g.n
+    xt = jnp.broadcast_to(x_true, shape + (m,)).reshape(-1, m)
+    xi = xt + jnp.broadcast_to(e0, shape + (m,)).reshape(-1, m)
     jinv = jnp.linalg.inv(g.jacobian(nominal))
     if nominal.ndim > 1:
-        jinv = jnp.moveaxis(jnp.broadcast_to(jinv, shape + (6, 6)).reshape(-1, 6, 6), 0, -1)
-    out = contraction_soa(g.lengths_soa, xt.T, xi.T, jinv, jnp.asarray(alpha, dtype), iters, tol=tol)
+        jinv = jnp.moveaxis(jnp.broadcast_to(jinv, shape + (m, m)).reshape(-1, m, m), 0, -1)
+    out = contraction_soa(g.lengths_soa, xt.T, xi.T, jinv, jnp.asarray(alpha, dtype), iters, tol=tol,
+                          weights=g.error_weights)
     return jax.tree_util.tree_map(lambda a: a.reshape(shape), out)

@@ -30,17 +30,18 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend.random import threefry2x32_p
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ..maps import _aggregate as agg_
-from ..theory import _bounds
-from ..estimator import _contraction
-from ..estimator import _kernel
-from ..mechanisms._stylus import Geometry, validate_geometry
-from ..mechanisms._workspace import WORKSPACE_AXES, Workspace
+from .. import _soa
+from ..estimator import _contraction, _kernel
 from ..estimator._status import Status
+from ..mechanisms._base import Mechanism, check_mechanism
+from ..theory import _bounds
+from . import _aggregate as agg_
+
+#: The most nominal poses a map takes (each adds a column to the per-cell aggregates).
+MAX_NOMINALS = 4096
 
 #: Samples per block (rounded to whole poses): the unit of per-sample work.
 BLOCK_SAMPLES = 16384
@@ -55,7 +56,10 @@ class MapSpec:
     """Settings of a convergence map (everything that determines its result).
 
     Attributes:
-        workspace: the :class:`Workspace` box (``kind == "box"``).
+        workspace: the box of map coordinates (``kind == "box"``): a stylus
+            :class:`~hapjax.Workspace` or a :class:`~hapjax.Box` over the mechanism's
+            ``workspace_axes``; ``None`` (the default): the mechanism's
+            ``default_workspace()``, centred on its nominal pose.
         kind: ``"box"`` (uniform or grid poses in ``workspace``) or ``"ball"`` (both end
             points within ``r`` of the first nominal, ``|p - q| = L``).
         r: mm, radius of the ball.
@@ -68,13 +72,14 @@ class MapSpec:
         iters: ``N`` estimator iterations.
         alpha: step size ``α``.
         tol: mm, error for the iterations-to-tolerance count and ``Status.OK``.
-        axes: 1-3 of ``x, y, z, azimuth, elevation``: the axes of the cell grid.
+        axes: 1-3 of the mechanism's ``workspace_axes`` (stylus: ``x, y, z, azimuth,
+            elevation``): the axes of the cell grid.
         bins: cells per axis.
         seed: integer seed.
         dtype: ``"float64"`` or ``"float32"``.
     """
 
-    workspace: Workspace = Workspace()
+    workspace: object = None
     kind: str = "box"
     r: float = 6.0
     poses: str = "random"
@@ -120,9 +125,21 @@ class MapSpec:
             raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
         if not 1 <= len(self.axes) <= 3 or len(set(self.axes)) != len(self.axes):
             raise ValueError(f"axes must be 1 to 3 distinct names, got {','.join(self.axes)!r}")
-        bad = [a for a in self.axes if a not in WORKSPACE_AXES]
+        if self.workspace is not None and not (hasattr(self.workspace, "lower") and hasattr(self.workspace, "upper")):
+            raise ValueError(f"workspace must be a hapjax Workspace or Box, got {type(self.workspace).__name__}")
+
+    def for_mechanism(self, mechanism) -> "MapSpec":
+        """This spec with its workspace resolved (``None``: the mechanism's default) and its
+        axes checked against the mechanism's ``workspace_axes``; ``ValueError`` otherwise."""
+        names = tuple(mechanism.workspace_axes)
+        bad = [a for a in self.axes if a not in names]
         if bad:
-            raise ValueError(f"unknown axis {bad[0]!r}; choose from {', '.join(WORKSPACE_AXES)}")
+            raise ValueError(f"unknown axis {bad[0]!r} for the {mechanism.name} mechanism; choose from {', '.join(names)}")
+        ws = mechanism.default_workspace() if self.workspace is None else self.workspace
+        if np.asarray(ws.lower).shape != (len(names),):
+            raise ValueError(f"the {mechanism.name} workspace has {len(names)} coordinates ({', '.join(names)}), "
+                             f"got a box of {np.asarray(ws.lower).size}")
+        return dataclasses.replace(self, workspace=ws)
 
     @property
     def per_pose(self) -> int:
@@ -132,7 +149,9 @@ class MapSpec:
     def grid_shape(self) -> tuple[int, ...]:
         """Grid points per workspace axis: ``round(poses^(1/m))`` on each of the ``m`` axes
         of non-zero width, 1 on the others."""
-        widths = self.workspace.upper - self.workspace.lower
+        if self.workspace is None:
+            raise ValueError("a grid needs a resolved workspace: use spec.for_mechanism(geometry)")
+        widths = np.asarray(self.workspace.upper, np.float64) - np.asarray(self.workspace.lower, np.float64)
         m = int(np.count_nonzero(widths > 0))
         want = -(-self.samples // self.per_pose)
         n = max(1, int(round(want ** (1.0 / max(m, 1)))))
@@ -150,48 +169,42 @@ class MapSpec:
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        d["workspace"] = dataclasses.asdict(self.workspace)
+        d["workspace"] = None if self.workspace is None else dataclasses.asdict(self.workspace)
         d["axes"] = list(self.axes)
         return d
 
 
-def validate_nominals(geometry: Geometry, nominals) -> np.ndarray:
-    """``(M, 6)`` float64 nominal poses, each checked like the geometry's own nominal
-    (finite, ``|p0 - q0| = L``, well-conditioned Jacobian), or ``ValueError``."""
+def validate_nominals(geometry: Mechanism, nominals) -> np.ndarray:
+    """``(M, n)`` float64 nominal poses, each checked like the mechanism's own nominal
+    (for the stylus: finite, ``|p0 - q0| = L``, well-conditioned Jacobian), or ``ValueError``."""
+    n = geometry.n
     try:
         arr = np.asarray(nominals, np.float64)
     except (TypeError, ValueError) as err:
         raise ValueError(f"nominal poses must be numbers, got {nominals!r}") from err
-    if arr.ndim != 2 or arr.shape[1] != 6 or arr.shape[0] < 1:
-        raise ValueError(f"nominal poses must have shape (M, 6) with M >= 1, got {arr.shape}")
-    if arr.shape[0] > 64:
-        raise ValueError(f"at most 64 nominal poses, got {arr.shape[0]}")
+    if arr.ndim != 2 or arr.shape[1] != n or arr.shape[0] < 1:
+        raise ValueError(f"nominal poses must have shape (M, {n}) with M >= 1, got {arr.shape}")
+    if arr.shape[0] > MAX_NOMINALS:
+        raise ValueError(f"at most {MAX_NOMINALS} nominal poses, got {arr.shape[0]}")
     for j, x0 in enumerate(arr):
         try:
-            validate_geometry(dataclasses.replace(geometry, nominal=jnp.asarray(x0)))
+            dataclasses.replace(geometry, nominal=jnp.asarray(x0)).validate()
         except ValueError as err:
             raise ValueError(f"nominal pose {j}: {err}") from err
     return arr
 
 
-def cell_edges(spec: MapSpec, geometry: Geometry, nominals: np.ndarray) -> list[np.ndarray]:
-    """``bins + 1`` edges per map axis (mm or degrees), spanning the workspace; for the
-    ball, its bounding box in (centre, direction) coordinates. Samples outside (only by
-    round-off) fall in the edge cells."""
+def cell_edges(spec: MapSpec, geometry: Mechanism, nominals: np.ndarray) -> list[np.ndarray]:
+    """``bins + 1`` edges per map axis (in ``workspace_units``), spanning the workspace; for
+    the ball, a box of map coordinates holding it (``Mechanism.ball_coordinate_box``).
+    Samples outside (only by round-off) fall in the edge cells."""
     if spec.kind == "box":
-        lo, hi = spec.workspace.lower, spec.workspace.upper
+        lo, hi = np.asarray(spec.workspace.lower, np.float64), np.asarray(spec.workspace.upper, np.float64)
     else:
-        x0 = nominals[0]
-        L = float(geometry.stylus_length)
-        m0, w = 0.5 * (x0[:3] + x0[3:]), (x0[3:] - x0[:3]) / L
-        az0, el0 = math.degrees(math.atan2(w[1], w[0])), math.degrees(math.atan2(w[2], math.hypot(w[0], w[1])))
-        ang = math.degrees(2 * math.asin(min(1.0, spec.r / L)))  # angle between w and w0
-        daz = 180.0 if abs(el0) + ang >= 89.0 else ang / math.cos(math.radians(abs(el0) + ang))
-        lo = np.concatenate([m0 - spec.r, [az0 - min(daz, 180.0), max(el0 - ang, -90.0)]])
-        hi = np.concatenate([m0 + spec.r, [az0 + min(daz, 180.0), min(el0 + ang, 90.0)]])
+        lo, hi = geometry.ball_coordinate_box(nominals[0], spec.r)
     edges = []
     for a in spec.axes:
-        i = WORKSPACE_AXES.index(a)
+        i = geometry.workspace_axes.index(a)
         l, h = float(lo[i]), float(hi[i])
         if h <= l:
             h = l + 1.0  # a fixed coordinate: one unit-wide span
@@ -199,231 +212,46 @@ def cell_edges(spec: MapSpec, geometry: Geometry, nominals: np.ndarray) -> list[
     return edges
 
 
-# ---------------------------------------------------------------- counter-based randomness
-
-
-def _words(key_data, index, stream: int, n: int) -> list[jax.Array]:
-    """``n`` uint32 words, each ``(len(index),)``, Threefry-2x32 of ``(index, stream·2^16 + b)``."""
-    out = []
-    for b in range((n + 1) // 2):
-        ctr = jnp.full(index.shape, np.uint32(stream * 65536 + b), jnp.uint32)
-        out += threefry2x32_p.bind(key_data[0], key_data[1], index, ctr)
-    return out[:n]
-
-
-def _uniform(w, dtype) -> jax.Array:
-    """A uniform in ``[0, 1]`` from one uint32 word (32 bits of resolution)."""
-    return w.astype(dtype) * jnp.asarray(2.0**-32, dtype) + jnp.asarray(2.0**-33, dtype)
-
-
-def _normals(words, dtype) -> list[jax.Array]:
-    """Standard normals by Box-Muller in float32 (direction sampling needs no more), one per
-    word, then cast to ``dtype``."""
-    out = []
-    for a, b in zip(words[0::2], words[1::2]):
-        u1 = ((a >> 8).astype(jnp.float32) + 0.5) * np.float32(2.0**-24)
-        u2 = (b >> 8).astype(jnp.float32) * np.float32(2.0**-24)
-        rad = jnp.sqrt(np.float32(-2.0) * jnp.log(u1))
-        th = np.float32(2 * np.pi) * u2
-        out += [(rad * jnp.cos(th)).astype(dtype), (rad * jnp.sin(th)).astype(dtype)]
-    return out
-
-
-def _normals6(words, dtype) -> list[jax.Array]:
-    """Six standard normals by Box-Muller in float32 from 4 uint32 words, cast to ``dtype``.
-
-    Pair ``j`` takes its radius uniform from the top 24 bits of word ``j`` and its angle
-    (16 bits) from the low byte of word ``j`` and byte ``j`` of word 3: two Threefry blocks
-    per sample instead of three, ample for a direction."""
-    out = []
-    for j in range(3):
-        u1 = ((words[j] >> 8).astype(jnp.float32) + 0.5) * np.float32(2.0**-24)
-        hi, lo = words[j] & np.uint32(0xFF), (words[3] >> (8 * j)) & np.uint32(0xFF)
-        u2 = ((hi << 8) | lo).astype(jnp.float32) * np.float32(2.0**-16)
-        rad = jnp.sqrt(np.float32(-2.0) * jnp.log(u1))
-        th = np.float32(2 * np.pi) * u2
-        out += [(rad * jnp.cos(th)).astype(dtype), (rad * jnp.sin(th)).astype(dtype)]
-    return out
-
-
-def _norm(v) -> jax.Array:
-    """Euclidean norm of SoA rows. The barrier keeps XLA from rewriting ``a / sqrt(s)`` as
-    ``a * rsqrt(s)`` (not correctly rounded), which it does in some compile pipelines and
-    not others (one device vs several): results would then depend on the device count."""
-    return jax.lax.optimization_barrier(jnp.sqrt(sum(c * c for c in v)))
-
-
 # ------------------------------------------------------------------------ pose sampling
 
 
-def _poses_from_coords(coords, L) -> jax.Array:
-    """SoA ``(x, y, z mm, azimuth, elevation deg)`` rows -> ``(6, n)`` poses (MATH.md §1)."""
-    az, el = jnp.deg2rad(coords[3]), jnp.deg2rad(coords[4])
-    w = (jnp.cos(el) * jnp.cos(az), jnp.cos(el) * jnp.sin(az), jnp.sin(el))
-    h = 0.5 * L
-    return jnp.stack([coords[i] - h * w[i] for i in range(3)] + [coords[i] + h * w[i] for i in range(3)])
-
-
-def _coords_soa(x) -> list[jax.Array]:
-    """``(6, n)`` poses -> 5 rows (x, y, z mm, azimuth, elevation deg)."""
-    d = [x[3 + i] - x[i] for i in range(3)]
-    m = [0.5 * (x[i] + x[3 + i]) for i in range(3)]
-    az = jnp.rad2deg(jnp.arctan2(d[1], d[0]))
-    el = jnp.rad2deg(jnp.arctan2(d[2], jnp.sqrt(d[0] * d[0] + d[1] * d[1])))
-    return m + [az, el]
-
-
-def _box_poses(spec: MapSpec, key_data, pose, L, dtype) -> jax.Array:
-    lo, hi = (jnp.asarray(a, dtype) for a in (spec.workspace.lower, spec.workspace.upper))
+def _box_poses(spec: MapSpec, g: Mechanism, key_data, pose, dtype) -> jax.Array:
+    """Poses ``(n, b)`` uniform (or on the cell-centred grid) in the box of map coordinates."""
+    lo, hi = (jnp.asarray(np.asarray(a, np.float64), dtype) for a in (spec.workspace.lower, spec.workspace.upper))
+    k = lo.shape[0]
     if spec.poses == "grid":
         shape = spec.grid_shape()
-        rest, coords = pose, [None] * 5
-        for i in reversed(range(5)):  # last axis fastest, as in grid_workspace
+        rest, coords = pose, [None] * k
+        for i in reversed(range(k)):  # last axis fastest, as in grid_workspace
             j = (rest % np.uint32(shape[i])).astype(dtype)
             rest = rest // np.uint32(shape[i])
             coords[i] = lo[i] + (j + 0.5) / shape[i] * (hi[i] - lo[i])
     else:
-        u = _words(key_data, pose, _STREAM_POSE, 5)
-        coords = [lo[i] + _uniform(u[i], dtype) * (hi[i] - lo[i]) for i in range(5)]
-    return _poses_from_coords(coords, L)
-
-
-def _ball_poses(spec: MapSpec, key_data, pose, x0, L, dtype) -> jax.Array:
-    """``p`` uniform in the ball of radius ``r`` about ``p0``; ``q`` uniform (by area) on the
-    cap of the sphere ``|q - p| = L`` within ``r`` of ``q0`` (never empty: the projection of
-    ``q0`` onto that sphere is within ``|p - p0|`` of ``q0``)."""
-    w = _words(key_data, pose, _STREAM_POSE, 7)
-    z = _normals(w[:4], dtype)[:3]
-    r = jnp.asarray(spec.r, dtype)
-    rad = r * jnp.cbrt(_uniform(w[4], dtype)) / jnp.maximum(_norm(z), jnp.asarray(1e-30, dtype))
-    p = [x0[i] + rad * z[i] for i in range(3)]
-    c = [x0[3 + i] - p[i] for i in range(3)]
-    ell = _norm(c)
-    ch = [ci / ell for ci in c]
-    cos_b = jnp.clip((L * L + ell * ell - r * r) / (2 * L * ell), -1.0, 1.0)
-    t = 1.0 - _uniform(w[5], dtype) * (1.0 - cos_b)  # w·ĉ, uniform on the cap (Archimedes)
-    phi = jnp.asarray(2 * np.pi, dtype) * _uniform(w[6], dtype)
-    # An orthonormal pair (u1, u2) perpendicular to ĉ, elementwise: helper axis z or x.
-    use_z = jnp.abs(ch[2]) < 0.9
-    a = [jnp.where(use_z, 0.0, 1.0), jnp.zeros_like(ell), jnp.where(use_z, 1.0, 0.0)]
-    u1 = [a[1] * ch[2] - a[2] * ch[1], a[2] * ch[0] - a[0] * ch[2], a[0] * ch[1] - a[1] * ch[0]]
-    n1 = _norm(u1)
-    u1 = [v / n1 for v in u1]
-    u2 = [ch[1] * u1[2] - ch[2] * u1[1], ch[2] * u1[0] - ch[0] * u1[2], ch[0] * u1[1] - ch[1] * u1[0]]
-    s = jnp.sqrt(jnp.maximum(1.0 - t * t, 0.0))
-    q = [p[i] + L * (t * ch[i] + s * (jnp.cos(phi) * u1[i] + jnp.sin(phi) * u2[i])) for i in range(3)]
-    return jnp.stack(p + q)
-
-
-# ----------------------------------------------------------------- worst linear direction
-
-
-def _jacobian_soa(base, x) -> list[list]:
-    """Closed-form ``J(x)`` as a 6x6 nested list of ``(n,)`` rows, structural zeros as 0."""
-    p, q = [x[i] for i in range(3)], [x[3 + i] for i in range(3)]
-    vecs = [[p[j] - q[j] for j in range(3)]]
-    vecs += [[p[j] - base[i, j] for j in range(3)] for i in (0, 1)]
-    vecs += [[q[j] - base[i, j] for j in range(3)] for i in (2, 3, 4)]
-    units = [[v / _norm(vec) for v in vec] for vec in vecs]
-    J = [units[0] + [-v for v in units[0]]]
-    J += [u + [0, 0, 0] for u in units[1:3]]
-    J += [[0, 0, 0] + u for u in units[3:]]
-    return J
-
-
-def _matmul(a, b) -> list[list]:
-    """Product of 6x6 nested lists of rows/scalars, skipping structural zeros."""
-    out = []
-    for i in range(6):
-        row = []
-        for j in range(6):
-            terms = [a[i][k] * b[k][j] for k in range(6) if not (isinstance(b[k][j], int) and b[k][j] == 0)]
-            acc = terms[0]
-            for t in terms[1:]:
-                acc = acc + t
-            row.append(acc)
-        out.append(row)
-    return out
-
-
-def _square_sym(m) -> list[list]:
-    """``m @ m`` for a symmetric 6x6 nested list: the 21 entries of the upper triangle."""
-    out = [[None] * 6 for _ in range(6)]
-    for i in range(6):
-        for j in range(i, 6):
-            acc = m[i][0] * m[0][j]
-            for k in range(1, 6):
-                acc = acc + m[i][k] * m[k][j]
-            out[i][j] = out[j][i] = acc
-    return out
-
-
-def worst_direction_soa(base, jinv, x, d, squarings: int = 5) -> jax.Array:
-    """Top right singular vector of ``E(x) = I - J_0^{-1} J(x)`` scaled to ``d``, ``(6, n)``.
-
-    Elementwise (no batched linear algebra, so bit-identical whatever the batch): the
-    eigenvector of ``M = E^T E`` for its largest eigenvalue ``σ_1^2``, by ``squarings``
-    normalised squarings ``M ← M² / ‖M²‖_F`` (relative weight of the other eigenvectors
-    ``(σ_2/σ_1)^(2^(s+1))``), the column of largest norm, then one power step with ``M``.
-    Where ``E = 0`` (at the nominal itself) every direction is worst; the result is then
-    the first basis vector. The sign is arbitrary, as for an SVD.
-
-    Args:
-        base: ``(5, 3)`` base points; jinv: ``(6, 6)`` or ``(6, 6, n)``; x: ``(6, n)`` mm.
-    """
-    J = _jacobian_soa(base, x)
-    jl = [[jinv[i, k] for k in range(6)] for i in range(6)]
-    A = _matmul(jl, J)
-    E = [[(1.0 if i == j else 0.0) - A[i][j] for j in range(6)] for i in range(6)]
-    Et = [[E[j][i] for j in range(6)] for i in range(6)]
-    M0 = _matmul(Et, E)
-    tiny = jnp.asarray(jnp.finfo(x.dtype).tiny, x.dtype) ** 0.5
-
-    def square(_, flat):  # one normalised squaring; a loop, so that it compiles once
-        M = _square_sym([list(flat[6 * i : 6 * i + 6]) for i in range(6)])
-        f = jnp.maximum(jnp.sqrt(sum(M[i][j] * M[i][j] for i in range(6) for j in range(6))), tiny)
-        return tuple(M[i][j] / f for i in range(6) for j in range(6))
-
-    n = x.shape[-1]
-    flat = tuple(jnp.broadcast_to(M0[i][j], (n,)) for i in range(6) for j in range(6))
-    flat = jax.lax.fori_loop(0, squarings, square, flat)
-    M = [list(flat[6 * i : 6 * i + 6]) for i in range(6)]
-    norms = [_norm([M[i][j] for i in range(6)]) for j in range(6)]
-    best, v = norms[0], [M[i][0] for i in range(6)]
-    for j in range(1, 6):
-        pick = norms[j] > best
-        best = jnp.where(pick, norms[j], best)
-        v = [jnp.where(pick, M[i][j], v[i]) for i in range(6)]
-    mv = [sum(M0[i][j] * v[j] for j in range(6)) for i in range(6)]
-    mvn = _norm(mv)
-    ok = mvn > tiny
-    v = [jnp.where(ok, mv[i] / jnp.where(ok, mvn, 1.0), v[i]) for i in range(6)]
-    vn = _norm(v)
-    fallback = vn <= tiny  # E = 0: choose e_1
-    v = [jnp.where(fallback, 1.0 if i == 0 else 0.0, v[i] / jnp.where(fallback, 1.0, vn)) for i in range(6)]
-    return jnp.stack([d * vi for vi in v])
+        u = _soa.words(key_data, pose, _STREAM_POSE, k)
+        coords = [lo[i] + _soa.uniform(u[i], dtype) * (hi[i] - lo[i]) for i in range(k)]
+    return g.poses_soa(coords)
 
 
 # --------------------------------------------------------------- measured contraction
 
 
-def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol) -> _contraction.Contraction:
+def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol, weights=None) -> _contraction.Contraction:
     """The metrics of :func:`hapjax.estimator._contraction.contraction_soa` (MATH.md §7), same
-    definitions and round-off floor, for one block ``(6, n)`` without re-blocking, at the
+    definitions and round-off floor, for one block ``(m, n)`` without re-blocking, at the
     cost of the raw estimator: the geometric mean accumulates the product of the counted
     ratios (rescaled by ``2^500`` when it gets small, counted in an integer) and takes one
     logarithm at the end, instead of a logarithm per step."""
     dtype = xt.dtype
     lm = jnp.stack(lengths_soa(xt))
     floor = _contraction.roundoff_floor(xt)
-    e0 = _contraction._norm_soa(xi - xt)
+    e0 = _contraction._norm_soa(xi - xt, weights)
     n = xt.shape[-1]
     big = 2.0 ** (500 if dtype == jnp.float64 else 60)
 
     def body(k, carry):
         x, e_prev, rmax, prod, rescales, count, first = carry
         x_next, _ = _kernel.soa_step(lengths_soa, lm, x, jinv, alpha)
-        e_next = _contraction._norm_soa(x_next - xt)
+        e_next = _contraction._norm_soa(x_next - xt, weights)
         use = (e_prev > floor) & jnp.isfinite(e_next)
         # Guard the division on uncounted steps so it never makes NaNs.
         ratio = jnp.where(use, e_next / jnp.where(use, e_prev, 1.0), 0.0)
@@ -451,12 +279,12 @@ def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol) -> _co
 class _Problem:
     """Host-side constants of a map, closed over by the jitted chunk (not traced)."""
 
-    spec: MapSpec
-    geometry: Geometry  # cast to the map's dtype
-    geometry64: Geometry  # float64, for the bounds
-    nominals: np.ndarray  # (M, 6) float64
-    jinv: np.ndarray  # (M, 6, 6) float64
-    lmin: np.ndarray  # (M,) min nominal rod length per nominal, mm
+    spec: MapSpec  # with its workspace resolved
+    geometry: Mechanism  # cast to the map's dtype
+    geometry64: Mechanism  # float64, for the bounds
+    nominals: np.ndarray  # (M, n) float64
+    jinv: np.ndarray  # (M, n, n) float64
+    lmin: np.ndarray  # (M,) min nominal rod length per nominal, mm (Lemma mechanisms), else inf
     edges: tuple  # per map axis, (bins + 1,) float64
 
     @property
@@ -464,15 +292,19 @@ class _Problem:
         return self.spec.bins ** len(self.spec.axes)
 
 
-def make_problem(spec: MapSpec, geometry: Geometry, nominals=None) -> _Problem:
+def make_problem(spec: MapSpec, geometry: Mechanism, nominals=None) -> _Problem:
     """Validate the inputs (``ValueError`` before any tracing) and precompute constants."""
     if not jax.config.jax_enable_x64:
         raise ValueError("maps need 64-bit integers for exact aggregates: enable jax_enable_x64")
-    geometry = validate_geometry(geometry)
+    geometry = check_mechanism(geometry)
+    spec = spec.for_mechanism(geometry)
     nominals = validate_nominals(geometry, np.asarray(geometry.nominal)[None] if nominals is None else nominals)
-    lmin = np.array([float(np.min(np.asarray(_bounds.nominal_rod_lengths(geometry, x0)))) for x0 in nominals])
-    if spec.kind == "ball" and spec.r >= lmin[0]:
-        raise ValueError(f"ball radius r = {spec.r} mm must be below the shortest nominal rod, {lmin[0]:.6g} mm")
+    if getattr(geometry, "has_lemma_constants", False):
+        lmin = np.array([float(np.min(np.asarray(_bounds.nominal_rod_lengths(geometry, x0)))) for x0 in nominals])
+        if spec.kind == "ball" and spec.r >= lmin[0]:
+            raise ValueError(f"ball radius r = {spec.r} mm must be below the shortest nominal rod, {lmin[0]:.6g} mm")
+    else:
+        lmin = np.full(nominals.shape[0], np.inf)
     k = spec.per_pose
     if (spec.n_poses + 64 * BLOCK_SAMPLES) * k >= 2**32:
         raise ValueError(f"at most about 4e9 samples per map, got {spec.n_samples}")
@@ -480,16 +312,19 @@ def make_problem(spec: MapSpec, geometry: Geometry, nominals=None) -> _Problem:
     width = agg_.HIST_BINS + 2 + len(agg_.ISUM_COLUMNS) + nominals.shape[0] + len(agg_.FMAX_COLUMNS)
     if cells * width * 8 > MAX_AGGREGATE_BYTES:
         raise ValueError(f"{cells} cells need {cells * width * 8 / 2**20:.0f} MiB of aggregates; use fewer bins or axes")
-    jinv = np.linalg.inv(np.asarray(geometry.jacobian(jnp.asarray(nominals))))
+    jinv = np.linalg.inv(np.asarray(geometry.astype(jnp.float64).jacobian(jnp.asarray(nominals))))
     edges = tuple(cell_edges(spec, geometry, nominals))
     return _Problem(spec, geometry.astype(spec.dtype), geometry.astype(jnp.float64), nominals, jinv, lmin, edges)
 
 
 def _analytic_rate(prob: _Problem, r, nearest) -> jax.Array:
-    """The Theorem's guaranteed rate ``ρ(α)`` at distance ``r`` from the chosen nominal
-    (:func:`hapjax.bounds.rho`), ``inf`` where ``r >= min rod length`` (no formula)."""
+    """The Theorem's guaranteed rate ``ρ(α)`` from the Lemma constants at distance ``r``
+    from the chosen nominal (:func:`hapjax.bounds.rho`), ``inf`` where ``r >= min rod
+    length`` (no formula) and for mechanisms without Lemma constants."""
     r = r.astype(jnp.float64)  # the bound in float64 whatever the map's dtype
     out = jnp.full(r.shape, jnp.inf, jnp.float64)
+    if not getattr(prob.geometry, "has_lemma_constants", False):
+        return out
     for j, x0 in enumerate(prob.nominals):
         ok = (nearest == j) & (r < prob.lmin[j])
         r_safe = jnp.where(ok, r, 0.0)  # keeps 2 l_i0 - r away from 0 on unused lanes
@@ -502,49 +337,59 @@ def block_samples(prob: _Problem, key_data, pose) -> dict[str, jax.Array]:
     """Per-sample metrics of the poses ``pose`` (uint32 global indices, ``(b,)``).
 
     Returns ``(b·k,)`` arrays, sample ``j`` of pose ``i`` at ``i·k + j``: ``x_true`` and
-    ``e0`` ``(6, b·k)``, ``coords`` ``(5, b·k)``, ``rho_max``, ``rho_geo``, ``e_final``,
-    ``iters_to_tol``, ``status`` (:class:`Status`), ``nominal`` (index), ``r`` (mm, the
-    Theorem's distance to it), ``rho_analytic``, ``valid`` (pose index below the map's).
+    ``e0`` ``(n, b·k)``, ``coords`` ``(len(workspace_axes), b·k)``, ``rho_max``, ``rho_geo``,
+    ``e_final``, ``iters_to_tol``, ``status`` (:class:`Status`), ``nominal`` (index), ``r``
+    (mm, the Theorem's distance to it), ``rho_analytic``, ``valid`` (pose index below the
+    map's).
     """
     spec, g = prob.spec, prob.geometry
     dtype = jnp.dtype(spec.dtype)
     k = spec.per_pose
-    L = g.stylus_length
+    n = g.n
     if spec.kind == "box":
-        xt = _box_poses(spec, key_data, pose, L, dtype)
+        xt = _box_poses(spec, g, key_data, pose, dtype)
     else:
-        xt = _ball_poses(spec, key_data, pose, jnp.asarray(prob.nominals[0], dtype), L, dtype)
+        w = _soa.words(key_data, pose, _STREAM_POSE, g.ball_words)
+        xt = g.ball_soa(w, jnp.asarray(prob.nominals[0], dtype), spec.r, dtype)
     # Materialise the poses: XLA would otherwise fuse their sampling into each of the k
     # samples that repeat them, computing it k times.
     xt = jax.lax.optimization_barrier(xt)
     # Nearest nominal in the Theorem's metric, ties to the lowest index.
     noms = jnp.asarray(prob.nominals, dtype)
-    dist = [jnp.maximum(_norm([xt[i] - noms[j, i] for i in range(3)]), _norm([xt[3 + i] - noms[j, 3 + i] for i in range(3)]))
-            for j in range(noms.shape[0])]
+    dist = [g.distance_soa(xt, noms[j]) for j in range(noms.shape[0])]
     nearest, r = jnp.zeros(pose.shape, jnp.int32), dist[0]
     for j in range(1, len(dist)):
         closer = dist[j] < r
         nearest, r = jnp.where(closer, j, nearest), jnp.where(closer, dist[j], r)
     jtab = jnp.asarray(prob.jinv, dtype)
-    jinv_pose = jtab[0] if len(dist) == 1 else jnp.moveaxis(jtab[nearest], 0, -1)  # (6,6) or (6,6,b)
+    jinv_pose = jtab[0] if len(dist) == 1 else jnp.moveaxis(jtab[nearest], 0, -1)  # (n,n) or (n,n,b)
     rate = _analytic_rate(prob, r, nearest)
-    coords = jnp.stack(_coords_soa(xt))
+    coords = jnp.stack(g.coords_soa(xt))
     nearest, r, rate, coords = jax.lax.optimization_barrier((nearest, r, rate, coords))  # per pose, as xt
 
-    # Initial errors: E random directions of size d, then the worst linear direction.
+    # Initial errors: E random directions of size d (in the error norm), then the worst
+    # linear direction.
+    weights = g.error_weights
     sample = (pose[:, None] * np.uint32(k) + jnp.arange(k, dtype=jnp.uint32)).reshape(-1)
     xs = jnp.repeat(xt, k, axis=1)
     e0 = jnp.zeros_like(xs)
     if spec.errors_per_pose:
-        z = jnp.stack(_normals6(_words(key_data, sample, _STREAM_ERROR, 4), dtype))
-        e0 = jnp.asarray(spec.d, dtype) * z / _norm(z)
+        if n == 6:
+            z = jnp.stack(_soa.normals6(_soa.words(key_data, sample, _STREAM_ERROR, 4), dtype))
+        else:
+            z = jnp.stack(_soa.normals(_soa.words(key_data, sample, _STREAM_ERROR, 2 * ((n + 1) // 2)), dtype)[:n])
+        e0 = jnp.asarray(spec.d, dtype) * z / _soa.norm(z)
+        if weights is not None:
+            e0 = jnp.stack([e0[i] / float(weights[i]) for i in range(n)])
     if spec.worst_direction:
-        wd = jax.lax.optimization_barrier(worst_direction_soa(g.base_points, jinv_pose, xt, jnp.asarray(spec.d, dtype)))
+        wd = worst_direction(g, jinv_pose, xt, jnp.asarray(spec.d, dtype))
+        wd = jax.lax.optimization_barrier(wd)
         last = (jnp.arange(k) == k - 1)[None, None, :]
-        e0 = jnp.where(last, wd[:, :, None], e0.reshape(6, -1, k)).reshape(6, -1)
+        e0 = jnp.where(last, wd[:, :, None], e0.reshape(n, -1, k)).reshape(n, -1)
     jinv = jinv_pose if jinv_pose.ndim == 2 else jnp.repeat(jinv_pose, k, axis=2)
     xi = xs + e0
-    c = contract(g.lengths_soa, xs, xi, jinv, jnp.asarray(spec.alpha, dtype), spec.iters, jnp.asarray(spec.tol, dtype))
+    c = contract(g.lengths_soa, xs, xi, jinv, jnp.asarray(spec.alpha, dtype), spec.iters, jnp.asarray(spec.tol, dtype),
+                 weights)
     finite_in = jnp.all(jnp.isfinite(xs), axis=0) & jnp.all(jnp.isfinite(xi), axis=0)
     status = jnp.where(
         ~finite_in,
@@ -568,6 +413,12 @@ def block_samples(prob: _Problem, key_data, pose) -> dict[str, jax.Array]:
     }
 
 
+def worst_direction(g: Mechanism, jinv, x, d) -> jax.Array:
+    """The worst linear initial error of size ``d`` at SoA poses ``x`` ``(n, b)``: the top
+    right singular vector of ``E(x)`` in the mechanism's error norm (:func:`hapjax._soa.worst_direction_soa`)."""
+    return _soa.worst_direction_soa(g.jacobian_soa(x), jinv, x, d, g.error_weights)
+
+
 def _clean(v) -> jax.Array:
     """float64, NaN -> inf and -0.0 -> +0.0, so that maxima are order independent."""
     v = v.astype(jnp.float64)
@@ -575,11 +426,11 @@ def _clean(v) -> jax.Array:
 
 
 def cell_index(prob: _Problem, coords) -> jax.Array:
-    """Flattened cell of each sample from its coordinates ``(5, n)``: comparison with the
+    """Flattened cell of each sample from its map coordinates: comparison with the
     edges (exact, reproducible by NumPy), clipped into the grid, last map axis fastest."""
     cell = jnp.zeros(coords.shape[1], jnp.int32)
     for a, e in zip(prob.spec.axes, prob.edges):
-        c = coords[WORKSPACE_AXES.index(a)]
+        c = coords[prob.geometry.workspace_axes.index(a)]
         c = jnp.where(jnp.isfinite(c), c, jnp.asarray(e[0], c.dtype))
         i = agg_.linear_bin(e, c) - 1
         cell = cell * prob.spec.bins + jnp.clip(i, 0, prob.spec.bins - 1)
@@ -603,14 +454,14 @@ def block_contributions(prob: _Problem, s: dict):
     return cell, agg_.hist_bin(s["rho_max"]), jnp.stack(cols, axis=1), jnp.stack(fcols, axis=1)
 
 
-def sample_metrics(spec: MapSpec, geometry: Geometry, nominals=None, *, start: int = 0, n_poses: int = 1000) -> dict:
+def sample_metrics(spec: MapSpec, geometry: Mechanism, nominals=None, *, start: int = 0, n_poses: int = 1000) -> dict:
     """Per-sample metrics (NumPy) of poses ``start .. start + n_poses - 1``, as the map
     computes them (see :func:`block_samples`), with their ``cell`` and histogram ``bin``."""
     prob = make_problem(spec, geometry, nominals)
 
     @jax.jit
     def f(pose):
-        s = block_samples(prob, _key_data(spec.seed), pose)
+        s = block_samples(prob, _key_data(prob.spec.seed), pose)
         cell, b, _, _ = block_contributions(prob, s)
         return {**s, "cell": cell, "bin": b}
 
@@ -701,7 +552,7 @@ def _reduce_fn(mesh, name):
 
 def prepare(
     spec: MapSpec,
-    geometry: Geometry,
+    geometry: Mechanism,
     nominals=None,
     *,
     chunk_size: int = 2**20,
@@ -722,6 +573,7 @@ def prepare(
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
     prob = make_problem(spec, geometry, nominals)
+    spec = prob.spec
     k = spec.per_pose
     devs = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.array(devs), ("d",))
@@ -747,12 +599,12 @@ def prepare(
     return MapRun(prob, mesh, bp, blocks, local, steps, aggs, time.perf_counter() - t0)
 
 
-def run_map(spec: MapSpec, geometry: Geometry, nominals=None, *, chunk_size: int = 2**20, block_samples_: int = BLOCK_SAMPLES,
+def run_map(spec: MapSpec, geometry: Mechanism, nominals=None, *, chunk_size: int = 2**20, block_samples_: int = BLOCK_SAMPLES,
             devices=None) -> dict[str, np.ndarray]:
     """Compute a whole map in memory and return its per-cell statistics
     (:func:`hapjax.maps._aggregate.statistics`) with ``edges`` (a list per map axis)."""
     run = prepare(spec, geometry, nominals, chunk_size=chunk_size, block_samples_=block_samples_, devices=devices)
-    for first in range(0, spec.n_poses, run.chunk_poses):
+    for first in range(0, run.prob.spec.n_poses, run.chunk_poses):
         run.run_chunk(first)
     stats = agg_.statistics(run.merged(), run.prob.nominals.shape[0])
     stats["edges"] = list(run.prob.edges)

@@ -175,6 +175,67 @@ class Mechanism:
         frac = jnp.asarray(uniform) ** (1.0 / self.n)
         return x0 + frac[..., None] * (sphere - x0)
 
+    # --- structure-of-arrays forms for the maps (elementwise over (n, B) rows) ---------------
+    #: Per-coordinate weights ``w`` of the error norm ``|w ⊙ e|`` that the maps and the
+    #: measured contraction use (mm per chart unit); ``None``: the Euclidean chart norm.
+    error_weights: ClassVar[tuple | None] = None
+
+    @property
+    def ball_words(self) -> int:
+        """uint32 words per pose that :meth:`ball_soa` consumes."""
+        return 2 * ((self.n + 1) // 2) + 1
+
+    def ball_soa(self, w, x0, r, dtype) -> jax.Array:
+        """Poses ``(n, B)`` in the metric ball of radius ``r`` about ``x0`` ``(n,)`` from
+        :attr:`ball_words` uint32 rows ``w`` (:meth:`ball_from_normals`)."""
+        from .. import _soa
+
+        k = 2 * ((self.n + 1) // 2)
+        z = jnp.stack(_soa.normals(w[:k], dtype)[: self.n], axis=-1)
+        u = _soa.uniform(w[k], dtype)
+        x0 = jnp.asarray(x0, dtype)
+        return jnp.moveaxis(self.ball_from_normals(x0, z, u, jnp.asarray(r, dtype)), -1, 0)
+
+    def coords_soa(self, x) -> list[jax.Array]:
+        """Map coordinates of SoA poses ``(n, B)``, one row per workspace axis."""
+        c = self.coordinates(jnp.moveaxis(x, 0, -1))
+        return [c[..., i] for i in range(c.shape[-1])]
+
+    def poses_soa(self, coords) -> jax.Array:
+        """SoA poses ``(n, B)`` from map-coordinate rows; inverse of :meth:`coords_soa`."""
+        return jnp.moveaxis(self.poses_from_coordinates(jnp.stack(coords, axis=-1)), -1, 0)
+
+    def distance_soa(self, x, x0) -> jax.Array:
+        """:meth:`distance` of SoA poses ``(n, B)`` from one pose ``x0`` ``(n,)``."""
+        return self.distance(jnp.moveaxis(x, 0, -1), x0)
+
+    def jacobian_soa(self, x) -> list[list]:
+        """``J(x)`` of SoA poses as an ``n x n`` nested list of ``(B,)`` rows."""
+        from .. import _soa
+
+        return _soa.jacobian_soa(self.lengths_soa, x)
+
+    def ball_coordinate_box(self, x0, r) -> tuple[np.ndarray, np.ndarray]:
+        """A box of map coordinates holding the metric ball of radius ``r`` about ``x0``
+        (for the cells of a ball map); by default the range of 4096 samples of the ball
+        and of its sphere, widened by 1 %."""
+        n = self.n
+        key = jax.random.key(0)
+        z = jax.random.normal(key, (4096, n), jnp.float64)
+        u = jnp.concatenate([jnp.ones(2048), jax.random.uniform(jax.random.fold_in(key, 1), (2048,))])
+        x = self.astype(jnp.float64).ball_from_normals(jnp.asarray(x0, jnp.float64), z, u, float(r))
+        c = np.asarray(self.coordinates(x), np.float64)
+        lo, hi = c.min(axis=0), c.max(axis=0)
+        pad = 0.01 * (hi - lo)
+        return lo - pad, hi + pad
+
+    def nominal_jacobians(self, nominals) -> np.ndarray:
+        """``J`` of concrete poses ``(..., n)`` as float64 NumPy, for checks before tracing
+        (evaluated eagerly, even inside a trace)."""
+        with jax.ensure_compile_time_eval():
+            m = self.astype(jnp.float64)
+            return np.asarray(jax.jit(m.jacobian)(jnp.asarray(nominals, jnp.float64)), np.float64)
+
     # --- workspace ---------------------------------------------------------------------------
     def coordinates(self, x: jax.Array) -> jax.Array:
         """Map coordinates (``workspace_axes``) of poses ``(..., n)``; default: the chart."""

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _soa
 from .._strict import check_keys, number_array
 from ._base import Mechanism, register, safe_norm
 
@@ -169,6 +170,88 @@ def feasible(base_points, lengths) -> jax.Array:
     return ok
 
 
+# --- structure-of-arrays forms for the maps (elementwise over (6, B) rows) ---------------
+
+#: uint32 words per pose that :func:`ball_soa` consumes.
+BALL_WORDS = 7
+
+
+def poses_from_coords_soa(coords, L) -> jax.Array:
+    """SoA ``(x, y, z mm, azimuth, elevation deg)`` rows -> ``(6, n)`` poses."""
+    az, el = jnp.deg2rad(coords[3]), jnp.deg2rad(coords[4])
+    w = (jnp.cos(el) * jnp.cos(az), jnp.cos(el) * jnp.sin(az), jnp.sin(el))
+    h = 0.5 * L
+    return jnp.stack([coords[i] - h * w[i] for i in range(3)] + [coords[i] + h * w[i] for i in range(3)])
+
+
+def coords_soa(x) -> list[jax.Array]:
+    """``(6, n)`` poses -> 5 rows (x, y, z mm, azimuth, elevation deg)."""
+    d = [x[3 + i] - x[i] for i in range(3)]
+    m = [0.5 * (x[i] + x[3 + i]) for i in range(3)]
+    az = jnp.rad2deg(jnp.arctan2(d[1], d[0]))
+    el = jnp.rad2deg(jnp.arctan2(d[2], jnp.sqrt(d[0] * d[0] + d[1] * d[1])))
+    return m + [az, el]
+
+
+def jacobian_soa(base, x) -> list[list]:
+    """Closed-form ``J(x)`` as a 6x6 nested list of ``(n,)`` rows, structural zeros as 0."""
+    p, q = [x[i] for i in range(3)], [x[3 + i] for i in range(3)]
+    vecs = [[p[j] - q[j] for j in range(3)]]
+    vecs += [[p[j] - base[i, j] for j in range(3)] for i in (0, 1)]
+    vecs += [[q[j] - base[i, j] for j in range(3)] for i in (2, 3, 4)]
+    units = [[v / _soa.norm(vec) for v in vec] for vec in vecs]
+    J = [units[0] + [-v for v in units[0]]]
+    J += [u + [0, 0, 0] for u in units[1:3]]
+    J += [[0, 0, 0] + u for u in units[3:]]
+    return J
+
+
+def ball_soa(w, x0, r, L, dtype) -> jax.Array:
+    """``p`` uniform in the ball of radius ``r`` about ``p0``; ``q`` uniform (by area) on the
+    cap of the sphere ``|q - p| = L`` within ``r`` of ``q0`` (never empty: the projection of
+    ``q0`` onto that sphere is within ``|p - p0|`` of ``q0``). ``w``: :data:`BALL_WORDS`
+    uint32 rows; ``x0`` ``(6,)``; returns ``(6, B)``."""
+    z = _soa.normals(w[:4], dtype)[:3]
+    r = jnp.asarray(r, dtype)
+    rad = r * jnp.cbrt(_soa.uniform(w[4], dtype)) / jnp.maximum(_soa.norm(z), jnp.asarray(1e-30, dtype))
+    p = [x0[i] + rad * z[i] for i in range(3)]
+    c = [x0[3 + i] - p[i] for i in range(3)]
+    ell = _soa.norm(c)
+    ch = [ci / ell for ci in c]
+    cos_b = jnp.clip((L * L + ell * ell - r * r) / (2 * L * ell), -1.0, 1.0)
+    t = 1.0 - _soa.uniform(w[5], dtype) * (1.0 - cos_b)  # w·ĉ, uniform on the cap (Archimedes)
+    phi = jnp.asarray(2 * np.pi, dtype) * _soa.uniform(w[6], dtype)
+    # An orthonormal pair (u1, u2) perpendicular to ĉ, elementwise: helper axis z or x.
+    use_z = jnp.abs(ch[2]) < 0.9
+    a = [jnp.where(use_z, 0.0, 1.0), jnp.zeros_like(ell), jnp.where(use_z, 1.0, 0.0)]
+    u1 = [a[1] * ch[2] - a[2] * ch[1], a[2] * ch[0] - a[0] * ch[2], a[0] * ch[1] - a[1] * ch[0]]
+    n1 = _soa.norm(u1)
+    u1 = [v / n1 for v in u1]
+    u2 = [ch[1] * u1[2] - ch[2] * u1[1], ch[2] * u1[0] - ch[0] * u1[2], ch[0] * u1[1] - ch[1] * u1[0]]
+    s = jnp.sqrt(jnp.maximum(1.0 - t * t, 0.0))
+    q = [p[i] + L * (t * ch[i] + s * (jnp.cos(phi) * u1[i] + jnp.sin(phi) * u2[i])) for i in range(3)]
+    return jnp.stack(p + q)
+
+
+def distance_soa(x, x0) -> jax.Array:
+    """``max(|p - p0|, |q - q0|)`` of SoA poses ``(6, B)`` from one pose ``x0`` ``(6,)``."""
+    return jnp.maximum(_soa.norm([x[i] - x0[i] for i in range(3)]), _soa.norm([x[3 + i] - x0[3 + i] for i in range(3)]))
+
+
+def ball_coordinate_box(x0, r, L) -> tuple[np.ndarray, np.ndarray]:
+    """A box of map coordinates (centre mm, azimuth and elevation deg) holding the ball of
+    radius ``r`` about ``x0``: the centre moves by at most ``r``, the direction by at most
+    ``2 asin(r / L)``."""
+    x0 = np.asarray(x0, np.float64)
+    m0, w = 0.5 * (x0[:3] + x0[3:]), (x0[3:] - x0[:3]) / L
+    az0, el0 = math.degrees(math.atan2(w[1], w[0])), math.degrees(math.atan2(w[2], math.hypot(w[0], w[1])))
+    ang = math.degrees(2 * math.asin(min(1.0, r / L)))  # angle between w and w0
+    daz = 180.0 if abs(el0) + ang >= 89.0 else ang / math.cos(math.radians(abs(el0) + ang))
+    lo = np.concatenate([m0 - r, [az0 - min(daz, 180.0), max(el0 - ang, -90.0)]])
+    hi = np.concatenate([m0 + r, [az0 + min(daz, 180.0), min(el0 + ang, 90.0)]])
+    return lo, hi
+
+
 #: Base-point angles of the default geometry, degrees from +x towards +y, rods 2..6.
 DEFAULT_BASE_ANGLES_DEG = (120.0, 240.0, 300.0, 0.0, 60.0)
 DEFAULT_RING_RADIUS_MM = 400.0
@@ -268,6 +351,28 @@ class Geometry(Mechanism):
         """:meth:`feasible` of a ``(B, 6)`` block with a shared ``(6,)`` reference, in rows."""
         return feasible_rows(self.base_points, q_b, reference) & jnp.all(q_b > 0, axis=-1)
 
+    # structure-of-arrays forms for the maps
+    ball_words: ClassVar[int] = BALL_WORDS
+
+    def ball_soa(self, w, x0, r, dtype):
+        """``p`` uniform in the ball about ``p0``, ``q`` uniform on the feasible cap."""
+        return ball_soa(w, x0, r, self.stylus_length, dtype)
+
+    def coords_soa(self, x):
+        return coords_soa(x)
+
+    def poses_soa(self, coords):
+        return poses_from_coords_soa(coords, self.stylus_length)
+
+    def distance_soa(self, x, x0):
+        return distance_soa(x, x0)
+
+    def jacobian_soa(self, x):
+        return jacobian_soa(self.base_points, x)
+
+    def ball_coordinate_box(self, x0, r):
+        return ball_coordinate_box(x0, r, float(self.stylus_length))
+
     def nominal_jacobians(self, nominals) -> np.ndarray:
         """``J`` of concrete poses as float64 NumPy, for checks before tracing."""
         return nominal_jacobians(self.base_points, self.stylus_length, nominals)
@@ -281,6 +386,53 @@ class Geometry(Mechanism):
     @classmethod
     def from_dict(cls, data: dict, *, validate: bool = True) -> "Geometry":
         return geometry_from_dict(data, validate=validate)
+
+    # --- data of the generic certified bounds (docs/certified.md#other-mechanisms) ----------
+    def metric_lipschitz(self) -> float:
+        """``Λ = 1`` (mm per chart mm): ``distance(x, y) = max(|p_x - p_y|, |q_x - q_y|) <= |x - y|``."""
+        return 1.0
+
+    def chart_box(self, x0, radius) -> tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)``, float64 ``(6,)`` each: the chart box ``x0 ± radius``, which holds every
+        pose within ``radius`` of ``x0`` in the metric (``|p - p0| <= r`` bounds each coordinate)."""
+        x0, r = np.asarray(x0, np.float64), float(radius)
+        return x0 - r, x0 + r
+
+    def cell_metric_radius(self, centre, half_widths) -> jax.Array:
+        """``max(|a_p|, |a_q|)``, ``(...)`` mm: the largest ``distance(x, centre)`` over the chart
+        box ``|x_k - centre_k| <= a_k`` (``half_widths (..., 6)``), exactly."""
+        a = jnp.asarray(half_widths)
+        return jnp.maximum(jnp.linalg.norm(a[..., :3], axis=-1), jnp.linalg.norm(a[..., 3:], axis=-1))
+
+    def jacobian_lipschitz(self, x0, radius) -> float:
+        """``H`` (per mm) with ``σ(J(x) - J(y)) <= H distance(x, y)`` for all chart poses
+        ``x, y`` (on the constraint or not) within ``R = radius`` of ``x0`` in the metric:
+
+            H = sqrt( Σ_{i=2..6} 1/(l_i - R)^2 + 8/(L_0 - 2R)^2 ),
+
+        ``l_i`` the rod lengths and ``L_0 = |p_0 - q_0|`` at ``x0``; ``inf`` unless
+        ``R < min l_i`` and ``2R < L_0``. Derivation (``h = distance(x, y)``,
+        ``σ <= ‖·‖_F``, the unit-vector inequality ``|â - b̂| <= 2|a - b|/(|a| + |b|)`` of
+        ``docs/theory.md#dunkl-williams``): a rod row moves by at most ``h/(l_i - R)``, since
+        its vector changes by ``|Δp| <= h`` and is at least ``l_i - R`` long at both poses; the
+        stylus row ``[u, -u]`` has ``|Δ(p - q)| <= 2h`` and ``|p - q| >= L_0 - 2R``, so
+        ``|Δu| <= 2h/(L_0 - 2R)`` and the row moves by ``√2`` times that. Needs concrete values.
+        """
+        try:
+            base = np.asarray(self.base_points, np.float64)
+            x0 = np.asarray(x0, np.float64)
+            R = float(radius)
+        except (TypeError, jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError) as err:
+            raise ValueError("jacobian_lipschitz needs a concrete geometry, x0 and radius") from err
+        if x0.shape != (6,) or not np.all(np.isfinite(x0)) or not (math.isfinite(R) and R >= 0):
+            raise ValueError(f"jacobian_lipschitz needs a finite (6,) pose and radius >= 0, got {x0.tolist()}, {radius!r}")
+        rods = np.linalg.norm(np.concatenate([np.repeat(x0[None, :3], 2, 0), np.repeat(x0[None, 3:], 3, 0)]) - base,
+                              axis=-1)
+        L0 = float(np.linalg.norm(x0[:3] - x0[3:]))
+        if R >= rods.min() or 2.0 * R >= L0:
+            return math.inf
+        # 1e-12 relative margin for the round-off of this float64 evaluation.
+        return math.sqrt(float(np.sum(1.0 / (rods - R) ** 2)) + 8.0 / (L0 - 2.0 * R) ** 2) * (1.0 + 1e-12)
 
 
 def nominal_pose(geometry: Geometry) -> jax.Array:
