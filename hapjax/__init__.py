@@ -12,10 +12,12 @@ from .mechanisms._io import geometry_from_dict as geometry_from_dict
 from .mechanisms._io import geometry_to_dict as geometry_to_dict
 from .mechanisms._io import inverse_kinematics as inverse_kinematics
 from .mechanisms._io import load_geometry as load_geometry
+from .mechanisms._io import load_nominals as load_nominals
 from .mechanisms._io import mechanism_names as mechanism_names
 from .mechanisms._io import rod_jacobian as rod_jacobian
 from .mechanisms._io import rod_lengths as rod_lengths
 from .mechanisms._io import save_geometry as save_geometry
+from .mechanisms._io import save_nominals as save_nominals
 from .mechanisms._stylus import Geometry as Geometry
 from .mechanisms._stylus import centre_direction as centre_direction
 from .mechanisms._stylus import hexagonal_geometry as hexagonal_geometry

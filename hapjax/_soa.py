@@ -117,7 +117,8 @@ def worst_direction_soa(J, jinv, x, d, weights=None, squarings: int = 5) -> jax.
     A = _matmul(jl, J)
     E = [[(1.0 if i == j else 0.0) - A[i][j] for j in range(n)] for i in range(n)]
     if weights is not None:
-        E = [[E[i][j] * (float(weights[i]) / float(weights[j])) for j in range(n)] for i in range(n)]
+        w = jnp.asarray(weights, x.dtype)
+        E = [[E[i][j] * (w[i] / w[j]) for j in range(n)] for i in range(n)]
     Et = [[E[j][i] for j in range(n)] for i in range(n)]
     M0 = _matmul(Et, E)
     tiny = jnp.asarray(jnp.finfo(x.dtype).tiny, x.dtype) ** 0.5
@@ -145,7 +146,7 @@ def worst_direction_soa(J, jinv, x, d, weights=None, squarings: int = 5) -> jax.
     fallback = vn <= tiny  # E = 0: choose e_1
     v = [jnp.where(fallback, 1.0 if i == 0 else 0.0, v[i] / jnp.where(fallback, 1.0, vn)) for i in range(n)]
     if weights is not None:
-        return jnp.stack([d * v[i] / float(weights[i]) for i in range(n)])
+        return jnp.stack([d * v[i] / w[i] for i in range(n)])
     return jnp.stack([d * vi for vi in v])
 
 

@@ -58,7 +58,8 @@ def _norm_soa(a: jax.Array, weights=None) -> jax.Array:
     """``|w ⊙ a|`` of SoA rows ``(n, B)``; ``weights`` ``None``: the Euclidean norm."""
     if weights is None:
         return jnp.sqrt(sum(a[i] * a[i] for i in range(a.shape[0])))
-    return jnp.sqrt(sum((float(weights[i]) * a[i]) ** 2 for i in range(a.shape[0])))
+    w = jnp.asarray(weights, a.dtype)
+    return jnp.sqrt(sum((w[i] * a[i]) ** 2 for i in range(a.shape[0])))
 
 
 def contraction_soa(

@@ -380,7 +380,8 @@ def block_samples(prob: _Problem, key_data, pose) -> dict[str, jax.Array]:
             z = jnp.stack(_soa.normals(_soa.words(key_data, sample, _STREAM_ERROR, 2 * ((n + 1) // 2)), dtype)[:n])
         e0 = jnp.asarray(spec.d, dtype) * z / _soa.norm(z)
         if weights is not None:
-            e0 = jnp.stack([e0[i] / float(weights[i]) for i in range(n)])
+            w = jnp.asarray(weights, dtype)
+            e0 = jnp.stack([e0[i] / w[i] for i in range(n)])
     if spec.worst_direction:
         wd = worst_direction(g, jinv_pose, xt, jnp.asarray(spec.d, dtype))
         wd = jax.lax.optimization_barrier(wd)

@@ -145,6 +145,9 @@ class Mechanism:
     def metric_scale(self, x0, direction) -> jax.Array:
         """``s`` with ``distance(x0 + s u, x0) ≈ 1`` mm to first order along ``u = direction``
         (``(..., n)``), from the attachment points' directional derivative."""
+        direction = jnp.asarray(direction)
+        x0 = jnp.broadcast_to(jnp.asarray(x0, direction.dtype), jnp.broadcast_shapes(jnp.shape(x0), direction.shape))
+        direction = jnp.broadcast_to(direction, x0.shape)
         _, dp = jax.jvp(self.attachment_points, (x0,), (direction,))
         return 1.0 / jnp.sqrt(jnp.max(jnp.sum(dp * dp, axis=-1), axis=-1))
 
@@ -152,7 +155,9 @@ class Mechanism:
         """The pose ``x0 + s u`` at metric distance ``r`` from ``x0`` along the chart direction
         ``u``: ``s`` by bisection (``steps`` halvings) on ``[0, 4 s_1]``, ``s_1`` the linear
         estimate. Elementwise over ``(..., n)``; a ray that stays inside gets ``4 s_1``."""
-        x0, direction = jnp.asarray(x0), jnp.asarray(direction)
+        direction = jnp.asarray(direction)
+        x0 = jnp.broadcast_to(jnp.asarray(x0, direction.dtype), jnp.broadcast_shapes(jnp.shape(x0), direction.shape))
+        direction = jnp.broadcast_to(direction, x0.shape)
         r = jnp.asarray(r, direction.dtype)
         s1 = r * self.metric_scale(x0, direction)
         lo, hi = jnp.zeros_like(s1), 4.0 * s1
@@ -176,9 +181,13 @@ class Mechanism:
         return x0 + frac[..., None] * (sphere - x0)
 
     # --- structure-of-arrays forms for the maps (elementwise over (n, B) rows) ---------------
-    #: Per-coordinate weights ``w`` of the error norm ``|w ⊙ e|`` that the maps and the
-    #: measured contraction use (mm per chart unit); ``None``: the Euclidean chart norm.
-    error_weights: ClassVar[tuple | None] = None
+    @property
+    def error_weights(self):
+        """Per-coordinate weights ``w`` ``(n,)`` of the error norm ``|w ⊙ e|`` that the maps
+        and the measured contraction use (mm per chart unit: a rotation's error counts as
+        the displacement it causes at a characteristic radius); ``None``: the Euclidean
+        chart norm (all coordinates in mm)."""
+        return None
 
     @property
     def ball_words(self) -> int:

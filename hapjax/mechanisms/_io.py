@@ -92,19 +92,7 @@ def load_geometry(path: str | os.PathLike, *, validate: bool = True):
     """Read a mechanism from JSON: the one its ``"mechanism"`` field names (no field: the
     stylus). ``ValueError`` for a missing, unreadable or malformed file."""
     path = os.fspath(path)
-    if os.path.isdir(path):
-        raise ValueError(f"geometry file {path} is a directory; give the path of a JSON file")
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"geometry file {path} does not exist") from None
-    except PermissionError:
-        raise ValueError(f"geometry file {path} cannot be read (permission denied)") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"geometry file {path} is not a text (JSON) file") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"geometry file {path} is not valid JSON: {err}") from None
+    data = _read_json(path, "geometry file")
     try:
         return geometry_from_dict(data, validate=validate)
     except ValueError as err:
@@ -152,3 +140,89 @@ def _check_rods(geometry) -> None:
     if not all(u == "mm" for u in geometry.actuator_units):
         raise ValueError(f"the {geometry.name} mechanism has no rods (its actuators are "
                          f"{', '.join(geometry.actuator_names)}); use inverse_kinematics")
+
+
+#: Keys a nominal-set file may hold besides ``nominal_poses_mm``.
+NOMINAL_FILE_KEYS = ("count", "mechanism", "table", "settings", "certificate")
+
+
+def _read_json(path, what: str):
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise ValueError(f"{what} {path} is a directory; give the path of a JSON file")
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"{what} {path} does not exist") from None
+    except PermissionError:
+        raise ValueError(f"{what} {path} cannot be read (permission denied)") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{what} {path} is not a text (JSON) file") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{what} {path} is not valid JSON: {err}") from None
+
+
+def load_nominals(path: str | os.PathLike, geometry=None):
+    """Read a set of nominal poses: ``[[n numbers], ...]`` or ``{"nominal_poses_mm": [[n
+    numbers], ...], ...}`` (as ``hapjax optimize nominals`` writes it; ``"table"`` and the
+    other keys of :data:`NOMINAL_FILE_KEYS` may accompany it).
+
+    Returns ``(M, n)`` float64 poses, each validated against ``geometry`` (its nominal
+    replaced) when one is given; ``ValueError`` naming the problem otherwise.
+    """
+    import numpy as np
+
+    from .._strict import check_keys, number_array
+
+    path = os.fspath(path)
+    data = _read_json(path, "nominal file")
+    try:
+        if isinstance(data, dict):
+            check_keys("a nominal file", data, ["nominal_poses_mm"], NOMINAL_FILE_KEYS)
+            poses = data["nominal_poses_mm"]
+        elif isinstance(data, list):
+            poses = data
+        else:
+            raise ValueError('a nominal file must hold [[n numbers], ...] or {"nominal_poses_mm": [...]}, '
+                             f"got a JSON {type(data).__name__}")
+        arr = number_array("nominal_poses_mm", poses)
+        n = geometry.n if geometry is not None else (arr.shape[-1] if arr.ndim == 2 else 6)
+        if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] != n:
+            raise ValueError(f"nominal_poses_mm must have shape (M, {n}) with M >= 1, got {arr.shape}")
+        if geometry is not None:
+            from ..maps._maps import validate_nominals
+
+            arr = validate_nominals(geometry, arr)
+    except ValueError as err:
+        raise ValueError(f"nominal file {path}: {err}") from None
+    return np.asarray(arr, np.float64)
+
+
+def save_nominals(nominals, path: str | os.PathLike, *, table: dict | None = None, **extra) -> None:
+    """Write ``(M, n)`` nominal poses as ``{"nominal_poses_mm": [...], "count": M}`` (plus a
+    selection ``table`` and ``extra`` keys of :data:`NOMINAL_FILE_KEYS`), atomically."""
+    import tempfile
+
+    import numpy as np
+
+    arr = np.asarray(nominals, np.float64)
+    if arr.ndim != 2 or arr.shape[0] < 1 or not np.all(np.isfinite(arr)):
+        raise ValueError(f"nominals must be a finite (M, n) array with M >= 1, got shape {arr.shape}")
+    bad = [k for k in extra if k not in NOMINAL_FILE_KEYS]
+    if bad:
+        raise ValueError(f"unknown nominal-file key {bad[0]!r}; known: {', '.join(NOMINAL_FILE_KEYS)}")
+    data = {"nominal_poses_mm": arr.tolist(), "count": int(arr.shape[0]), **extra}
+    if table is not None:
+        data["table"] = table
+    path = os.fspath(path)
+    fd, tmp = tempfile.mkstemp(prefix=".nominals-", suffix=".tmp", dir=os.path.dirname(os.path.abspath(path)))
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
