@@ -4,14 +4,22 @@ Each subcommand lives in its own module exposing ``HELP``, ``add_arguments(parse
 ``run(args) -> int``; this front end only wires them up. It enables float64 before any
 computation, and on CPU asks XLA for one device per core (set before jax is imported)
 unless ``XLA_FLAGS`` already says otherwise.
+
+Exit status: 0 on success; 2 for every user mistake (a bad argument, a missing or
+malformed input file, an unusable output folder), reported as one line on stderr that
+names the problem and the remedy, before any computation starts; 130 or 143 when a run is
+interrupted by SIGINT or SIGTERM (a map saves its checkpoint first). Anything else is an
+internal error and shows its traceback (``HAPJAX_TRACEBACK=1`` shows one for user
+mistakes too).
 """
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import os
 import sys
+
+from ._common import HelpFormatter, Parser, one_line
 
 SUBCOMMANDS = {
     "demo": "hapjax.cli._demo",
@@ -28,8 +36,8 @@ def _configure_xla() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+def build_parser() -> Parser:
+    parser = Parser(
         prog="hapjax",
         description=(
             "Batched, differentiable analysis of the fixed-Jacobian forward-kinematics estimator "
@@ -40,10 +48,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in SUBCOMMANDS.items():
         module = importlib.import_module(module_name)
-        p = sub.add_parser(name, help=module.HELP, description=getattr(module, "DESCRIPTION", module.HELP))
+        p = sub.add_parser(name, help=module.HELP, description=getattr(module, "DESCRIPTION", module.HELP),
+                           formatter_class=HelpFormatter)
         module.add_arguments(p)
         p.set_defaults(_module=module)
     return parser
+
+
+def _user_error(command, err) -> int:
+    if os.environ.get("HAPJAX_TRACEBACK"):
+        raise err
+    print(f"hapjax {command}: error: {one_line(err)}", file=sys.stderr)
+    return 2
 
 
 def main(argv=None) -> int:
@@ -52,15 +68,25 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help (0) or a bad command line (2, already reported)
+        return e.code if isinstance(e.code, int) else 2
     if args.command is None:
         parser.print_help()
         return 0
+    command = args.command + (f" {args.target}" if getattr(args, "target", None) else "")
     try:
         return int(args._module.run(args) or 0)
-    except ValueError as err:
-        print(f"hapjax {args.command}: error: {err}", file=sys.stderr)
-        return 2
+    except ValueError as err:  # the library's and the command line's way of saying "bad input"
+        return _user_error(command, err)
+    except OSError as err:
+        if err.filename is None:
+            raise
+        return _user_error(command, f"cannot use {err.filename}: {err.strerror or err}")
+    except KeyboardInterrupt:
+        print(f"hapjax {command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
