@@ -13,18 +13,23 @@ from __future__ import annotations
 import argparse
 import time
 
+from ._common import count, print_dry_run, real
+
 HELP = "run the fixed-Jacobian, Newton and closed-form solvers on random workspace poses"
 
 #: Poses per chunk: progress is shown chunk by chunk.
 CHUNK = 1 << 18
+#: Largest --poses (every pose's error is kept for the median) and --iters.
+MAX_POSES, MAX_ITERS = 10**8, 1000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--poses", type=int, default=10**6, help="number of random poses (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
-    parser.add_argument("--iters", type=int, default=8, help="iterations of the iterative solvers (default: %(default)s)")
-    parser.add_argument("--d", type=float, default=1.0, help="initial error of the iterative solvers, mm (default: %(default)s)")
-    parser.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="precision (default: %(default)s)")
+    parser.add_argument("--poses", type=count, default=10**6, help=f"number of random poses (at most {MAX_POSES:.0e})")
+    parser.add_argument("--seed", type=count, default=0, help="PRNG seed")
+    parser.add_argument("--iters", type=count, default=8, help=f"iterations of the iterative solvers (at most {MAX_ITERS})")
+    parser.add_argument("--d", type=real, default=1.0, help="initial error of the iterative solvers, mm")
+    parser.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="precision")
+    parser.add_argument("--dry-run", action="store_true", help="check the arguments, say what would run, and stop")
 
 
 def _initial_errors(key, indices, d, dtype):
@@ -47,15 +52,19 @@ def run(args) -> int:
     from ..estimator._solvers import fk_closed_form, fk_fixed_jacobian, fk_newton
     from ..estimator._status import status_counts
 
-    if args.poses < 1:
-        raise ValueError(f"--poses must be positive, got {args.poses}")
-    if args.iters < 0:
-        raise ValueError(f"--iters must be non-negative, got {args.iters}")
-    if not (np.isfinite(args.d) and args.d >= 0):
-        raise ValueError(f"--d must be a non-negative length in mm, got {args.d}")
+    if not 1 <= args.poses <= MAX_POSES:
+        raise ValueError(f"--poses must be in 1..{MAX_POSES:.0e}, got {args.poses}")
+    if not 0 <= args.iters <= MAX_ITERS:
+        raise ValueError(f"--iters must be in 0..{MAX_ITERS} (the solvers converge in a handful), got {args.iters}")
+    if not 0 <= args.seed < 2**63:
+        raise ValueError(f"--seed must be in 0..2^63-1, got {args.seed}")
+    if not (np.isfinite(args.d) and 0 <= args.d <= 1e6):
+        raise ValueError(f"--d must be a length in 0..1e6 mm, got {args.d}")
     dtype = jnp.dtype(args.dtype)
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError("float64 needs x64: jax.config.update('jax_enable_x64', True)")
+    if getattr(args, "dry_run", False):
+        return print_dry_run("demo", [f"{args.poses:,} poses, {args.iters} iterations, {args.dtype}, d = {args.d:g} mm"])
 
     geometry = default_geometry()
     workspace = _pose.default_workspace()
@@ -84,12 +93,14 @@ def run(args) -> int:
         f"azimuth/elevation ±30°), {args.dtype}, initial error {args.d:g} mm, {args.iters} iterations"
     )
     t_start = time.perf_counter()
-    x, lm, xi = problem(jnp.int32(0))
-    for solve in solvers.values():  # compile outside the timings
-        jax.block_until_ready(solve(lm, xi))
-    t_compile = time.perf_counter() - t_start
-
-    with tqdm(total=n, unit="pose", unit_scale=True, delay=1.0, leave=False) as bar:
+    # Progress in pose-solves, the first chunk once more for compiling outside the timings.
+    with tqdm(total=(n + chunk) * len(solvers), unit="solve", unit_scale=True, delay=1.0, leave=False,
+              desc="hapjax demo", disable=None) as bar:
+        x, lm, xi = problem(jnp.int32(0))
+        for solve in solvers.values():
+            jax.block_until_ready(solve(lm, xi))
+            bar.update(chunk)
+        t_compile = time.perf_counter() - t_start
         for start in range(0, n, chunk):
             if start:
                 x, lm, xi = problem(jnp.int32(start))
@@ -101,7 +112,7 @@ def run(args) -> int:
                 err = jnp.linalg.norm((sol.x - x)[:valid], axis=-1)
                 errors[name].append(np.asarray(err, np.float64))
                 statuses[name].append(np.asarray(sol.status[:valid]))
-            bar.update(valid)
+                bar.update(valid)
 
     print(f"compile: {t_compile:.2f} s; total {time.perf_counter() - t_start:.2f} s\n")
     header = f"{'solver':24s} {'max err mm':>11s} {'median mm':>11s} {'poses/s':>11s} {'pose-it/s':>11s}  status"

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
+import inspect
 import os
 import time
+
+from ._common import (add_output_arguments, check_output, check_range, claim_output, count, field_default,
+                      load_geometry, print_dry_run, real, settings_fingerprint)
 
 HELP = "optimise nominal-point placement or the actuator geometry"
 DESCRIPTION = (
@@ -16,73 +19,99 @@ DESCRIPTION = (
 )
 
 
-def _common(p: argparse.ArgumentParser, out: str) -> None:
+#: Largest sample-set size, step count and nominal count accepted.
+MAX_SAMPLES, MAX_STEPS, MAX_COUNT = 2**22, 10**6, 4096
+#: The CVaR level used when --smooth cvar is given without --smooth-parameter.
+DEFAULT_CVAR = 0.99
+#: Nominal poses placed by default.
+DEFAULT_COUNT = 8
+OUTPUTS = {
+    "nominals": ("nominals.json", "result.json", "history.json", "history.png", "comparison.png"),
+    "geometry": ("geometry.json", "geometry-start.json", "result.json", "history.json", "history.png", "comparison.png"),
+}
+
+
+def _default(fn, name):
+    return inspect.signature(fn).parameters[name].default
+
+
+def _common(p: argparse.ArgumentParser, out: str, settings_cls) -> None:
+    from ..design import _design as de
+
     p.add_argument("--geometry", metavar="FILE", help="geometry JSON (default: the built-in reconstruction)")
-    p.add_argument("--steps", type=int, default=300, help="optimiser steps (default 300)")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed; results are deterministic for it (default 0)")
-    p.add_argument("--out", default=out, metavar="DIR", help=f"output folder (default {out})")
-    p.add_argument("--learning-rate", type=float, default=None, help="Adam step size")
-    p.add_argument("--smooth", choices=("lse", "cvar"), default="lse", help="smooth worst case: log-sum-exp or CVaR")
-    p.add_argument("--smooth-parameter", type=float, default=None,
-                   help="final log-sum-exp temperature (default 0.003 for nominals, 0.005 for geometry) or CVaR level (default 0.99)")
-    p.add_argument("--held-out-factor", type=int, default=5, help="held-out samples per training sample (>= 5)")
+    p.add_argument("--steps", type=count, default=field_default(settings_cls, "steps"), help="optimiser steps")
+    p.add_argument("--seed", type=count, default=0, help="PRNG seed; results are deterministic for it")
+    add_output_arguments(p, out)
+    p.add_argument("--learning-rate", type=real, default=field_default(settings_cls, "learning_rate"), help="Adam step size")
+    p.add_argument("--smooth", choices=("lse", "cvar"), default=field_default(settings_cls, "smooth").kind,
+                   help="smooth worst case: log-sum-exp or CVaR")
+    p.add_argument("--smooth-parameter", type=real, default=None,
+                   help=f"final log-sum-exp temperature (default: {field_default(settings_cls, 'smooth').parameter:g}) "
+                        f"or CVaR level (default: {DEFAULT_CVAR:g})")
+    p.add_argument("--held-out-factor", type=count, default=_default(de.held_out_set, "factor"),
+                   help="held-out samples per training sample (>= 5)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip the figures")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..design import _design as de
+    from ..design import _geometry_opt as go
+    from ..design import _placement as pl
+
     sub = parser.add_subparsers(dest="target", metavar="TARGET", required=True)
-    n = sub.add_parser("nominals", help="place M nominal poses", description="Place M nominal poses; compare with baselines.")
-    _common(n, os.path.join("hapjax-out", "optimize-nominals"))
-    n.add_argument("--count", type=int, default=8, help="number of nominals M (default 8)")
-    n.add_argument("--objective", choices=("sigma", "rho"), default="sigma",
-                   help="minimise the worst sigma(E) (default) or the unrolled measured rate at d")
-    n.add_argument("--starts", type=int, default=3,
-                   help="optimiser starts, from the baselines with the lowest top-1%% sigma(E) (default 3)")
-    n.add_argument("--assignment", choices=("robust", "soft", "hard"), default="robust",
-                   help="training-time assignment, annealed to the nearest-nominal rule: robust (default; worst "
+    formatter = parser.formatter_class
+    n = sub.add_parser("nominals", help="place M nominal poses", description="Place M nominal poses; compare with baselines.",
+                       formatter_class=formatter)
+    _common(n, os.path.join("hapjax-out", "optimize-nominals"), pl.PlacementSettings)
+    ps = lambda name: field_default(pl.PlacementSettings, name)  # noqa: E731
+    ts = lambda name: field_default(pl.TrainingSamples, name)  # noqa: E731
+    n.add_argument("--count", type=count, default=DEFAULT_COUNT, help="number of nominals M")
+    n.add_argument("--objective", choices=("sigma", "rho"), default=ps("objective"),
+                   help="minimise the worst sigma(E) or the unrolled measured rate at d")
+    n.add_argument("--starts", type=count, default=_default(de.place_nominals, "starts"),
+                   help="optimiser starts, from the baselines with the lowest top-1%% sigma(E)")
+    n.add_argument("--assignment", choices=("robust", "soft", "hard"), default=ps("assignment"),
+                   help="training-time assignment, annealed to the nearest-nominal rule: robust (worst "
                         "of the nearest nominals, penalised by their extra distance), soft (softmin average) or hard")
-    n.add_argument("--n-base", type=int, default=4096, help="uniform training samples always in the batch")
-    n.add_argument("--n-selection", type=int, default=65536,
+    n.add_argument("--n-base", type=count, default=ts("n_base"), help="uniform training samples always in the batch")
+    n.add_argument("--n-selection", type=count, default=ts("n_selection"),
                    help="samples that pick the result among the runs' iterates and the baselines")
-    n.add_argument("--probes", type=int, default=1024,
-                   help="worst selection poses refined by local ascent when scoring (default 1024; 0: plain samples)")
-    n.add_argument("--n-pool", type=int, default=32768, help="fresh samples mined for hard poses each round")
-    n.add_argument("--n-hard", type=int, default=4096, help="hard poses kept for training")
-    n.add_argument("--rounds", type=int, default=10, help="mining rounds (default 10)")
-    n.add_argument("--batch", type=int, default=8192, help="samples per step (minibatch when the training set is larger)")
+    n.add_argument("--probes", type=count, default=ps("probes"),
+                   help="worst selection poses refined by local ascent when scoring (0: plain samples)")
+    n.add_argument("--n-pool", type=count, default=ts("n_pool"), help="fresh samples mined for hard poses each round")
+    n.add_argument("--n-hard", type=count, default=ts("n_hard"), help="hard poses kept for training")
+    n.add_argument("--rounds", type=count, default=ts("rounds"), help="mining rounds")
+    n.add_argument("--batch", type=count, default=ps("batch"), help="samples per step (minibatch when the training set is larger)")
     n.add_argument("--search-count", action="store_true",
                    help="also find the smallest M whose held-out worst measured rate is <= the target (slow)")
-    n.add_argument("--count-max", type=int, default=256, help="largest M of --search-count (default 256)")
-    g = sub.add_parser("geometry", help="optimise the base points", description="Optimise the base points under constraints.")
-    _common(g, os.path.join("hapjax-out", "optimize-geometry"))
-    g.add_argument("--objective", choices=("sigma", "rho", "rstar", "conditioning"), default="sigma",
-                   help="smooth worst sigma(E) (default), measured rate, -r*, or -min sigma_min(J)")
-    g.add_argument("--mode", choices=("plane", "ring", "free"), default="plane",
-                   help="base points: anywhere in z=0 (default), on a common ring, or free 3D within --z-range")
-    g.add_argument("--radius-max", type=float, default=450.0, help="base points within this of the ring centre, mm")
-    g.add_argument("--z-range", type=float, nargs=2, default=(-100.0, 100.0), metavar=("LO", "HI"), help="free mode heights, mm")
-    g.add_argument("--min-separation", type=float, default=100.0, help="least distance between base points, mm")
-    g.add_argument("--rod-range", type=float, nargs=2, default=(350.0, 750.0), metavar=("LO", "HI"), help="rod lengths, mm")
-    g.add_argument("--margin", type=float, default=4.0, help="rod-range margin kept while optimising, mm (half at the end)")
-    g.add_argument("--min-sigma-j", type=float, default=0.05, help="least smallest singular value of J over the workspace")
+    n.add_argument("--count-max", type=count, default=_default(de.smallest_count, "count_max"),
+                   help="largest M of --search-count")
+    g = sub.add_parser("geometry", help="optimise the base points", description="Optimise the base points under constraints.",
+                       formatter_class=formatter)
+    _common(g, os.path.join("hapjax-out", "optimize-geometry"), go.GeometrySettings)
+    gs = lambda name: field_default(go.GeometrySettings, name)  # noqa: E731
+    gc = lambda name: field_default(go.GeometryConstraints, name)  # noqa: E731
+    g.add_argument("--objective", choices=("sigma", "rho", "rstar", "conditioning"), default=gs("objective"),
+                   help="smooth worst sigma(E), measured rate, -r*, or -min sigma_min(J)")
+    g.add_argument("--mode", choices=("plane", "ring", "free"), default=gc("mode"),
+                   help="base points: anywhere in z=0, on a common ring, or free 3D within --z-range")
+    g.add_argument("--radius-max", type=real, default=gc("radius_max"), help="base points within this of the ring centre, mm")
+    g.add_argument("--z-range", type=real, nargs=2, default=gc("z_range"), metavar=("LO", "HI"), help="free mode heights, mm")
+    g.add_argument("--min-separation", type=real, default=gc("min_separation"), help="least distance between base points, mm")
+    g.add_argument("--rod-range", type=real, nargs=2, default=gc("rod_range"), metavar=("LO", "HI"), help="rod lengths, mm")
+    g.add_argument("--margin", type=real, default=gc("margin"), help="rod-range margin kept while optimising, mm (half at the end)")
+    g.add_argument("--min-sigma-j", type=real, default=gc("min_sigma_j"),
+                   help="least smallest singular value of J over the workspace")
     g.add_argument("--optimize-nominal", action="store_true", help="optimise the nominal pose too (kept in the workspace)")
-    g.add_argument("--n-train", type=int, default=4096, help="training samples")
-    g.add_argument("--n-dense", type=int, default=65536, help="random samples of the dense constraint check")
+    g.add_argument("--n-train", type=count, default=gs("n_train"), help="training samples")
+    g.add_argument("--n-dense", type=count, default=gs("n_dense"), help="random samples of the dense constraint check")
 
 
 def _bar(total, disable):
     from tqdm import tqdm
 
-    return tqdm(total=total, disable=disable, dynamic_ncols=True)
-
-
-def _write_json(path, data):
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    return tqdm(total=total, disable=True if disable else None, dynamic_ncols=True)
 
 
 def _fmt(e: dict) -> str:
@@ -92,37 +121,88 @@ def _fmt(e: dict) -> str:
             f"rho<=rho* {100 * e['fraction_rho_le_target']:.1f}%")
 
 
-def run(args) -> int:
-    import jax
-
+def _plan(args) -> dict:
+    """Every input and setting of the run, checked (nothing computed)."""
     import hapjax as hj
 
     from ..design import _geometry_opt as go
     from ..design import _objectives as obj
     from ..design import _placement as pl
 
-    if args.held_out_factor < 5:
-        raise ValueError(f"--held-out-factor must be at least 5, got {args.held_out_factor}")
-    if args.steps < 0:
-        raise ValueError(f"--steps must be non-negative, got {args.steps}")
-    geometry = hj.load_geometry(args.geometry) if args.geometry else hj.default_geometry()
+    check_range("--held-out-factor", args.held_out_factor, 5, 1000)
+    check_range("--steps", args.steps, 0, MAX_STEPS)
+    check_range("--seed", args.seed, 0, 2**63 - 1)
+    geometry = load_geometry(args.geometry)
     workspace = hj.default_workspace()
+    cls = pl.PlacementSettings if args.target == "nominals" else go.GeometrySettings
     if args.smooth == "lse":
-        default_t = pl.PlacementSettings.smooth.parameter if args.target == "nominals" else go.GeometrySettings.smooth.parameter
+        default_t = field_default(cls, "smooth").parameter
         smooth = obj.Smooth("lse", default_t if args.smooth_parameter is None else args.smooth_parameter)
     else:
-        smooth = obj.Smooth("cvar", 0.99 if args.smooth_parameter is None else args.smooth_parameter)
-    os.makedirs(args.out, exist_ok=True)
-    t0 = time.perf_counter()
+        smooth = obj.Smooth("cvar", DEFAULT_CVAR if args.smooth_parameter is None else args.smooth_parameter)
+    plan = {"geometry": geometry, "workspace": workspace, "smooth": smooth}
     if args.target == "nominals":
-        code = _run_nominals(args, jax, hj, geometry, workspace, smooth)
+        check_range("--count", args.count, 1, MAX_COUNT)
+        check_range("--starts", args.starts, 1, 64)
+        check_range("--count-max", args.count_max, 1, MAX_COUNT)
+        for name in ("n_base", "n_selection", "n_pool", "n_hard", "batch", "probes"):
+            check_range("--" + name.replace("_", "-"), getattr(args, name), 0 if name == "probes" else 1, MAX_SAMPLES)
+        check_range("--rounds", args.rounds, 1, 1000)
+        plan["samples"] = pl.TrainingSamples(args.n_base, args.n_selection, args.n_pool, args.n_hard, args.rounds)
+        check_range("--held-out-factor x the training samples", args.held_out_factor * plan["samples"].total, 1,
+                    16 * MAX_SAMPLES, " (use fewer or smaller sample sets)")
+        plan["settings"] = pl.PlacementSettings(objective=args.objective, smooth=smooth, steps=args.steps,
+                                                batch=args.batch, assignment=args.assignment, probes=args.probes,
+                                                learning_rate=args.learning_rate)
     else:
-        code = _run_geometry(args, jax, hj, geometry, workspace, smooth)
+        for name in ("n_train", "n_dense"):
+            check_range("--" + name.replace("_", "-"), getattr(args, name), 1, MAX_SAMPLES)
+        for name in ("radius_max", "min_separation", "margin", "min_sigma_j", "z_range", "rod_range"):
+            vals = getattr(args, name)
+            if not all(abs(v) <= 1e6 for v in (vals if isinstance(vals, (list, tuple)) else [vals])):
+                raise ValueError(f"--{name.replace('_', '-')} must be within 1e6, got {vals}")
+        plan["constraints"] = go.GeometryConstraints(
+            mode=args.mode, radius_max=args.radius_max, z_range=tuple(args.z_range), min_separation=args.min_separation,
+            rod_range=tuple(args.rod_range), margin=args.margin, min_sigma_j=args.min_sigma_j,
+            optimize_nominal=args.optimize_nominal)
+        plan["settings"] = go.GeometrySettings(objective=args.objective, smooth=smooth, steps=args.steps,
+                                               n_train=args.n_train, n_dense=args.n_dense,
+                                               learning_rate=args.learning_rate)
+        go.params_from_geometry(geometry, plan["constraints"], workspace)  # the start must satisfy the constraints
+    return plan
+
+
+def _fingerprint(args, plan) -> str:
+    from ..mechanisms._io import geometry_to_dict
+
+    skip = {"out", "overwrite", "dry_run", "no_progress", "no_plot", "geometry", "_module", "command"}
+    return settings_fingerprint(f"optimize {args.target}", geometry=geometry_to_dict(plan["geometry"]),
+                                arguments={k: v for k, v in sorted(vars(args).items()) if k not in skip})
+
+
+def run(args) -> int:
+    import jax
+
+    import hapjax as hj
+
+    plan = _plan(args)
+    command, outputs, fp = f"optimize {args.target}", OUTPUTS[args.target], _fingerprint(args, plan)
+    if getattr(args, "dry_run", False):
+        check_output(args, command, outputs, fp)
+        return print_dry_run(command, [f"{args.steps} steps; writes {', '.join(outputs)} in {args.out}"])
+    t0 = time.perf_counter()
+    with claim_output(args, command, outputs, fp) as folder:
+        folder.mark(fingerprint=fp, complete=False)
+        if args.target == "nominals":
+            code = _run_nominals(args, folder, jax, hj, plan)
+        else:
+            code = _run_geometry(args, folder, jax, hj, plan)
+        folder.mark(complete=True)
     print(f"done in {time.perf_counter() - t0:.1f} s; outputs in {args.out}")
     return code
 
 
-def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
+def _run_nominals(args, folder, jax, hj, plan) -> int:
     import numpy as np
 
     from ..design import _design as de
@@ -130,12 +210,8 @@ def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
     from ..plots import _plot_design as plot
 
     t0 = time.perf_counter()
-    samples = pl.TrainingSamples(args.n_base, args.n_selection, args.n_pool, args.n_hard, args.rounds)
-    kw = {} if args.learning_rate is None else {"learning_rate": args.learning_rate}
-    settings = pl.PlacementSettings(objective=args.objective, smooth=smooth, steps=args.steps, batch=args.batch,
-                                    assignment=args.assignment, probes=args.probes, **kw)
-    if args.count < 1:
-        raise ValueError(f"--count must be positive, got {args.count}")
+    geometry, workspace, smooth = plan["geometry"], plan["workspace"], plan["smooth"]
+    samples, settings = plan["samples"], plan["settings"]
     key = jax.random.key(args.seed)
     L = geometry.stylus_length
     placement = de.place_nominals(key, geometry, workspace, args.count, samples=samples, settings=settings,
@@ -191,28 +267,25 @@ def _run_nominals(args, jax, hj, geometry, workspace, smooth) -> int:
         print(f"smallest M with held-out worst rho <= {de.RHO_TARGET}: {out['count_search']['smallest']}")
     out["run_time_s"] = time.perf_counter() - t0
     noms = np.asarray(placement.nominals, np.float64)
-    _write_json(os.path.join(args.out, "nominals.json"), {"nominal_poses_mm": noms.tolist()})
-    _write_json(os.path.join(args.out, "result.json"), out)
-    _write_json(os.path.join(args.out, "history.json"), placement.history)
+    folder.write_json("nominals.json", {"nominal_poses_mm": noms.tolist(), "count": int(noms.shape[0])})
+    folder.write_json("result.json", _to_json(out))
+    folder.write_json("history.json", _to_json(placement.history))
     if not args.no_plot:
-        plot.plot_history(placement.history, os.path.join(args.out, "history.png"), f"nominal placement, M = {args.count}")
-        plot.plot_comparison(results, os.path.join(args.out, "comparison.png"),
-                             f"held-out figures, M = {args.count} ({held.shape[0]} poses)")
+        with folder.stage("history.png") as tmp:
+            plot.plot_history(placement.history, tmp, f"nominal placement, M = {args.count}")
+        with folder.stage("comparison.png") as tmp:
+            plot.plot_comparison(results, tmp, f"held-out figures, M = {args.count} ({held.shape[0]} poses)")
     return 0
 
 
-def _run_geometry(args, jax, hj, geometry, workspace, smooth) -> int:
+def _run_geometry(args, folder, jax, hj, plan) -> int:
     from ..design import _design as de
     from ..design import _geometry_opt as go
+    from ..mechanisms._io import geometry_to_dict
     from ..plots import _plot_design as plot
 
     t0 = time.perf_counter()
-    c = go.GeometryConstraints(mode=args.mode, radius_max=args.radius_max, z_range=tuple(args.z_range),
-                               min_separation=args.min_separation, rod_range=tuple(args.rod_range), margin=args.margin,
-                               min_sigma_j=args.min_sigma_j, optimize_nominal=args.optimize_nominal)
-    kw = {} if args.learning_rate is None else {"learning_rate": args.learning_rate}
-    s = go.GeometrySettings(objective=args.objective, smooth=smooth, steps=args.steps, n_train=args.n_train,
-                            n_dense=args.n_dense, **kw)
+    geometry, workspace, c, s = plan["geometry"], plan["workspace"], plan["constraints"], plan["settings"]
     key = jax.random.key(args.seed)
     bar = _bar(args.steps, args.no_progress)
     res = go.optimize_geometry(key, geometry, workspace, c, s, progress=bar)
@@ -229,11 +302,8 @@ def _run_geometry(args, jax, hj, geometry, workspace, smooth) -> int:
     b, a = before["sigma_e"]["worst"], after["sigma_e"]["worst"]
     rb, kb = de.r_star_and_k(res.start)
     ra, ka = de.r_star_and_k(res.geometry)
-    os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, "geometry.json")
-    hj.save_geometry(res.geometry, path)
-    start_path = os.path.join(args.out, "geometry-start.json")
-    hj.save_geometry(res.start, start_path)
+    path = folder.write_json("geometry.json", geometry_to_dict(res.geometry))
+    start_path = folder.write_json("geometry-start.json", geometry_to_dict(res.start))
     out = {
         "objective": args.objective,
         "seed": args.seed,
@@ -251,11 +321,20 @@ def _run_geometry(args, jax, hj, geometry, workspace, smooth) -> int:
         "run_time_s": time.perf_counter() - t0,
         "maps": f"hapjax map --geometry {start_path}  and  hapjax map --geometry {path}",
     }
-    _write_json(os.path.join(args.out, "result.json"), out)
-    _write_json(os.path.join(args.out, "history.json"), res.history)
+    folder.write_json("result.json", _to_json(out))
+    folder.write_json("history.json", _to_json(res.history))
     if not args.no_plot:
-        plot.plot_history({"geometry": res.history}, os.path.join(args.out, "history.png"), "geometry optimisation")
-        plot.plot_comparison({"before": before, "after": after}, os.path.join(args.out, "comparison.png"),
-                             f"held-out figures, single nominal ({held.shape[0]} poses)")
+        with folder.stage("history.png") as tmp:
+            plot.plot_history({"geometry": res.history}, tmp, "geometry optimisation")
+        with folder.stage("comparison.png") as tmp:
+            plot.plot_comparison({"before": before, "after": after}, tmp,
+                                 f"held-out figures, single nominal ({held.shape[0]} poses)")
     print(f"before/after maps: {out['maps']}")
     return 0
+
+
+def _to_json(obj):
+    """Strict JSON values (a non-finite float becomes ``None``)."""
+    from ..theory._reproduce import to_json
+
+    return to_json(obj)
