@@ -1,13 +1,23 @@
-"""The paper's convergence bounds (MATH.md §4): Lemma 1, Lemma 2 and the Theorem.
+"""The Theorem's terms for any mechanism, and the stylus's Lemma constants.
 
-Every function is a plain, jit-able and differentiable function of a geometry, radii and a
-nominal pose (default: the geometry's). ``nominal`` may be ``(6,)`` or ``(..., 6)``; radii
-broadcast against its batch shape. Units: mm for ``r`` and ``d``, 1/mm for ``γ``.
+Mechanism-independent (``docs/theory.md#generic-bounds``), for any :class:`Mechanism`:
+``sigma_jinv``, ``jacobian_error``, ``sigma_e``, ``worst_linear_direction`` (jit-able);
+``rho_theorem`` (the Theorem's rate from any valid ``δ``, ``ε``); and, from the mechanism's
+``jacobian_lipschitz`` and ``metric_lipschitz`` (host-side floats, not traced):
+``delta_lipschitz``, ``second_order_constant``, ``epsilon_lipschitz`` and ``epsilon_bound``.
+
+The stylus's Lemma constants (``docs/theory.md#stylus-lemmas``): ``gamma``, ``delta``
+(Lemma 1), ``epsilon`` (Lemma 2), ``rho``, ``r_star`` and the design rules built on them are
+plain, jit-able and differentiable functions of a geometry, radii and a nominal pose
+(default: the geometry's). ``nominal`` may be ``(6,)`` or ``(..., 6)``; radii broadcast
+against its batch shape. Units: mm for ``r`` and ``d``, 1/mm for ``γ``. For a mechanism
+without Lemma constants (``has_lemma_constants`` false) they raise ``ValueError``.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -20,20 +30,40 @@ def _nominal(geometry, nominal):
     return geometry.nominal if nominal is None else jnp.asarray(nominal)
 
 
+def has_lemma_constants(mechanism) -> bool:
+    """Whether the paper's Lemmas 1 and 2 (closed-form ``γ``, ``δ``, ``ε``) apply to
+    ``mechanism``: its class attribute ``has_lemma_constants`` (the stylus only)."""
+    return bool(getattr(mechanism, "has_lemma_constants", False))
+
+
+def mechanism_name(mechanism) -> str:
+    """The mechanism's registry name (``"stylus"``, ``"gough_stewart"``, ...)."""
+    return str(getattr(mechanism, "name", type(mechanism).__name__))
+
+
+def require_lemma_constants(mechanism):
+    """``ValueError`` unless ``mechanism`` has the paper's Lemma constants."""
+    if not has_lemma_constants(mechanism):
+        raise ValueError(f"the {mechanism_name(mechanism)} mechanism has no Lemma constants; use the certified "
+                         "bounds (hapjax.bounds.delta_certified, epsilon_lipschitz, r_star_certified)")
+
+
 def sigma_jinv(geometry, nominal=None) -> jax.Array:
     """``σ(J_0^{-1}) = 1 / σ_min(J(x_0))``, the largest singular value of the inverse
-    nominal Jacobian, ``(...)`` for ``(..., 6)`` nominals."""
+    nominal Jacobian, ``(...)`` for ``(..., n)`` nominals; any mechanism."""
     s = jnp.linalg.svd(geometry.jacobian(_nominal(geometry, nominal)), compute_uv=False)
     return 1.0 / s[..., -1]
 
 
 def nominal_rod_lengths(geometry, nominal=None) -> jax.Array:
-    """``(..., 5)`` nominal lengths ``l_i0`` of rods 2..6, mm."""
+    """``(..., 5)`` nominal lengths ``l_i0`` of rods 2..6, mm (stylus only)."""
+    require_lemma_constants(geometry)
     return geometry.lengths(_nominal(geometry, nominal))[..., 1:]
 
 
 def _check_radius(geometry, r, nominal, name="r"):
     """``ValueError`` unless ``0 <= r < min_i l_i0`` (the Lemmas' assumption), when concrete."""
+    require_lemma_constants(geometry)
     if not is_concrete(r, geometry, nominal):
         return
     r_np = np.asarray(r)
@@ -96,32 +126,257 @@ def rho(geometry, r, d, alpha=1.0, nominal=None) -> jax.Array:
     If ``ρ < 1`` and ``|e_0| <= d``, every iterate stays within ``d`` and
     ``|e_N| <= ρ^N |e_0|``. Smallest at ``α = 1`` (``ρ = δ + ε``).
     """
-    if is_concrete(alpha) and not (np.all(np.asarray(alpha) > 0) and np.all(np.isfinite(np.asarray(alpha)))):
-        raise ValueError(f"the Theorem needs alpha > 0, got {alpha!r}")
+    _check_alpha(alpha)
+    require_lemma_constants(geometry)
     alpha = jnp.asarray(alpha, geometry.stylus_length.dtype)
     return jnp.abs(1.0 - alpha) + alpha * (delta(geometry, r, nominal) + epsilon(geometry, r, d, nominal))
 
 
+def _check_alpha(alpha):
+    if is_concrete(alpha) and not (np.all(np.asarray(alpha) > 0) and np.all(np.isfinite(np.asarray(alpha)))):
+        raise ValueError(f"the Theorem needs alpha > 0, got {alpha!r}")
+
+
+def rho_theorem(delta_, epsilon_, alpha=1.0) -> jax.Array:
+    """The Theorem's contraction factor from any valid constants (``docs/theory.md#theorem``),
+
+        ρ(α) = |1 - α| + α (δ + ε),   α > 0,
+
+    where ``δ >= σ(E(x))`` on the ball ``B(r)`` (Lemma 1, :func:`delta_lipschitz` or a
+    certified ``δ_cert``) and ``|J_0^{-1} R(x, e)| <= ε |e|`` there for ``|e| <= d``
+    (Lemma 2 or :func:`epsilon_lipschitz`). Any mechanism; jit-able.
+    """
+    _check_alpha(alpha)
+    delta_ = jnp.asarray(delta_)
+    alpha = jnp.asarray(alpha, delta_.dtype)
+    return jnp.abs(1.0 - alpha) + alpha * (delta_ + jnp.asarray(epsilon_, delta_.dtype))
+
+
 def jacobian_error(geometry, x, nominal=None) -> jax.Array:
-    """``E(x) = I - J_0^{-1} J(x)``, ``(..., 6, 6)``."""
+    """``E(x) = I - J_0^{-1} J(x)``, ``(..., n, n)``; any mechanism."""
     nominal = _nominal(geometry, nominal)
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
-    return jnp.eye(6, dtype=jinv.dtype) - jinv @ geometry.jacobian(jnp.asarray(x))
+    return jnp.eye(jinv.shape[-1], dtype=jinv.dtype) - jinv @ geometry.jacobian(jnp.asarray(x))
+
+
+def error_weights(mechanism):
+    """The error norm's weights ``w`` (``Mechanism.error_weights``, mm per chart unit) as a
+    float64 ``(n,)`` array, or ``None`` for the Euclidean chart norm
+    (``docs/theory.md#error-norm``)."""
+    w = getattr(mechanism, "error_weights", None)
+    return None if w is None else np.asarray(w, np.float64)
+
+
+def error_matrix(geometry, x, nominal=None) -> jax.Array:
+    """``W E(x) W^{-1}``, ``(..., n, n)``: the Jacobian error in the error norm ``|W e|``
+    (``W = diag(error_weights)``; ``E(x)`` itself when the mechanism declares none)."""
+    E = jacobian_error(geometry, x, nominal)
+    w = error_weights(geometry)
+    if w is None:
+        return E
+    return E * jnp.asarray(w[:, None] / w[None, :], E.dtype)
 
 
 def sigma_e(geometry, x, nominal=None) -> jax.Array:
-    """``σ(E(x))``, the local linear contraction of the estimator at ``α = 1``, ``(...)``."""
-    return jnp.linalg.svd(jacobian_error(geometry, x, nominal), compute_uv=False)[..., 0]
+    """``σ(E(x))``, the local linear contraction of the estimator at ``α = 1``, ``(...)``;
+    any mechanism, in its error norm (``σ(W E W^{-1})`` with ``error_weights``;
+    ``docs/theory.md#error-dynamics``)."""
+    return jnp.linalg.svd(error_matrix(geometry, x, nominal), compute_uv=False)[..., 0]
 
 
 def worst_linear_direction(geometry, x, d=1.0, nominal=None) -> jax.Array:
-    """The top right singular vector of ``E(x)`` scaled to length ``d`` (MATH.md §7),
-    ``(..., 6)`` mm: the initial error the linearised iteration shrinks least."""
-    _, _, vt = jnp.linalg.svd(jacobian_error(geometry, x, nominal))
-    return d * vt[..., 0, :]
+    """The top right singular vector of ``E(x)`` scaled to length ``d``
+    (``docs/theory.md#measured-contraction``), ``(..., n)`` in chart units: the initial error
+    the linearised iteration shrinks least. Any mechanism; with ``error_weights`` the vector
+    ``v`` of ``W E W^{-1}``, mapped back as ``W^{-1} v`` (so ``|W e| = d``)."""
+    _, _, vt = jnp.linalg.svd(error_matrix(geometry, x, nominal))
+    v = d * vt[..., 0, :]
+    w = error_weights(geometry)
+    return v if w is None else v / jnp.asarray(w, v.dtype)
 
 
-# --- design rules (MATH.md §5) -------------------------------------------------------------
+def error_norm(geometry, e) -> jax.Array:
+    """``|W e|``, ``(...)``: the error norm of chart vectors ``e (..., n)``."""
+    e = jnp.asarray(e)
+    w = error_weights(geometry)
+    return jnp.linalg.norm(e if w is None else e * jnp.asarray(w, e.dtype), axis=-1)
+
+
+def sigma_weighted_jinv(geometry, nominal=None) -> jax.Array:
+    """``σ(W J_0^{-1})``: the factor of the generic bounds in the error norm (``σ(J_0^{-1})``
+    without ``error_weights``)."""
+    w = error_weights(geometry)
+    if w is None:
+        return sigma_jinv(geometry, nominal)
+    jinv = jnp.linalg.inv(geometry.jacobian(_nominal(geometry, nominal)))
+    return jnp.linalg.svd(jinv * jnp.asarray(w[:, None], jinv.dtype), compute_uv=False)[..., 0]
+
+
+# --- the Theorem's terms for any mechanism (docs/theory.md#generic-bounds) -----------------
+
+
+def _radius(name, r) -> float:
+    if not is_concrete(r):
+        raise ValueError(f"{name} must be concrete (the Lipschitz bounds are host-side floats, not traced)")
+    r = float(r)
+    if not (math.isfinite(r) and r >= 0):
+        raise ValueError(f"{name} must be finite and non-negative (mm), got {r!r}")
+    return r
+
+
+def metric_lipschitz(mechanism, *, weighted: bool = False) -> float:
+    """``Λ`` (mm per chart unit) with ``distance(x, y) <= Λ |x - y|`` for all chart poses:
+    the mechanism's ``metric_lipschitz()`` (1 for the stylus and the delta, whose metric is at
+    most the chart's Euclidean distance).
+
+    ``weighted=True``: ``Λ_W`` with ``distance(x, y) <= Λ_W |W (x - y)|`` in the error norm
+    (``docs/theory.md#error-norm``): the mechanism's ``metric_lipschitz_weighted()`` where it
+    has one, else ``Λ / min(w)`` (``|x - y| <= |W (x - y)| / min(w)``); ``Λ`` without weights.
+    """
+    w = error_weights(mechanism)
+    if weighted and w is not None:
+        own = getattr(mechanism, "metric_lipschitz_weighted", None)
+        if own is not None:
+            return _positive(mechanism, "metric_lipschitz_weighted()", own())
+        return metric_lipschitz(mechanism) / float(w.min())
+    fn = getattr(mechanism, "metric_lipschitz", None)
+    if fn is None:
+        raise ValueError(f"the {mechanism_name(mechanism)} mechanism supplies no metric_lipschitz(), the bound Λ of "
+                         "distance(x, y) <= Λ |x - y| that the second-order term needs")
+    return _positive(mechanism, "metric_lipschitz()", fn())
+
+
+def _positive(mechanism, what, value) -> float:
+    value = float(value)
+    if not (value > 0):  # NaN too
+        raise ValueError(f"{what} of the {mechanism_name(mechanism)} mechanism must be positive, got {value!r}")
+    return value
+
+
+def jacobian_lipschitz(mechanism, radius, nominal=None, *, weighted: bool = False) -> float:
+    """``H(radius)``: the mechanism's ``jacobian_lipschitz(x0, radius)``, with
+    ``σ(J(x) - J(y)) <= H distance(x, y)`` for ``x, y`` in the metric ball of that radius
+    about ``x0`` (``docs/theory.md#jacobian-lipschitz``), in actuator units per mm per chart
+    unit. ``inf`` where the mechanism has no bound at that radius (it returns ``inf`` or NaN,
+    or raises ``ValueError``).
+
+    ``weighted=True``: ``H_W`` with ``σ((J(x) - J(y)) W^{-1}) <= H_W distance(x, y)``, the
+    Jacobian of the scaled chart ``W x`` (``docs/theory.md#error-norm``): the mechanism's
+    ``jacobian_lipschitz_weighted(x0, radius)`` where it has one, else ``H / min(w)``; ``H``
+    without weights."""
+    radius = _radius("radius", radius)
+    x0 = np.asarray(_nominal(mechanism, nominal), np.float64)
+    w = error_weights(mechanism)
+    name = "jacobian_lipschitz"
+    if weighted and w is not None:
+        if getattr(mechanism, "jacobian_lipschitz_weighted", None) is None:
+            return jacobian_lipschitz(mechanism, radius, nominal) / float(w.min())
+        name = "jacobian_lipschitz_weighted"
+    try:
+        H = float(getattr(mechanism, name)(x0, radius))
+    except NotImplementedError as err:
+        raise ValueError(f"the {mechanism_name(mechanism)} mechanism supplies no {name}(x0, radius)") from err
+    except ValueError:
+        return math.inf  # the mechanism's argument does not reach this radius
+    return H if H >= 0 else math.inf  # NaN: no bound
+
+
+def delta_lipschitz(mechanism, r, nominal=None) -> float:
+    """A Lemma 1 for any mechanism (``docs/theory.md#jacobian-lipschitz``):
+
+        σ(E(x)) <= σ(J_0^{-1}) σ(J(x) - J_0) <= σ(J_0^{-1}) H(r) r   for x in B(r),
+
+    ``H(r)`` from :func:`jacobian_lipschitz`. In an error norm ``|W e|``
+    (``error_weights``), ``σ(W E W^{-1}) <= σ(W J_0^{-1}) H_W(r) r``. Host-side float
+    (``inf`` where ``H`` is)."""
+    r = _radius("r", r)
+    if r == 0.0:
+        return 0.0
+    return float(sigma_weighted_jinv(mechanism, nominal)) * jacobian_lipschitz(mechanism, r, nominal, weighted=True) * r
+
+
+def second_order_constant(mechanism, r, d, nominal=None) -> float:
+    """``H' = Λ H(r + Λ d)``: for a true pose ``x`` in ``B(r)`` and any error ``|e| <= d``
+    (chart Euclidean norm), ``|q(x + e) - q(x) - J(x) e| <= (H'/2) |e|^2``.
+
+    Derivation (``docs/theory.md#second-order``). Along the segment ``x + t e``,
+    ``R(x, e) = ∫_0^1 (J(x + t e) - J(x)) e dt``. The attachment points move at most
+    ``Λ`` mm per chart unit (:func:`metric_lipschitz`), so ``distance(x + t e, x) <= Λ t |e|``
+    and ``distance(x + t e, x_0) <= r + Λ d``: both ends lie in the metric ball of radius
+    ``R = r + Λ d``, where ``σ(J(x + t e) - J(x)) <= H(R) Λ t |e|``. Hence
+    ``|R(x, e)| <= H(R) Λ |e|^2 ∫_0^1 t dt = (Λ H(R)/2) |e|^2``. With ``Λ = 1`` (stylus,
+    delta) this is ``H(r + d)``; the chart-to-metric factor ``Λ`` matters where the chart
+    mixes units (a rotation vector in rad moves joints by their lever arm in mm). In an error
+    norm ``|W e|`` (``error_weights``; ``d`` and ``|e|`` in it) the same argument in the
+    scaled chart gives ``H' = Λ_W H_W(r + Λ_W d)`` (:func:`metric_lipschitz`,
+    :func:`jacobian_lipschitz` with ``weighted=True``), bounding ``|R| <= (H'/2)|W e|^2``.
+    """
+    r, d = _radius("r", r), _radius("d", d)
+    lam = metric_lipschitz(mechanism, weighted=True)
+    return lam * jacobian_lipschitz(mechanism, r + lam * d, nominal, weighted=True)
+
+
+def epsilon_lipschitz(mechanism, r, d, nominal=None) -> float:
+    """The mechanism-independent second-order term (``docs/theory.md#second-order``):
+
+        |J_0^{-1} R(x, e)| <= ε |e|,   ε(r, d) = σ(J_0^{-1}) (d/2) H',   x in B(r), |e| <= d,
+
+    with ``H' = Λ H(r + Λ d)`` of :func:`second_order_constant` (the remainder bound
+    ``|R(x, e)| <= (H'/2)|e|^2``, used once with ``|e| <= d``). In an error norm ``|W e|``,
+    ``|W J_0^{-1} R| <= σ(W J_0^{-1}) (d/2) H' |W e|``. Host-side float."""
+    d = _radius("d", d)
+    if d == 0.0:
+        return 0.0
+    return float(sigma_weighted_jinv(mechanism, nominal)) * 0.5 * d * second_order_constant(mechanism, r, d, nominal)
+
+
+def epsilon_bound(mechanism, r, d, nominal=None) -> float:
+    """The second-order term that the certified and sampled rates use: Lemma 2's ``ε`` where
+    the mechanism has Lemma constants (sharper, and the stylus figures' term), else
+    :func:`epsilon_lipschitz`. Host-side float."""
+    if has_lemma_constants(mechanism):
+        return float(epsilon(mechanism, r, d, nominal))
+    return epsilon_lipschitz(mechanism, r, d, nominal)
+
+
+#: Doublings of the bracket of :func:`r_star_lipschitz` (from 1 mm) before giving up on an upper end.
+MAX_DOUBLINGS = 60
+
+
+def r_star_lipschitz(mechanism, rho_target, d, *, tol: float = 1e-9, nominal=None) -> float:
+    """The design rule with the generic constants: the largest ``r`` (mm) with
+    ``δ_lip(r) + ε_lip(r, d) <= ρ*`` (:func:`delta_lipschitz`, :func:`epsilon_lipschitz`,
+    ``α = 1``), by bisection to ``tol`` mm (both terms increase with ``r``, as ``H`` does).
+    Any mechanism; host-side float.
+
+    Raises:
+        ValueError: ``ρ*`` outside ``(0, 1)``, or unattainable (``ε_lip(0, d) > ρ*``).
+    """
+    rho_target = float(rho_target)
+    if not 0 < rho_target < 1:
+        raise ValueError(f"rho_target must lie in (0, 1), got {rho_target!r}")
+
+    def rate(r):
+        return delta_lipschitz(mechanism, r, nominal) + epsilon_lipschitz(mechanism, r, d, nominal)
+
+    floor = rate(0.0)
+    if not floor <= rho_target:
+        raise ValueError(f"rho_target = {rho_target!r} is unattainable: even at r = 0 the generic rate is {floor:.6g} "
+                         f"(second-order term ε_lip(0, d) at d = {d!r})")
+    lo, hi = 0.0, 1.0
+    for _ in range(MAX_DOUBLINGS):
+        if not rate(hi) <= rho_target:
+            break
+        lo, hi = hi, 2.0 * hi
+    else:
+        return lo
+    while hi - lo > tol * max(1.0, hi):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if rate(mid) <= rho_target else (lo, mid)
+    return lo
+
+
+# --- design rules (docs/theory.md#design-rules) -------------------------------------------------------------
 
 #: Bisection steps of :func:`r_star`: the bracket ``[0, min l_i0)`` shrinks by 2^-80.
 R_STAR_BISECTIONS = 80
@@ -141,7 +396,7 @@ def n_step_factor(rho_, iters) -> jax.Array:
 
 
 def time_constant(rho_, T, iters) -> jax.Array:
-    """The estimator's low-pass time constant ``τ = -T / (N ln ρ)`` (MATH.md §4), seconds.
+    """The estimator's low-pass time constant ``τ = -T / (N ln ρ)`` (``docs/theory.md#time-constant``), seconds.
 
     The error after ``t = jT`` (``j`` intervals of ``N`` iterations) is at most
     ``ρ^{jN} |e_0| = exp(-t/τ) |e_0|``. Needs ``0 <= ρ < 1`` (``ρ = 0`` gives ``τ = 0``):
@@ -163,7 +418,7 @@ def time_constant(rho_, T, iters) -> jax.Array:
 
 
 def initial_error(v, T) -> jax.Array:
-    """The design rule's initial error per interval ``d = 2 v T`` (MATH.md §5), mm.
+    """The design rule's initial error per interval ``d = 2 v T`` (``docs/theory.md#initial-error``), mm.
 
     ``v``: greatest rod (end-point) speed, mm/s; ``T``: sensor interval, s. The paper's
     ``v = 2000 mm/s``, ``T = 0.25e-3 s`` give ``d = 1 mm``.
@@ -176,7 +431,7 @@ def initial_error(v, T) -> jax.Array:
 
 
 def refresh_intervals(r_star_, v, T) -> jax.Array:
-    """``K = floor(r* / (v T))``: sensor intervals between Jacobian refreshes (MATH.md §5).
+    """``K = floor(r* / (v T))``: sensor intervals between Jacobian refreshes (``docs/theory.md#refresh``).
 
     An end point moves at most ``v T`` per interval, so after ``K`` intervals it is still
     within ``r*`` of where the Jacobian was taken. Returns ``int32`` (not differentiable).
@@ -227,7 +482,7 @@ _r_star = jax.jit(_r_star_root, static_argnums=4)
 
 
 def r_star(geometry, rho_target, d, alpha=1.0, nominal=None) -> jax.Array:
-    """``r*(ρ*, d)``: the largest radius whose guaranteed rate is ``ρ(α; r, d) <= ρ*`` (MATH.md §5),
+    """``r*(ρ*, d)``: the largest radius whose guaranteed rate is ``ρ(α; r, d) <= ρ*`` (``docs/theory.md#r-star``),
 
         r* = max { r : |1 - α| + α (γ(r) r + ε(r, d)) <= ρ* },   mm.
 
@@ -248,6 +503,7 @@ def r_star(geometry, rho_target, d, alpha=1.0, nominal=None) -> jax.Array:
         ValueError: (when concrete) ``ρ*`` outside ``(0, 1)``, ``d < 0``, or ``ρ*`` unattainable,
             i.e. ``ρ(α; 0, d) = |1 - α| + α ε(0, d) > ρ*`` even at ``r = 0``.
     """
+    require_lemma_constants(geometry)
     nominal_ = _nominal(geometry, nominal)
     if is_concrete(rho_target):
         t = np.asarray(rho_target)

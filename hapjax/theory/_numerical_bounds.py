@@ -1,16 +1,23 @@
-"""Tighter, numerical bounds on the Jacobian error (MATH.md §6).
+"""Tighter, numerical bounds on the Jacobian error, for every mechanism (``docs/certified.md``).
 
-Two estimates of ``δ*(r) = sup σ(E(x))`` over the Theorem's ball
-``B(r) = {x : |p - p0| <= r, |q - q0| <= r, |p - q| = L}``:
+Two estimates of ``δ*(r) = sup σ(E(x))`` over the Theorem's ball ``B(r)`` of a mechanism
+(``distance(x, x0) <= r``; for the stylus ``{|p - p0| <= r, |q - q0| <= r, |p - q| = L}``):
 
 - :func:`delta_sampled`, ``δ_num(r)``: dense random sampling of ``B(r)`` plus projected
   gradient ascent (optax) from the best samples. A *lower* estimate of ``δ*``.
 - :func:`delta_certified`, ``δ_cert(r)``: a rigorous *upper* bound from a covering of
-  ``B(r)`` by cells in (centre, direction) coordinates, each cell bounded by ``σ(E)`` at its
-  centre plus a Lipschitz term, refined best-first. Reported as ``min(that, δ(r))``.
+  ``B(r)`` by cells, each bounded by ``σ(E)`` at its centre plus a Lipschitz term, refined
+  best-first. Reported as ``min(that, δ)`` with the closed-form ``δ`` (Lemma 1 for the
+  stylus, :func:`hapjax.bounds.delta_lipschitz` otherwise).
 
-So ``δ_num <= δ* <= δ_cert <= δ`` always. Both run host-side loops over jitted batches of
-fixed size (one compilation per geometry dtype), take seconds, and are not differentiated.
+So ``δ_num <= δ* <= δ_cert <= δ`` always. The stylus keeps its own sampler, exact projection
+and (centre, direction) covering (``docs/certified.md#ball``); every other mechanism takes
+the generic path through the protocol (``docs/certified.md#other-mechanisms``): its
+``ball_from_normals`` sampler, a radial retraction onto the ball (or its own
+``project_ball``), and a covering of its ``chart_box`` by chart boxes whose metric radius
+comes from ``cell_metric_radius`` (or ``metric_lipschitz``), bounded with
+``jacobian_lipschitz``. Both run host-side loops over jitted batches of fixed size (one
+compilation per mechanism type and dtype), take seconds, and are not differentiated.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ import optax
 
 from ..theory import _bounds
 from .._checks import is_concrete
+from ..mechanisms._stylus import Geometry
 from ..mechanisms._workspace import sample_ball, theorem_distance
 
 #: Cells evaluated per jitted batch of the certified covering.
@@ -35,7 +43,18 @@ SMALL_CHUNK = 1024
 DEFAULT_BUDGET = 131072
 
 
+def is_stylus(mechanism) -> bool:
+    """Whether ``mechanism`` takes the stylus's own sampler, projection and covering."""
+    return isinstance(mechanism, Geometry)
+
+
+def _nominal(mechanism, nominal):
+    return jnp.asarray(mechanism.nominal if nominal is None else nominal)
+
+
 def _check_r(geometry, r, nominal) -> float:
+    if not is_stylus(geometry):
+        return _bounds._radius("r", r)
     if not is_concrete(r):
         raise ValueError("numerical bounds need a concrete radius r (they are not traced)")
     r = float(r)
@@ -92,26 +111,27 @@ def _any_perpendicular(a):
 # --- sampled lower estimate ----------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("samples", "starts", "steps"))
-def _sampled(geometry, nominal, r, key, samples, starts, steps, learning_rate):
-    x = sample_ball(jax.random.fold_in(key, 0), nominal, r, samples)
-    s = _bounds.sigma_e(geometry, x, nominal)
-    best = jnp.argsort(-s)[:starts]
+def _ascend(geometry, nominal, x, s, starts, steps, learning_rate, scale, project):
+    """From the ``starts`` best of the poses ``x`` (values ``s = σ(E(x))``), ``steps`` of
+    projected momentum ascent on ``|E(x) v|`` over ``(x, |v| = 1)`` in coordinates scaled by
+    ``scale`` (scalar or ``(n,)``); ``project`` maps poses into the ball. ``E`` is taken in
+    the mechanism's error norm (:func:`hapjax.bounds.error_matrix`). Returns the largest
+    ``σ(E)`` seen (samples and ascent end points; NaN values are skipped) and its pose."""
+    best = jnp.argsort(-jnp.where(jnp.isnan(s), -jnp.inf, s))[:starts]
     x_start = x[best]
-    _, _, vt = jnp.linalg.svd(_bounds.jacobian_error(geometry, x_start, nominal))
-    scale = jnp.maximum(r, 1e-3)
+    _, _, vt = jnp.linalg.svd(_bounds.error_matrix(geometry, x_start, nominal))
     # Ascend |E(x) v| jointly over the pose and a unit vector v: its supremum is sup σ(E),
     # and unlike σ itself it stays differentiable where singular values cross.
     params = {"z": (x_start - nominal) / scale, "v": vt[:, 0, :]}
 
     def objective(prm):
         xx = nominal + scale * prm["z"]
-        ev = jnp.einsum("nij,nj->ni", _bounds.jacobian_error(geometry, xx, nominal), prm["v"])
+        ev = jnp.einsum("nij,nj->ni", _bounds.error_matrix(geometry, xx, nominal), prm["v"])
         # log: the gradient in r-scaled coordinates is O(1) at every radius.
         return jnp.sum(jnp.log(jnp.linalg.norm(ev, axis=-1)))
 
-    def project(prm):
-        xx = project_to_ball(nominal + scale * prm["z"], nominal, r)
+    def proj(prm):
+        xx = project(nominal + scale * prm["z"])
         v = prm["v"] / jnp.linalg.norm(prm["v"], axis=-1, keepdims=True)
         return {"z": (xx - nominal) / scale, "v": v}
 
@@ -123,38 +143,87 @@ def _sampled(geometry, nominal, r, key, samples, starts, steps, learning_rate):
         prm, state = carry
         g = jax.grad(lambda p: -objective(p))(prm)
         upd, state = opt.update(g, state, prm)
-        prm = project(optax.apply_updates(prm, upd))
+        prm = proj(optax.apply_updates(prm, upd))
         return (prm, state), None
 
-    params = project(params)
+    params = proj(params)
     (params, _), _ = jax.lax.scan(step, (params, opt.init(params)), length=steps)
     x_end = nominal + scale * params["z"]
-    x_end = project_to_ball(x_end, nominal, r)
+    x_end = project(x_end)
     s_end = _bounds.sigma_e(geometry, x_end, nominal)
     x_all = jnp.concatenate([x, x_end])
     s_all = jnp.concatenate([s, s_end])
-    i = jnp.argmax(s_all)
+    i = jnp.argmax(jnp.where(jnp.isnan(s_all), -jnp.inf, s_all))
     return s_all[i], x_all[i]
+
+
+@functools.partial(jax.jit, static_argnames=("samples", "starts", "steps"))
+def _sampled(geometry, nominal, r, key, samples, starts, steps, learning_rate):
+    x = sample_ball(jax.random.fold_in(key, 0), nominal, r, samples)
+    s = _bounds.sigma_e(geometry, x, nominal)
+    return _ascend(geometry, nominal, x, s, starts, steps, learning_rate, jnp.maximum(r, 1e-3),
+                   lambda xx: project_to_ball(xx, nominal, r))
+
+
+def retract_to_ball(mechanism, x, nominal, r):
+    """Poses ``x (..., n)`` moved into the metric ball ``distance(·, x0) <= r``: unchanged
+    inside; outside, the point of the chart ray from ``x0`` through ``x`` on the sphere
+    (:meth:`Mechanism.on_sphere`, bisection: always inside). The mechanism's own
+    ``project_ball(x, x0, r)`` replaces it where the mechanism has one. Jit-able."""
+    project = getattr(mechanism, "project_ball", None)
+    if project is not None:
+        return project(x, nominal, r)
+    x = jnp.asarray(x)
+    inside = mechanism.distance(x, nominal) <= r
+    ray = jnp.where(inside[..., None], jnp.ones_like(x), x - nominal)  # inside: unused, kept finite
+    y = mechanism.on_sphere(jnp.broadcast_to(nominal, x.shape), ray, r)
+    return jnp.where(inside[..., None], x, y)
+
+
+def chart_scale(mechanism, nominal, r):
+    """``(n,)`` chart units per ``r`` mm of metric displacement along each chart axis at the
+    nominal (:meth:`Mechanism.metric_scale`): the ascent's and the motion's coordinate scale."""
+    n = nominal.shape[-1]
+    s = mechanism.metric_scale(jnp.broadcast_to(nominal, (n, n)), jnp.eye(n, dtype=nominal.dtype))
+    r = jnp.maximum(jnp.asarray(r, nominal.dtype), 1e-3)
+    return r * jnp.where(jnp.isfinite(s) & (s > 0), s, 1.0)  # an axis that moves nothing: unit scale
+
+
+@functools.partial(jax.jit, static_argnames=("samples", "starts", "steps"))
+def _sampled_generic(mechanism, nominal, r, key, samples, starts, steps, learning_rate):
+    n = nominal.shape[-1]
+    k = jax.random.fold_in(key, 0)
+    normals = jax.random.normal(jax.random.fold_in(k, 0), (samples, n), nominal.dtype)
+    uniform = jax.random.uniform(jax.random.fold_in(k, 1), (samples,), nominal.dtype)
+    x = mechanism.ball_from_normals(jnp.broadcast_to(nominal, (samples, n)), normals, uniform, r)
+    s = _bounds.sigma_e(mechanism, x, nominal)
+    return _ascend(mechanism, nominal, x, s, starts, steps, learning_rate, chart_scale(mechanism, nominal, r),
+                   lambda xx: retract_to_ball(mechanism, xx, nominal, r))
 
 
 def delta_sampled(geometry, r, key, *, samples: int = 16384, starts: int = 64, steps: int = 200,
                   learning_rate: float = 0.05, nominal=None, return_pose: bool = False):
-    """``δ_num(r)``: the largest ``σ(E(x))`` found on ``B(r)`` (MATH.md §6), a lower estimate of the sup.
+    """``δ_num(r)``: the largest ``σ(E(x))`` found on ``B(r)`` (``docs/certified.md#sampled``),
+    a lower estimate of the sup. Any mechanism.
 
-    ``samples`` poses from :func:`hapjax.sample_ball`; from the ``starts`` best, ``steps`` of
-    gradient ascent (``optax.sgd`` with momentum) on ``|E(x) v|`` over ``(x, |v| = 1)``, each step followed by the exact
-    projection :func:`project_to_ball` (so every iterate has ``|p - q| = L`` and lies in the
-    ball) and ``v / |v|``. Pose coordinates are scaled by ``r`` so one learning rate fits all.
+    ``samples`` poses of the ball; from the ``starts`` best, ``steps`` of gradient ascent
+    (``optax.sgd`` with momentum) on ``|E(x) v|`` over ``(x, |v| = 1)``, each step followed by
+    a map into the ball and ``v / |v|``. Stylus: poses from :func:`hapjax.sample_ball`, the
+    exact projection :func:`project_to_ball` (every iterate has ``|p - q| = L`` and lies in
+    the ball), coordinates scaled by ``r``. Other mechanisms: poses from their
+    ``ball_from_normals``, :func:`retract_to_ball`, and each chart axis scaled by ``r`` times
+    its :meth:`Mechanism.metric_scale` (so that one learning rate fits every radius and unit).
 
     Args:
-        geometry: a :class:`~hapjax.Geometry`; r: radius, mm; key: a ``jax.random`` key.
-        nominal: ``(6,)``; default the geometry's.
-        return_pose: also return the maximising pose ``(6,)``.
+        geometry: a mechanism (``hj.default_geometry()``, a Gough–Stewart, a delta ...);
+            r: radius, mm; key: a ``jax.random`` key.
+        nominal: ``(n,)``; default the mechanism's.
+        return_pose: also return the maximising pose ``(n,)``.
 
     Returns:
         ``δ_num`` (a 0-d array), and the pose if asked.
     """
-    nominal = jnp.asarray(geometry.nominal if nominal is None else nominal)
+    nominal = _nominal(geometry, nominal)
     r = _check_r(geometry, r, nominal)
     for name, val in (("samples", samples), ("starts", starts), ("steps", steps)):
         if not isinstance(val, int) or val < (0 if name == "steps" else 1):
@@ -162,8 +231,9 @@ def delta_sampled(geometry, r, key, *, samples: int = 16384, starts: int = 64, s
     if starts > samples:
         raise ValueError(f"starts ({starts}) cannot exceed samples ({samples})")
     dtype = nominal.dtype
-    value, pose = _sampled(geometry.astype(dtype), nominal, jnp.asarray(r, dtype), key, samples, starts, steps,
-                           jnp.asarray(learning_rate, dtype))
+    fn = _sampled if is_stylus(geometry) else _sampled_generic
+    value, pose = fn(geometry.astype(dtype), nominal, jnp.asarray(r, dtype), key, samples, starts, steps,
+                     jnp.asarray(learning_rate, dtype))
     return (value, pose) if return_pose else value
 
 
@@ -216,7 +286,7 @@ def _cell_bounds(geometry, nominal, r, basis, coords, a_m, a_t):
     h_m, h_t = math.sqrt(3.0) * a_m, 0.5 * L * math.sqrt(2.0) * a_t
     # σ(E(x)) - σ(E(y)) <= σ(J0^-1 D), D = J(x) - J(y) = Σ_i e_i D_i (rows), and
     # σ(J0^-1 D) <= |J0^-1 e_1| |D_1| + σ(J0^-1[:, 2:6]) ‖D_{2..6}‖_F.  The stylus row is
-    # [u, -u] with u = -w: |D_1| = √2 |w_x - w_y| <= 2 a_t. A rod row (MATH.md §6, the Lemma 1
+    # [u, -u] with u = -w: |D_1| = √2 |w_x - w_y| <= 2 a_t. A rod row (docs/certified.md#cell-bound, the Lemma 1
     # argument) differs by unit vectors whose arguments differ by at most h: <= 2h/(|a_x| + |a_y|)
     # <= 2h/(l_i0 - r + |a_y|), with |a_y| the grid point's own rod length (inside the ball or out).
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
@@ -253,9 +323,33 @@ _SPLIT_M = np.concatenate([_offsets(3), np.zeros((8, 2))], 1)  # halve the 3 cen
 _SPLIT_T = np.concatenate([np.zeros((4, 3)), _offsets(2)], 1)  # halve the 2 direction axes: 4 children
 
 
-def delta_certified(geometry, r, *, budget: int = DEFAULT_BUDGET, initial: tuple[int, int] = (2, 4),
-                    nominal=None) -> CertifiedBound:
-    """``δ_cert(r)``: a rigorous upper bound of ``σ(E(x))`` over ``B(r)`` (MATH.md §6).
+def delta_certified(geometry, r, *, budget: int = DEFAULT_BUDGET, initial=None, nominal=None) -> CertifiedBound:
+    """``δ_cert(r)``: a rigorous upper bound of ``σ(E(x))`` over ``B(r)`` (``docs/certified.md#covering``),
+    for any mechanism.
+
+    The stylus takes :func:`_delta_certified_stylus` (cells in centre and direction
+    coordinates, ``initial = (n_m, n_t)`` cells per axis, default ``(2, 4)``); every other
+    mechanism :func:`_delta_certified_generic` (chart boxes, ``initial`` cells per chart
+    axis, default from the budget). ``value = min(covering bound, δ)`` with Lemma 1's ``δ``
+    for the stylus and :func:`hapjax.bounds.delta_lipschitz` otherwise.
+
+    Args:
+        geometry: a mechanism; r: radius, mm (stylus: ``0 <= r < L/√2``).
+        budget: the most cell evaluations; initial: see above.
+        nominal: ``(n,)``; default the mechanism's.
+
+    Returns:
+        A :class:`CertifiedBound`.
+    """
+    if is_stylus(geometry):
+        return _delta_certified_stylus(geometry, r, budget=budget, initial=(2, 4) if initial is None else initial,
+                                       nominal=nominal)
+    return _delta_certified_generic(geometry, r, budget=budget, initial=initial, nominal=nominal)
+
+
+def _delta_certified_stylus(geometry, r, *, budget: int = DEFAULT_BUDGET, initial: tuple[int, int] = (2, 4),
+                            nominal=None) -> CertifiedBound:
+    """The stylus's covering (``docs/certified.md#cells``).
 
     Covering: every ``x`` in ``B(r)`` has centre ``m`` with ``|m - m0| <= r`` and direction
     ``w`` within angle ``θ_max = 2 asin(r/L)`` of ``w0`` (``|w - w0| <= 2r/L``), so
@@ -268,7 +362,7 @@ def delta_certified(geometry, r, *, budget: int = DEFAULT_BUDGET, initial: tuple
 
         σ(E(x)) <= σ(E(y)) + |J_0^{-1} e_1| · 2 a_t + σ(J_0^{-1}[:, 2:6]) · h · sqrt(Σ_i 4/(l_i0 - r + |a_y,i|)^2),
 
-    MATH.md §6's Lipschitz term with the stylus row bounded by its direction change alone
+    the Lipschitz term of ``docs/certified.md#cell-bound``, with the stylus row bounded by its direction change alone
     and the centre's exact rod lengths in place of ``l_i0 - (r + h)``. Cells whose centre is
     farther than ``r + h`` from the nominal (Theorem metric) hold no ball pose and are
     dropped. Best-first refinement: the cells whose bound is largest (above the best in-ball
@@ -342,44 +436,196 @@ def delta_certified(geometry, r, *, budget: int = DEFAULT_BUDGET, initial: tuple
     )
 
 
+# --- the generic covering (docs/certified.md#other-mechanisms) ------------------------------
+
+
+def cell_metric_radius(mechanism, centre, half_widths):
+    """``(...)`` mm: a bound of ``distance(x, centre)`` over the chart box
+    ``|x_k - centre_k| <= a_k`` (``half_widths (..., n)``): the mechanism's own
+    ``cell_metric_radius`` where it has one, else ``Λ |a|`` (``Λ`` of ``metric_lipschitz``,
+    the box being convex). Jit-able."""
+    own = getattr(mechanism, "cell_metric_radius", None)
+    if own is not None:
+        return own(centre, half_widths)
+    lam = _bounds.metric_lipschitz(mechanism)
+    return lam * jnp.linalg.norm(half_widths, axis=-1)
+
+
+@jax.jit
+def _generic_cells(mechanism, nominal, centres, half):
+    """Per cell (centres ``y (k, n)``, half-widths ``a (k, n)``): ``σ(E(y))``, the cell's
+    metric radius ``h``, the centre's distance from the nominal, and the chart axis whose
+    halving shrinks ``h`` most."""
+    sig = _bounds.sigma_e(mechanism, centres, nominal)
+    h = cell_metric_radius(mechanism, centres, half)
+    n = half.shape[-1]
+    halved = jnp.stack([cell_metric_radius(mechanism, centres, half.at[:, j].multiply(0.5)) for j in range(n)], -1)
+    # Ties (a radius that ignores some axes) go to the widest axis relative to the cell.
+    tie = 1e-12 * h[:, None] * half / jnp.max(half, axis=-1, keepdims=True)
+    return sig, h, mechanism.distance(centres, nominal), jnp.argmin(halved - tie, axis=-1)
+
+
+def _evaluate_generic(mechanism, nominal, centres, half):
+    n = centres.shape[0]
+    # Two batch shapes only (two compilations), as for the stylus.
+    size = SMALL_CHUNK if n <= SMALL_CHUNK else CHUNK
+    pad = (-n) % size
+    centres = np.concatenate([centres, np.repeat(centres[-1:], pad, 0)])
+    half = np.concatenate([half, np.repeat(half[-1:], pad, 0)])
+    outs = [_generic_cells(mechanism, nominal, jnp.asarray(centres[i:i + size]), jnp.asarray(half[i:i + size]))
+            for i in range(0, centres.shape[0], size)]
+    return [np.concatenate([np.asarray(o[k]) for o in outs])[:n] for k in range(4)]
+
+
+def chart_box(mechanism, r, nominal=None) -> tuple[np.ndarray, np.ndarray]:
+    """The mechanism's ``chart_box(x0, r)``: float64 ``(lo, hi)``, ``(n,)`` each, a chart box
+    holding every pose within metric distance ``r`` of ``x0``."""
+    fn = getattr(mechanism, "chart_box", None)
+    name = _bounds.mechanism_name(mechanism)
+    if fn is None:
+        raise ValueError(f"the {name} mechanism supplies no chart_box(x0, r), the chart box holding the metric "
+                         "ball that the certified covering starts from")
+    x0 = np.asarray(_nominal(mechanism, nominal), np.float64)
+    lo, hi = (np.asarray(a, np.float64) for a in fn(x0, r))
+    if lo.shape != x0.shape or hi.shape != x0.shape or not (np.all(lo <= x0) and np.all(x0 <= hi)):
+        raise ValueError(f"chart_box of the {name} mechanism must return (lo, hi) of shape {x0.shape} around x0, "
+                         f"got {lo.tolist()}, {hi.tolist()}")
+    return lo, hi
+
+
+def _delta_certified_generic(mechanism, r, *, budget: int = DEFAULT_BUDGET, initial=None,
+                             nominal=None) -> CertifiedBound:
+    """The covering of any mechanism's ball by chart boxes (``docs/certified.md#other-mechanisms``).
+
+    Cells are boxes of the chart with centre ``y`` and half-widths ``a``, starting from a
+    regular grid of ``initial`` cells per axis over the mechanism's ``chart_box(x0, r)``
+    (which holds ``B(r)``; default ``initial``: the largest ``k`` with ``k^n <= budget/16``).
+    A cell's metric radius ``h`` (``distance(x, y) <= h`` on it) is :func:`cell_metric_radius`.
+    With ``h_0`` the largest initial radius and ``H = jacobian_lipschitz(x0, r + h_0)``, Weyl's
+    inequality gives, for every pose ``x`` of ``B(r)`` in the cell (``x`` and ``y`` both lie in
+    the ball of radius ``r + h_0``),
+
+        σ(E(x)) <= σ(E(y)) + σ(J_0^{-1} (J(x) - J(y))) <= σ(E(y)) + σ(J_0^{-1}) H h  =: U.
+
+    In an error norm ``|W e|`` (``error_weights``) the same holds for ``σ(W E W^{-1})`` with
+    ``σ(W J_0^{-1})`` and ``H_W`` (:func:`hapjax.bounds.jacobian_lipschitz`, ``weighted=True``).
+
+    Cells whose centre is farther than ``r + h`` from ``x0`` hold no ball pose and are
+    dropped. Best-first refinement: while budget remains, every cell whose ``U`` exceeds the
+    best ``σ(E)`` at an in-ball centre is halved along the axis that shrinks its ``h`` most
+    (2 children), largest ``U`` first. Returns ``min(max U, δ_lip(r))``
+    (:func:`hapjax.bounds.delta_lipschitz`); ``inf`` where ``H`` is.
+    """
+    nominal = _nominal(mechanism, nominal)
+    r = _check_r(mechanism, r, nominal)
+    if not isinstance(budget, int) or budget < 1:
+        raise ValueError(f"budget must be a positive integer, got {budget!r}")
+    if r == 0.0:
+        return CertifiedBound(0.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
+    n = int(nominal.shape[-1])
+    if initial is None:
+        initial = max(1, int(math.floor((budget / 16.0) ** (1.0 / n) + 1e-9)))
+    if not isinstance(initial, int) or initial < 1:
+        raise ValueError(f"initial must be a positive number of cells per chart axis, got {initial!r}")
+    analytic = _bounds.delta_lipschitz(mechanism, r, nominal)
+    lo, hi = chart_box(mechanism, r, nominal)
+    axes = [lo[j] + (np.arange(initial) + 0.5) / initial * (hi[j] - lo[j]) for j in range(n)]
+    centres = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n)
+    half = np.broadcast_to((hi - lo) / (2.0 * initial), centres.shape).copy()
+    m = mechanism.astype(nominal.dtype)
+    first = _evaluate_generic(m, nominal, centres.astype(nominal.dtype), half.astype(nominal.dtype))
+    h0 = float(np.max(first[1]))
+    H = _bounds.jacobian_lipschitz(mechanism, r + h0, nominal, weighted=True)
+    if not math.isfinite(H):
+        return CertifiedBound(analytic, math.inf, analytic, 0.0, h0, len(centres), len(centres))
+    slope = float(_bounds.sigma_weighted_jinv(mechanism, nominal)) * H
+
+    def keep(c, a, out):
+        sig, h, dist, axis = out
+        ub = np.where(np.isnan(sig), np.inf, sig + slope * h)
+        k = ~(dist > r + h)  # NaN distances are kept
+        return [v[k] for v in (c, a, sig, ub, h, dist, axis)]
+
+    cells = keep(centres, half, first)
+    evaluations = len(centres)
+    lower = 0.0
+    while True:
+        c, a, sig, ub, h, dist, axis = cells
+        inside = (dist <= r) & np.isfinite(sig)
+        lower = max(lower, float(sig[inside].max()) if inside.any() else 0.0)
+        worth = np.flatnonzero(ub > lower)
+        order = worth[np.argsort(-ub[worth], kind="stable")][: max(0, (budget - evaluations) // 2)]
+        if len(order) == 0:
+            break
+        rest = np.setdiff1d(np.arange(len(c)), order)
+        rows = np.arange(len(order))
+        a_child = a[order].copy()
+        a_child[rows, axis[order]] *= 0.5
+        step = np.zeros_like(a_child)
+        step[rows, axis[order]] = a_child[rows, axis[order]]
+        child_c = np.concatenate([c[order] - step, c[order] + step])
+        child_a = np.concatenate([a_child, a_child])
+        new = keep(child_c, child_a, _evaluate_generic(m, nominal, child_c, child_a))
+        evaluations += len(child_c)
+        cells = [np.concatenate([v[rest], w]) for v, w in zip(cells, new)]
+    ub = cells[3]
+    covering = float(ub.max()) if len(ub) else 0.0
+    return CertifiedBound(
+        value=min(covering, analytic), covering=covering, analytic=analytic, lower=lower,
+        h_max=float(cells[4].max()) if len(ub) else 0.0, cells=int(len(ub)), evaluations=int(evaluations),
+    )
+
+
 def rho_certified(geometry, r, d, *, budget: int = DEFAULT_BUDGET, nominal=None) -> float:
     """``ρ_cert(r, d) = δ_cert(r) + ε(r, d)``: the Theorem's rate at ``α = 1`` with the certified
-    ``δ`` (MATH.md §6); rigorous, and never above ``ρ(r, d)`` of the Lemmas."""
+    ``δ`` (``docs/certified.md#design``); rigorous. ``ε`` is :func:`hapjax.bounds.epsilon_bound`:
+    Lemma 2 for the stylus (so never above ``ρ(r, d)`` of the Lemmas), the generic
+    :func:`hapjax.bounds.epsilon_lipschitz` otherwise. Any mechanism."""
     bound = delta_certified(geometry, r, budget=budget, nominal=nominal)
-    return bound.value + float(_bounds.epsilon(geometry, r, d, nominal))
+    return bound.value + _bounds.epsilon_bound(geometry, r, d, nominal)
 
 
 def r_star_certified(geometry, rho_target, d, *, budget: int = DEFAULT_BUDGET, tol: float = 1e-3,
                      nominal=None) -> float:
-    """``r*_cert``: a radius, mm, whose certified rate is ``ρ_cert(r, d) <= ρ*`` (MATH.md §6), and ``>= r*``.
+    """``r*_cert``: a radius, mm, whose certified rate is ``ρ_cert(r, d) <= ρ*`` (``docs/certified.md#design``),
+    for any mechanism.
 
-    Starts from ``r*`` of :func:`hapjax.bounds.r_star` (certified, since ``δ_cert <= δ``),
-    doubles until the certificate fails (or ``r`` nears ``min(min l_i0, L/√2)``), then
-    bisects to ``tol`` mm. The covering differs at every radius, so ``ρ_cert`` need not be
-    exactly monotone: the result is the largest radius certified along the search (each
-    accepted radius is certified on its own), not necessarily the largest of all.
+    Starts from a radius certified already: ``r*`` of :func:`hapjax.bounds.r_star` for the
+    stylus (``δ_cert <= δ``), :func:`hapjax.bounds.r_star_lipschitz` otherwise
+    (``δ_cert <= δ_lip``, the same ``ε``). Doubles until the certificate fails (stylus: or
+    ``r`` nears ``min(min l_i0, L/√2)``), then bisects to ``tol`` mm. The covering differs at
+    every radius, so ``ρ_cert`` need not be exactly monotone: the result is the largest
+    radius certified along the search (each accepted radius is certified on its own), not
+    necessarily the largest of all.
 
     Raises:
-        ValueError: as :func:`hapjax.bounds.r_star` (``ρ*`` outside ``(0, 1)`` or unattainable).
+        ValueError: ``ρ*`` outside ``(0, 1)`` or unattainable (as :func:`hapjax.bounds.r_star`
+            or :func:`hapjax.bounds.r_star_lipschitz`).
     """
-    nominal = jnp.asarray(geometry.nominal if nominal is None else nominal)
-    lo = float(_bounds.r_star(geometry, rho_target, d, nominal=nominal))
-    cap = (1.0 - 1e-9) * min(float(jnp.min(_bounds.nominal_rod_lengths(geometry, nominal))),
-                             float(geometry.stylus_length) / math.sqrt(2.0))
+    nominal = _nominal(geometry, nominal)
+    if is_stylus(geometry):
+        lo = float(_bounds.r_star(geometry, rho_target, d, nominal=nominal))
+        cap = (1.0 - 1e-9) * min(float(jnp.min(_bounds.nominal_rod_lengths(geometry, nominal))),
+                                 float(geometry.stylus_length) / math.sqrt(2.0))
+    else:
+        lo = _bounds.r_star_lipschitz(geometry, rho_target, d, nominal=nominal)
+        cap = math.inf
 
     def ok(r):
         return rho_certified(geometry, r, d, budget=budget, nominal=nominal) <= rho_target
 
     hi = None
     r = lo
-    while hi is None:
+    for _ in range(_bounds.MAX_DOUBLINGS):
         r = min(2.0 * r if r > 0 else 1.0, cap)
         if not ok(r):
             hi = r
-        elif r >= cap:
+            break
+        if r >= cap:
             return r
-        else:
-            lo = r
+        lo = r
+    if hi is None:
+        return lo
     while hi - lo > tol:
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if ok(mid) else (lo, mid)
