@@ -17,6 +17,7 @@ from .mechanisms._io import mechanism_names as mechanism_names
 from .mechanisms._io import rod_jacobian as rod_jacobian
 from .mechanisms._io import rod_lengths as rod_lengths
 from .mechanisms._io import save_geometry as save_geometry
+from .mechanisms._io import sample_poses as sample_poses
 from .mechanisms._io import save_nominals as save_nominals
 from .mechanisms._stylus import Geometry as Geometry
 from .mechanisms._stylus import centre_direction as centre_direction

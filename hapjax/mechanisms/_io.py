@@ -226,3 +226,22 @@ def save_nominals(nominals, path: str | os.PathLike, *, table: dict | None = Non
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def sample_poses(key, mechanism, n: int, workspace=None) -> jax.Array:
+    """``(n, dof)`` poses uniform in a box of the mechanism's map coordinates (default: its
+    ``default_workspace()``, centred on the nominal), from an explicit PRNG key."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    _base.check_mechanism(mechanism, "mechanism", validate=False)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"n must be a non-negative integer, got {n!r}")
+    ws = mechanism.default_workspace() if workspace is None else workspace
+    lo, hi = np.asarray(ws.lower, np.float64), np.asarray(ws.upper, np.float64)
+    if lo.shape != (len(mechanism.workspace_axes),):
+        raise ValueError(f"the {mechanism.name} workspace has {len(mechanism.workspace_axes)} coordinates, "
+                         f"got a box of {lo.size}")
+    dtype = jnp.asarray(mechanism.nominal).dtype
+    u = jax.random.uniform(key, (n, lo.size), dtype)
+    return mechanism.poses_from_coordinates(jnp.asarray(lo, dtype) + u * jnp.asarray(hi - lo, dtype))
