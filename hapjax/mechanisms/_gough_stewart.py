@@ -94,45 +94,91 @@ def _rotate(w, s, a_coef, b_coef, v):
 
 
 def _safe_sqrt(s):
+    """``sqrt(s)`` for ``s >= 0`` with a finite (zero) gradient at 0; NaN stays NaN."""
     positive = s > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, s, 1.0)), 0.0)
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, s, 1.0)), 0.0 * s)
 
 
 def _legs(base, platform, t, w, *, jacobian: bool = False):
-    """Per leg ``(P_i, q_i)`` or, with ``jacobian``, its Jacobian row (6 components).
+    """The six legs at once, elementwise: ``(P, q)`` (``P`` a 3-tuple) or, with
+    ``jacobian``, the six Jacobian-row components ``(u, J_lᵀ (p × u))``.
 
-    ``base``, ``platform``: ``(6, 3)`` arrays (entries are used as scalars); ``t``, ``w``:
-    3-tuples of arrays of one batch shape.
+    ``base``, ``platform``: 3-tuples of joint coordinates shaped to broadcast against the
+    pose components ``t``, ``w`` (3-tuples), one axis of the broadcast holding the six legs:
+    ``(6,)`` against ``(..., 1)`` for the array form, ``(6, 1)`` against ``(1, B)`` for
+    structure-of-arrays rows. Nothing is summed across that axis or the batch.
     """
     s, a_coef, b_coef, c_coef = so3_coefficients(*w)
-    out = []
-    for i in range(6):
-        p = _rotate(w, s, a_coef, b_coef, (platform[i, 0], platform[i, 1], platform[i, 2]))
-        attach = tuple(t[k] + p[k] for k in range(3))
-        d = tuple(attach[k] - base[i, k] for k in range(3))
-        length = _safe_sqrt(_dot(d, d))
-        if not jacobian:
-            out.append((attach, length))
-            continue
-        inv = 1.0 / jnp.where(length > 0, length, 1.0)  # a zero leg has a zero row
-        u = tuple(d[k] * inv for k in range(3))
-        m = _cross(p, u)
-        # Row ω-part: m^T J_l(ω) = (J_l^T m)^T, J_l^T m = m - B (ω × m) + C (ω (ω·m) - θ² m).
-        wm = _cross(w, m)
-        wdm = _dot(w, m)
-        v = tuple(m[k] - b_coef * wm[k] + c_coef * (w[k] * wdm - s * m[k]) for k in range(3))
-        out.append(u + v)
-    return out
+    p = _rotate(w, s, a_coef, b_coef, platform)
+    attach = tuple(t[k] + p[k] for k in range(3))
+    d = tuple(attach[k] - base[k] for k in range(3))
+    length = _safe_sqrt(_dot(d, d))
+    if not jacobian:
+        return attach, length
+    inv = 1.0 / jnp.where(length > 0, length, 1.0)  # a zero leg has a zero row
+    u = tuple(d[k] * inv for k in range(3))
+    m = _cross(p, u)
+    # Row ω-part: m^T J_l(ω) = (J_l^T m)^T, J_l^T m = m - B (ω × m) + C (ω (ω·m) - θ² m).
+    wm = _cross(w, m)
+    wdm = _dot(w, m)
+    v = tuple(m[k] - b_coef * wm[k] + c_coef * (w[k] * wdm - s * m[k]) for k in range(3))
+    return u + v
+
+
+def _array_legs(base, platform, x, *, jacobian: bool = False):
+    """:func:`_legs` for ``(..., 6)`` poses: legs on a new last axis."""
+    t = tuple(x[..., k, None] for k in range(3))
+    w = tuple(x[..., k, None] for k in range(3, 6))
+    return _legs(tuple(base[:, k] for k in range(3)), tuple(platform[:, k] for k in range(3)), t, w,
+                 jacobian=jacobian)
+
+
+# --- float64 NumPy forms, for checks and bounds on concrete values (not traced) -----------
+
+
+def _np_skew(w: np.ndarray) -> np.ndarray:
+    z = np.zeros_like(w[..., 0])
+    return np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1),
+                     np.stack([w[..., 2], z, -w[..., 0]], -1),
+                     np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+
+
+def _np_coefficients(w: np.ndarray):
+    """:func:`so3_coefficients` in float64 NumPy, ``(..., 3) -> (θ², A, B, C)`` each ``(...)``."""
+    s = np.sum(w * w, axis=-1)
+    small = s < SERIES_THETA2
+    s_safe = np.where(small, 1.0, s)
+    th = np.sqrt(s_safe)
+    half = np.sin(0.5 * th) / th
+    a = np.where(small, _series(s, 1), np.sin(th) / th)
+    b = np.where(small, _series(s, 2), 2.0 * half * half)
+    c = np.where(small, _series(s, 3), (th - np.sin(th)) / (s_safe * th))
+    return s, a, b, c
 
 
 def _np_rotation(w) -> np.ndarray:
-    """``exp([ω]×)`` in float64 NumPy, ``(3,) -> (3, 3)``."""
+    """``exp([ω]×)`` in float64 NumPy, ``(..., 3) -> (..., 3, 3)``."""
     w = np.asarray(w, np.float64)
-    th = float(np.linalg.norm(w))
-    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-8:
-        return np.eye(3) + k + 0.5 * k @ k
-    return np.eye(3) + math.sin(th) / th * k + (1.0 - math.cos(th)) / th**2 * k @ k
+    _, a, b, _ = _np_coefficients(w)
+    k = _np_skew(w)
+    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def numpy_jacobian(base_points, platform_points, x) -> np.ndarray:
+    """:meth:`GoughStewart.jacobian` in float64 NumPy, ``(..., 6) -> (..., 6, 6)``: for
+    checks on concrete values (validation, the solvers' nominal checks) without compiling."""
+    base = np.asarray(base_points, np.float64)
+    platform = np.asarray(platform_points, np.float64)
+    x = np.asarray(x, np.float64)
+    w = x[..., 3:]
+    p = np.einsum("...jk,ik->...ij", _np_rotation(w), platform)
+    d = x[..., None, :3] + p - base
+    length = np.linalg.norm(d, axis=-1, keepdims=True)
+    u = d / np.where(length > 0, length, 1.0)
+    _, _, b, c = _np_coefficients(w)
+    k = _np_skew(w)
+    jl = np.eye(3) + b[..., None, None] * k + c[..., None, None] * (k @ k)
+    return np.concatenate([u, np.cross(p, u) @ jl], axis=-1)
 
 
 def rotation_spread(points, *, faces_n: int = 256) -> float:
@@ -244,38 +290,31 @@ class GoughStewart(Mechanism):
     # --- inverse kinematics ------------------------------------------------------------------
     def lengths(self, x: jax.Array) -> jax.Array:
         """Leg lengths ``q_i = |t + R a_i - b_i|``, ``(..., 6) -> (..., 6)`` mm."""
-        base, platform, x = self._operands(x)
-        legs = _legs(base, platform, tuple(x[..., k] for k in range(3)), tuple(x[..., k] for k in range(3, 6)))
-        return jnp.stack([q for _, q in legs], axis=-1)
+        return _array_legs(*self._operands(x))[1]
 
     def lengths_soa(self, x: jax.Array) -> list[jax.Array]:
         """Leg lengths of structure-of-arrays poses ``(6, B)``: a list of 6 rows ``(B,)``,
         per-row (elementwise) formulas. The fast estimator kernel's only access."""
         base, platform, x = self._operands(x)
-        return [q for _, q in _legs(base, platform, (x[0], x[1], x[2]), (x[3], x[4], x[5]))]
+        rows = tuple(x[k][None, :] for k in range(6))
+        _, q = _legs(tuple(base[:, k, None] for k in range(3)), tuple(platform[:, k, None] for k in range(3)),
+                     rows[:3], rows[3:])
+        return [q[i] for i in range(6)]
 
     def jacobian(self, x: jax.Array) -> jax.Array:
         """Closed-form ``∂q/∂x``, ``(..., 6) -> (..., 6, 6)``: row ``i`` is
         ``[u_iᵀ, (R a_i × u_i)ᵀ J_l(ω)]`` (class docstring)."""
-        base, platform, x = self._operands(x)
-        rows = _legs(base, platform, tuple(x[..., k] for k in range(3)), tuple(x[..., k] for k in range(3, 6)),
-                     jacobian=True)
-        return jnp.stack([jnp.stack(jnp.broadcast_arrays(*row), axis=-1) for row in rows], axis=-2)
+        return jnp.stack(_array_legs(*self._operands(x), jacobian=True), axis=-1)
 
     def nominal_jacobians(self, nominals) -> np.ndarray:
-        """``J`` of concrete poses as float64 NumPy (one compiled call, evaluated eagerly
-        even inside a trace), for checks before tracing."""
-        args = (np.asarray(self.base_points, np.float64), np.asarray(self.platform_points, np.float64),
-                np.asarray(nominals, np.float64))
-        with jax.ensure_compile_time_eval():
-            return np.asarray(_jacobian_jit(*args), np.float64)
+        """``J`` of concrete poses ``(..., 6)`` as float64 NumPy (:func:`numpy_jacobian`),
+        for checks before tracing."""
+        return numpy_jacobian(self.base_points, self.platform_points, nominals)
 
     # --- the Theorem's metric ------------------------------------------------------------------
     def attachment_points(self, x: jax.Array) -> jax.Array:
         """``(..., 6, 3)`` mm: the platform joints ``P_i = t + R a_i`` in the world frame."""
-        base, platform, x = self._operands(x)
-        legs = _legs(base, platform, tuple(x[..., k] for k in range(3)), tuple(x[..., k] for k in range(3, 6)))
-        return jnp.stack([jnp.stack(jnp.broadcast_arrays(*p), axis=-1) for p, _ in legs], axis=-2)
+        return jnp.stack(_array_legs(*self._operands(x))[0], axis=-1)
 
     # --- workspace -------------------------------------------------------------------------------
     def coordinates(self, x: jax.Array) -> jax.Array:
@@ -362,39 +401,38 @@ class GoughStewart(Mechanism):
     def jacobian_lipschitz(self, x0=None, radius: float = 0.0) -> float:
         """``H`` (per mm) with ``‖J(x) - J(y)‖₂ <= H · distance(x, y)`` for all ``x, y`` in
         the metric ball ``distance(·, x0) <= r`` whose rotation vectors are principal
-        (``|ω| < π``; this is the part of the ball connected to ``x0`` when the
-        requirements below hold). ``J`` is in the chart's units (translation columns
+        (``|ω| < π``; under the requirements below that is the part of the ball connected
+        to ``x0`` in the chart). ``J`` is taken in the chart's units (translation columns
         dimensionless, rotation columns mm per rad), ``distance`` in mm.
 
         Derivation (``d = distance(x, y)``, ``ℓ_i = q_i(x0) - r``, ``ρ`` =
         :func:`rotation_spread` of the platform joints, ``φ_xy`` the angle of
-        ``R_x R_yᵀ``):
+        ``R_x R_yᵀ``, ``p_i = R a_i``, ``u_i`` the unit leg vectors, ``m_i = p_i × u_i``):
 
-        1. Rotation. ``(R_x - R_y)(a_i - a_j) = ΔP_i - ΔP_j`` has norm ``<= 2d``, and
+        1. Rotation. ``(R_x - R_y)(a_i - a_j) = ΔP_i - ΔP_j`` has norm ``<= 2d`` and
            ``|(Q - I) v| = 2 sin(φ/2) |v_⊥n|`` for a rotation ``Q`` by ``φ`` about ``n``,
            so ``sin(φ_xy/2) <= d/ρ``. In the ball ``φ_x0 <= φ_max = 2 asin(r/ρ)``, hence
-           ``φ_xy <= 2 φ_max`` and ``φ_xy <= κ(2 φ_max) · 2d/ρ`` with
-           ``κ(Φ) = (Φ/2)/sin(Φ/2)`` (``φ/(2 sin(φ/2))`` increases). Also
-           ``|R_x a_i - R_y a_i| <= 2 sin(φ_xy/2) |a_i| <= 2 |a_i| d/ρ``.
-        2. Chart. ``d/ds log R(s) = J_l(ω)^{-1} ξ`` (``ξ`` the angular velocity) and
-           ``‖J_l(ω)^{-1}‖₂ = κ(|ω|)`` (``J_l`` is normal with singular values 1 and
-           ``sin(θ/2)/(θ/2)``). The geodesic from ``R_y`` to ``R_x`` stays in the ball of
-           angle ``φ_max < π/2`` about ``R0`` (geodesically convex), so within angle
-           ``Θ = |ω0| + φ_max < π`` of the identity, where ``log`` is smooth; thus
-           ``|ω_x - ω_y| <= κ(Θ) φ_xy``.
-        3. ``J(x) = G(x) diag(I, J_l(ω_x))`` with ``G`` rows ``g_i = [u_i, p_i × u_i]``
-           (pose-only) and ``‖J_l‖₂ <= 1``, ``‖J_l(ω) - J_l(ω')‖₂ <= |ω - ω'|/2``
-           (``J_l = ∫₀¹ exp(s[ω]×) ds``). So
-           ``‖ΔJ‖₂ <= ‖ΔG‖_F + ‖G_ω(y)‖_F |ω_x - ω_y|/2``, with ``‖G_ω‖_F <= sqrt(Σ|a_i|²)``.
+           ``φ_xy <= 2 φ_max`` and, ``φ/(2 sin(φ/2))`` being increasing,
+           ``φ_xy <= κ(2 φ_max) · 2d/ρ`` with ``κ(Φ) = (Φ/2)/sin(Φ/2)``. Also
+           ``|Δp_i| = |(R_x - R_y) a_i| <= 2 sin(φ_xy/2) |a_i| <= 2 |a_i| d/ρ``.
+        2. Chart. Along ``R(s) = exp([ω(s)]×)``, ``ω' = J_l(ω)^{-1} ξ`` (``ξ`` the
+           angular velocity), and ``‖J_l(ω)^{-1}‖₂ = κ(|ω|)`` (``J_l`` is normal with
+           singular values 1 and ``sin(θ/2)/(θ/2)``). The minimal geodesic from ``R_y`` to
+           ``R_x`` stays in the ball of angle ``φ_max < π/2`` about ``R0`` (geodesically
+           convex), hence within angle ``Θ = |ω0| + φ_max < π`` of the identity, where the
+           principal ``log`` is smooth; so ``|ω_x - ω_y| <= κ(Θ) φ_xy``.
+        3. Split. ``J(x) = G(x) diag(I, J_l(ω_x))``, ``G`` with rows ``[u_iᵀ, m_iᵀ]`` (a
+           function of the rigid motion only), ``‖J_l‖₂ <= 1`` and
+           ``‖J_l(ω) - J_l(ω')‖₂ <= |ω - ω'|/2`` (``J_l = ∫₀¹ exp(s[ω]×) ds``). So
+           ``‖ΔJ‖₂ <= ‖ΔG‖_F + ‖M(y)‖₂ |ω_x - ω_y|/2``, ``M`` the rows ``m_iᵀ``.
         4. Rows. ``|Δu_i| <= 2|ΔP_i|/(q_i(x) + q_i(y)) <= d/ℓ_i`` and
-           ``|Δ(p_i × u_i)| <= |Δp_i| + |a_i| |Δu_i| <= d |a_i| (2/ρ + 1/ℓ_i)``.
+           ``|Δm_i| <= |Δp_i| |u_i| + |p_i| |Δu_i| <= d |a_i| (2/ρ + 1/ℓ_i)``; so
+           ``‖ΔG‖_F <= d · g`` with ``g = sqrt(Σ_i [1/ℓ_i² + |a_i|² (2/ρ + 1/ℓ_i)²])``,
+           and ``‖M(y)‖₂ <= μ = min(sqrt(Σ_i |a_i|²), ‖M(x0)‖₂ + r · sqrt(Σ_i |a_i|² (2/ρ + 1/ℓ_i)²))``.
 
-        Altogether
-
-            H = sqrt(Σ_i [1/ℓ_i² + |a_i|² (2/ρ + 1/ℓ_i)²]) + sqrt(Σ_i |a_i|²) κ(Θ) κ(2 φ_max) / ρ.
-
-        Requires ``r < min_i q_i(x0)``, ``r < ρ sin(π/4)`` and ``|ω0| + φ_max < π``
-        (``ValueError`` otherwise).
+        Altogether ``H = g + μ κ(Θ) κ(2 φ_max) / ρ``. Requires ``r < min_i q_i(x0)``,
+        ``r < ρ sin(π/4)`` and ``|ω0| + φ_max < π`` (``ValueError`` otherwise). Computed in
+        float64 from the geometry's values (not traced).
 
         Args:
             x0: ``(6,)`` centre pose; default the nominal.
@@ -408,29 +446,28 @@ class GoughStewart(Mechanism):
             raise ValueError(f"radius must be a non-negative number of mm, got {radius!r}")
         base = np.asarray(self.base_points, np.float64)
         a = np.asarray(self.platform_points, np.float64)
-        legs0 = np.linalg.norm(x0[:3] + a @ _np_rotation(x0[3:]).T - base, axis=-1)
+        p0 = a @ _np_rotation(x0[3:]).T
+        d0 = x0[:3] + p0 - base
+        legs0 = np.linalg.norm(d0, axis=-1)
         if r >= legs0.min():
-            raise ValueError(f"radius {r:g} mm must be below the shortest nominal leg, {legs0.min():.6g} mm")
+            raise ValueError(f"radius {r:g} mm must be below the shortest leg at x0, {legs0.min():.6g} mm")
         rho = rotation_spread(a)
         if not r < rho * math.sin(math.pi / 4):
             raise ValueError(f"radius {r:g} mm must be below ρ sin(π/4) = {rho * math.sin(math.pi / 4):.6g} mm "
-                             "(the ball's rotations within 90°)")
+                             "(rotations within 90° of x0's)")
         phi_max = 2.0 * math.asin(r / rho)
         theta = float(np.linalg.norm(x0[3:])) + phi_max
         if not theta < math.pi:
             raise ValueError(f"|ω0| + φ_max = {theta:.6g} rad must be below π (principal rotation vectors)")
         ell = legs0 - r
         na = np.linalg.norm(a, axis=-1)
-        rows = math.sqrt(float(np.sum(1.0 / ell**2 + na**2 * (2.0 / rho + 1.0 / ell) ** 2)))
-        chart = math.sqrt(float(np.sum(na**2))) * _kappa(theta) * _kappa(2.0 * phi_max) / rho
-        return rows + chart
-
-
-def _jacobian_fn(base_points, platform_points, x):
-    return GoughStewart(base_points, platform_points, jnp.zeros(6, x.dtype)).jacobian(x)
-
-
-_jacobian_jit = jax.jit(_jacobian_fn)
+        m_rows = na * (2.0 / rho + 1.0 / ell)
+        g = math.sqrt(float(np.sum(1.0 / ell**2 + m_rows**2)))
+        m0 = np.cross(p0, d0 / legs0[:, None])
+        # 2-norm of M(x0) from float64 SVD, with a relative allowance for its round-off.
+        m0_norm = float(np.linalg.svd(m0, compute_uv=False)[0]) * (1.0 + 1e-12)
+        mu = min(math.sqrt(float(np.sum(na**2))), m0_norm + r * math.sqrt(float(np.sum(m_rows**2))))
+        return g + mu * _kappa(theta) * _kappa(2.0 * phi_max) / rho
 
 
 # --- the default design and the Dietmaier instance ---------------------------------------------
@@ -514,6 +551,53 @@ DIETMAIER_LEG_LENGTHS_MM = (1.0, 0.645275, 1.086284, 1.503439, 1.281933, 0.77107
 DIETMAIER_NOMINAL = (
     0.9558680382336192, -0.046995628998318835, -0.2900132830379757,
     0.1468275177212119, 0.4353271882925947, 1.5533705965419695,
+)
+
+#: The 40 real assembly modes of :data:`DIETMAIER_LEG_LENGTHS_MM` (the most a 6-6 platform
+#: can have: its forward kinematics has 40 complex solutions), ``(t, ω)`` with principal
+#: ``ω``, sorted by ``t``; found by Newton's method from random starts (every residual below
+#: 1e-14 mm). :data:`DIETMAIER_NOMINAL` is entry 29.
+DIETMAIER_ASSEMBLY_MODES = (
+    (0.44219865465104835, -0.7134942959467875, -0.5434944705111552, -1.8880776044293053, -0.8734104072800493, -0.5751245785719468),
+    (0.4430375084206191, -0.5586215056694156, -0.7011845545475777, -1.688117940368249, -0.9033377008012737, -0.7784344644180978),
+    (0.4587343945129013, -0.37348093223377565, -0.8062721305791687, -1.490372381978727, -0.914865230609508, -0.9728632571831203),
+    (0.47789149587746604, -0.7810987686459206, -0.4018761398588181, -1.7944483765118875, -0.5599372757252076, 0.40355402148827707),
+    (0.4846116170743809, -0.8739347470125864, -0.037277856169581854, -2.3702906485937425, -0.705138988518669, -0.07275490061686578),
+    (0.48548078037333375, -0.200817987534216, -0.850870464742317, -1.3183518468014825, -0.9144501808020893, -1.1385556971026987),
+    (0.4891221742018525, 0.6962299581660487, -0.5253792383185262, 1.790003506694356, -0.6551942676599973, 0.43620036602040935),
+    (0.5218476674591487, 0.8107202156541251, 0.2653445757824624, 2.420679796457781, -0.9618563234923739, 0.08613997512675282),
+    (0.5340033652656011, 0.0061740028536543265, -0.8454598083728027, -1.1068936548765969, -0.9038257026024229, -1.3371341437687139),
+    (0.535059805241008, -0.7495961119942935, -0.38963659183717975, -1.8208812026512933, -1.3122859183124738, -0.8172810705213314),
+    (0.5398484183338741, 0.6788404019994626, 0.49773426025904893, 2.6052280468672864, -0.6707642366966146, -0.1896066964382139),
+    (0.5859105970799522, 0.16149825755843897, -0.7941203215099095, -0.9268574733907853, -0.8890376275097988, -1.4993382464471388),
+    (0.6361117806578845, 0.7714519603665413, 0.014955779982199912, 1.5963663224203997, -0.02136700634267109, -1.3133327815488804),
+    (0.6675320501467377, 0.7383170889514313, -0.09637861894205374, -1.83966648685397, 2.2302352047506724, -1.0005624734090341),
+    (0.6797962979845923, 0.348060691018278, -0.6455468601227351, -0.6294438630517898, -0.8603912655467629, -1.7426593661886973),
+    (0.6894183177409663, 0.5936562997520236, -0.41505973175911903, -1.3381621949068092, 1.5250882982665068, -1.3091369885473487),
+    (0.70796298670437, 0.6858684120602081, -0.16844266322590834, -1.5345372044833476, 2.1144534163618594, -1.135596326502787),
+    (0.719131228043746, 0.6338825411691003, -0.2846808754610991, -1.3497707810587722, 1.8585097529202326, -1.252656239631844),
+    (0.7811003856903553, 0.06879823036433579, -0.6206037310338329, 0.9145219982547333, -1.8854317835627161, 1.3157212537743002),
+    (0.8032678161693673, -0.2960071155890304, 0.5168564626926496, -1.8655580065736952, -1.3905704186751127, 0.4480405948088803),
+    (0.8250801747746493, -0.3189256334035819, 0.4664001989192953, 1.877634386528187, -0.6781678629455449, -2.357565420296854),
+    (0.8322846500752802, -0.2827517623337949, 0.47681621422325987, -1.6594251506346784, 1.0135218422072776, 2.2893921739324794),
+    (0.8543762444964135, -0.2942029523707936, 0.428352489961846, -1.3131465833050044, 1.1968740627135517, 2.1586827878065855),
+    (0.8557655786024778, -0.3346791574137072, 0.3945315400218562, 1.738897471349271, -0.2818928887061652, -2.3033436581975324),
+    (0.863325714438841, 0.005644027982098369, -0.5046155524127276, 0.8438793171939659, 0.32498516287022544, 1.393262104002533),
+    (0.8700775053428726, -0.45112199892184196, -0.19863050315871716, 2.0477573265071736, -0.18637712185344626, 2.2659108391569904),
+    (0.8913748580603947, -0.0798270405206801, -0.4461821444427385, 0.3433217463306631, -2.060529426779305, 1.3900020577979504),
+    (0.9031741228708614, -0.4184454086283593, 0.09581202311973003, -0.33128407220332423, 1.3551034506227215, 1.912993722365637),
+    (0.9177780902653186, -0.11117618323212332, 0.3812128451546222, -1.3475252427914404, -1.3787971570458863, 0.8671141296549119),
+    (0.9558680382336189, -0.046995628998319244, -0.2900132830379764, 0.1468275177212146, 0.4353271882925959, 1.55337059654197),
+    (0.9580982043910542, -0.2840386866924831, -0.037011555015256006, -1.9041992463573496, 0.06691729308452309, -2.4608302308213603),
+    (0.9680942754887673, 0.2367734161932146, -0.08204768826770101, 1.3840374409819682, -0.26247417585364596, 1.6066183182240354),
+    (0.9891322924740714, 0.11667133752540051, 0.08947126345940543, -0.7818478937522537, -0.4834411434083736, 1.3278006534389175),
+    (0.9916134772924025, -0.12701602983089783, 0.023867128400093644, -1.6258751994220348, -0.0698574227655964, -2.412818894412582),
+    (0.993577279404449, 0.0796654805362553, -0.08035920023358264, -0.40602359851050684, 0.035303730684401034, 1.4976154826385963),
+    (0.9937257532213152, 0.11178584738081845, 0.0036127150568543327, -0.6087542405151919, -0.215558890108618, 1.4208766609597816),
+    (0.9953675898458543, -0.051199325982383685, 0.08137561123214379, -0.409332088153471, -2.5592799464989993, 1.4163762175189816),
+    (0.9985231845854718, 0.031196345512863044, 0.044477386073486495, 0.31049119770424766, 2.5138551920557552, -1.5952628511490654),
+    (0.9989012017693494, -0.041564319806762486, -0.021651707155579826, 0.5993732604565079, 1.8355874606878766, -1.768091553265251),
+    (0.9996275161053041, 0.02617582011615034, -0.007723696419931586, 0.36627971754398064, 2.1925135789262358, -1.6681704523022935),
 )
 
 
