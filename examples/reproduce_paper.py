@@ -1,5 +1,5 @@
 """The paper's Section 3 in a page: the design rule, the three bounds at r = 6 mm, and how
-much better the estimator does than its guarantee (MATH.md §5-7).
+much better the estimator does than its guarantee (docs/theory.md#design-rules, docs/certified.md).
 
 Run: python examples/reproduce_paper.py [--samples N]
 (``hapjax reproduce`` does the full table and figure.)

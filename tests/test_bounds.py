@@ -1,4 +1,4 @@
-"""The convergence bounds (MATH.md §4-6): check values, design rules, gradients, and that
+"""The convergence bounds (docs/theory.md, docs/certified.md): check values, design rules, gradients, and that
 every bound dominates what is measured."""
 
 import dataclasses
@@ -24,7 +24,7 @@ SAMPLED = dict(samples=4096, starts=64, steps=200)  # one compilation of the asc
 
 
 def test_check_values(geometry):
-    """MATH.md §4-5 check values for the default geometry."""
+    """Check values (docs/theory.md#check-values) for the default geometry."""
     assert float(bounds.gamma(geometry, 0.0)) == pytest.approx(0.09976, abs=5e-6)
     assert float(bounds.gamma(geometry, 6.0)) == pytest.approx(0.09979, abs=5e-6)
     assert float(bounds.delta(geometry, 6.0)) == pytest.approx(0.5987, abs=5e-5)

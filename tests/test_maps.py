@@ -181,7 +181,7 @@ def test_chunk_and_block_size_do_not_change_the_map():
 
 
 def test_ball_map_lies_below_the_guarantee():
-    """MATH.md §4: on the ball r = 6 mm with d = 1 mm the Theorem guarantees ρ(6, 1) = 0.634."""
+    """On the ball r = 6 mm with d = 1 mm the Theorem guarantees ρ(6, 1) = 0.634 (docs/theory.md#check-values)."""
     g = hj.default_geometry()
     spec = _maps.MapSpec(kind="ball", r=6.0, samples=40_000, errors_per_pose=3, worst_direction=True,
                          axes=("x", "azimuth"), bins=5)

@@ -1,4 +1,4 @@
-/* C reference of the fixed-Jacobian estimator (MATH.md eq. 2), for benchmarking hapjax.
+/* C reference of the fixed-Jacobian estimator (docs/theory.md#estimator), for benchmarking hapjax.
  *
  *   x_{k+1} = x_k + alpha * Jinv * (l_m - l(x_k)),   k = 0 .. ITERS-1,
  *   l(x) = (|p - q|, |p - c_2|, |p - c_3|, |q - c_4|, |q - c_5|, |q - c_6|),   x = (p, q).

@@ -1,4 +1,4 @@
-"""``hapjax reproduce``: the paper's Section 3 for a geometry (MATH.md §5-7).
+"""``hapjax reproduce``: the paper's Section 3 for a geometry (docs/theory.md#design-rules, docs/certified.md).
 
 Defaults come from :class:`hapjax.theory._reproduce.ReproduceSettings`.
 """

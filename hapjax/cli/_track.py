@@ -1,4 +1,4 @@
-"""``hapjax track``: real-time tracking simulation under each Jacobian policy (MATH.md §3, §5).
+"""``hapjax track``: real-time tracking simulation under each Jacobian policy (docs/theory.md#refresh).
 
 Defaults come from :class:`hapjax.theory._tracking.TrackSettings` and ``MotionSettings``.
 """

@@ -23,7 +23,7 @@ from ..design import _objectives as obj
 from ..design import _placement as pl
 from ..mechanisms._workspace import Workspace, nearest_nominal, sample_workspace
 
-#: The paper's design values (MATH.md §5): contraction target, error size d = 2 v T (mm),
+#: The paper's design values (docs/theory.md#design-rules): contraction target, error size d = 2 v T (mm),
 #: rod speed times sensor interval v T (mm).
 RHO_TARGET = 0.5
 ERROR_MM = 1.0
@@ -221,7 +221,7 @@ def place_nominals(
 
 
 def r_star_and_k(geometry, nominal=None, rho_target: float = RHO_TARGET, d: float = ERROR_MM, step_mm: float = STEP_MM):
-    """``(r* mm, K)`` of the Jacobian-refresh rule ``K = floor(r* / (v T))`` (MATH.md §5)."""
+    """``(r* mm, K)`` of the Jacobian-refresh rule ``K = floor(r* / (v T))`` (docs/theory.md#refresh)."""
     r = float(obj.r_star(geometry, rho_target, d, nominal))
     return r, int(math.floor(r / step_mm))
 

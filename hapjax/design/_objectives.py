@@ -1,4 +1,4 @@
-"""Differentiable design objectives over a set of workspace samples (MATH.md §4, §5, §7).
+"""Differentiable design objectives over a set of workspace samples (docs/design.md#objectives).
 
 Every objective is a function of ``(geometry, nominals (M, 6), x (n, 6))`` plus static
 settings, jit-able and differentiable in the geometry's leaves and in the nominals. A pose
@@ -114,7 +114,7 @@ def sigma_objective(geometry, nominals, x, smooth: Smooth = Smooth()) -> jax.Arr
 
 
 def unrolled_contraction(geometry, nominals, x, e0, iters: int = 4) -> jax.Array:
-    """``(n,)`` measured contraction ``ρ̂ = max_k |e_{k+1}| / |e_k|`` (MATH.md §7), with the
+    """``(n,)`` measured contraction ``ρ̂ = max_k |e_{k+1}| / |e_k|`` (docs/theory.md#measured-contraction), with the
     estimator ``x̂_{k+1} = x̂_k + J0^{-1} (l(x) - l(x̂_k))`` (α = 1, eq. 2) unrolled ``iters``
     times so that it differentiates; ``e0 (n, k, 6)`` are ``k`` initial errors per pose (mm,
     held fixed) and the worst over them is returned. Steps with ``|e_k|`` under the round-off
@@ -146,7 +146,7 @@ def rho_objective(geometry, nominals, x, e0, smooth: Smooth = Smooth(), iters: i
 
 def r_star(geometry, rho_target, d, nominal=None) -> jax.Array:
     """Guaranteed radius ``r*(ρ*, d)``: the largest ``r`` with ``γ(r) r + ε(r, d) <= ρ*``
-    (MATH.md §5), mm, ``(...)`` for ``(..., 6)`` nominals; 0 where even ``ε(0, d) > ρ*``.
+    (docs/theory.md#r-star), mm, ``(...)`` for ``(..., 6)`` nominals; 0 where even ``ε(0, d) > ρ*``.
 
     The root and its implicit-function gradient are those of :func:`hapjax.bounds.r_star`
     (at ``α = 1``); unlike it, an unattainable target gives 0 instead of an error, so that an

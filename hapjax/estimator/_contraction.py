@@ -1,4 +1,4 @@
-"""Measured contraction of the fixed-Jacobian estimator (MATH.md §7).
+"""Measured contraction of the fixed-Jacobian estimator (docs/theory.md#measured-contraction).
 
 For a true pose ``x`` and an initial estimate ``x̂_0 = x + e_0``, run ``N`` iterations and
 track ``|e_k| = |x̂_k - x|``. A per-step ratio ``ρ_k = |e_{k+1}| / |e_k|`` is *counted* only

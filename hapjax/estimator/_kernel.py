@@ -53,7 +53,7 @@ def soa_matvec(m: jax.Array, v: Sequence[jax.Array]) -> list[jax.Array]:
 
 
 def soa_step(lengths_soa: Callable, lm, x, jinv, alpha) -> tuple[jax.Array, jax.Array]:
-    """One estimator step ``x + α J0^-1 (l_m - l(x))`` (MATH.md eq. 2) on SoA arrays.
+    """One estimator step ``x + α J0^-1 (l_m - l(x))`` (docs/theory.md#estimator) on SoA arrays.
 
     ``lengths_soa`` maps ``(m, n)`` poses to a list of ``m`` actuator rows (the
     mechanism's inverse kinematics). Returns ``(x_next (m, n), max_i |l_m - l(x)|_i (n,))``:

@@ -135,7 +135,7 @@ def fk_fixed_jacobian(
     tol: Optional[float] = None,
     return_history: bool = False,
 ) -> Solution:
-    """The paper's estimator (its eq. 2; MATH.md §3): Newton-Raphson with a fixed Jacobian,
+    """The paper's estimator (its eq. 2; docs/theory.md#estimator): Newton-Raphson with a fixed Jacobian,
 
         x̂_{k+1} = x̂_k + α J_0^{-1} (l_m - l(x̂_k)),   J_0 = J(x_0) at the nominal pose x_0.
 

@@ -1,7 +1,7 @@
 """Workspace-wide convergence maps: sampling, per-sample metrics and sharded chunks.
 
 A **sample** is one (true pose, initial error) pair run for ``N`` iterations of the
-fixed-Jacobian estimator (MATH.md §3, §7). A map has ``poses × k`` samples, ``k`` =
+fixed-Jacobian estimator (docs/maps.md#samples). A map has ``poses × k`` samples, ``k`` =
 errors per pose (+1 for the worst linear direction). Sample ``s`` belongs to pose
 ``s // k``; everything about it is a function of ``(seed, s)`` alone:
 
@@ -236,7 +236,7 @@ def _box_poses(spec: MapSpec, g: Mechanism, key_data, pose, dtype) -> jax.Array:
 
 
 def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol, weights=None) -> _contraction.Contraction:
-    """The metrics of :func:`hapjax.estimator._contraction.contraction_soa` (MATH.md §7), same
+    """The metrics of :func:`hapjax.estimator._contraction.contraction_soa` (docs/theory.md#measured-contraction), same
     definitions and round-off floor, for one block ``(m, n)`` without re-blocking, at the
     cost of the raw estimator: the geometric mean accumulates the product of the counted
     ratios (rescaled by ``2^500`` when it gets small, counted in an integer) and takes one

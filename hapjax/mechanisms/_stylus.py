@@ -40,7 +40,7 @@ def lengths(base_points: jax.Array, stylus_length: jax.Array, x: jax.Array) -> j
 
 
 def jacobian(base_points: jax.Array, stylus_length: jax.Array, x: jax.Array) -> jax.Array:
-    """Closed-form ``J(x) = ∂l/∂x``, ``(..., 6, 6)``, dimensionless (MATH.md §1).
+    """Closed-form ``J(x) = ∂l/∂x``, ``(..., 6, 6)``, dimensionless (docs/stylus.md#jacobian).
 
     Rows are unit vectors: row 1 ``[u, -u]`` with ``u = (p - q)/|p - q|``; rows 2, 3
     ``[a_i, 0]`` with ``a_i = (p - c_i)/|p - c_i|``; rows 4-6 ``[0, b_i]`` likewise for ``q``.
@@ -441,7 +441,7 @@ def nominal_pose(geometry: Geometry) -> jax.Array:
 
 
 def pose_from_centre(centre, azimuth, elevation, stylus_length) -> jax.Array:
-    """End points from centre and direction (MATH.md §1).
+    """End points from centre and direction (docs/stylus.md#workspace-coordinates).
 
     ``w = (cos θ cos φ, cos θ sin φ, sin θ)``, ``p = m - (L/2) w``, ``q = m + (L/2) w``.
 

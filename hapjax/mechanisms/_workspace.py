@@ -1,4 +1,4 @@
-"""Workspaces and pose sampling from explicit keys (MATH.md §2, §7).
+"""Workspaces and pose sampling from explicit keys (docs/stylus.md#workspace-coordinates).
 
 A **workspace** is a box of stylus centres times ranges of azimuth and elevation. Random
 samples derive their randomness from ``fold_in(key, global_index)``, so sample ``i`` is the
@@ -66,7 +66,7 @@ class Workspace:
 
 
 def default_workspace() -> Workspace:
-    """MATH.md §2: centre within ±40 mm of (0, 0, 400) per axis, azimuth and elevation ±30°."""
+    """Centre within ±40 mm of (0, 0, 400) per axis, azimuth and elevation ±30° (docs/stylus.md#default-workspace)."""
     return Workspace()
 
 
