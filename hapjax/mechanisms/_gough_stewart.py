@@ -278,6 +278,15 @@ class GoughStewart(Mechanism):
     design_parameters: ClassVar[tuple] = ("base_points", "platform_points")
     has_closed_form: ClassVar[bool] = False
 
+    @property
+    def error_weights(self):
+        """``(1, 1, 1, ρ, ρ, ρ)``, ``ρ = max_i |a_i|`` mm per rad: a rotation error counts
+        as the displacement it causes at the platform's outermost joint, so that an error
+        of size ``d`` means about ``d`` mm at every joint whatever its direction."""
+        rho = jnp.max(jnp.sqrt(jnp.sum(jnp.asarray(self.platform_points) ** 2, axis=-1)))
+        one = jnp.ones((), rho.dtype)
+        return jnp.stack([one, one, one, rho, rho, rho])
+
     # --- operands --------------------------------------------------------------------------
     def _operands(self, x):
         """``(base, platform, x)`` in the dtype of ``x`` (integers take the geometry's)."""
@@ -331,7 +340,8 @@ class GoughStewart(Mechanism):
         """The box centred on the nominal's map coordinates with half-widths ±30 mm on each
         translation axis and ±10° on each rotation-vector component (about the nominal
         ``ω0``, in degrees; with ``ω0 = 0`` rotations up to ``10√3 ≈ 17.3°``)."""
-        c0 = np.asarray(self.coordinates(np.asarray(self.nominal, np.float64)), np.float64)
+        x0 = np.asarray(self.nominal, np.float64)
+        c0 = np.concatenate([x0[:3], np.rad2deg(x0[3:])])  # :meth:`coordinates`, in NumPy
         half = np.array([DEFAULT_HALF_WIDTH_MM] * 3 + [DEFAULT_HALF_WIDTH_DEG] * 3)
         return Box(tuple(c0 - half), tuple(c0 + half))
 
