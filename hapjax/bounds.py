@@ -2,7 +2,7 @@
 tighter numerical bounds (``docs/theory.md``, ``docs/certified.md``).
 
 Any mechanism (``docs/theory.md#generic-bounds``): ``sigma_e``, ``jacobian_error``,
-``error_matrix``, ``error_norm``, ``worst_linear_direction``, ``sigma_jinv``,
+``error_matrix``, ``error_norm``, ``error_weights``, ``worst_linear_direction``, ``sigma_jinv``,
 ``rho_theorem`` (``ρ = |1 - α| + α(δ + ε)`` from any valid constants), and from the
 mechanism's Lipschitz data (host-side floats): ``jacobian_lipschitz``, ``metric_lipschitz``,
 ``delta_lipschitz`` (a Lemma 1 for any mechanism), ``second_order_constant`` and
@@ -25,6 +25,7 @@ from .theory._bounds import epsilon_bound as epsilon_bound
 from .theory._bounds import epsilon_lipschitz as epsilon_lipschitz
 from .theory._bounds import error_matrix as error_matrix
 from .theory._bounds import error_norm as error_norm
+from .theory._bounds import error_weights as error_weights
 from .theory._bounds import gamma as gamma
 from .theory._bounds import has_lemma_constants as has_lemma_constants
 from .theory._bounds import initial_error as initial_error

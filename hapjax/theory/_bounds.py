@@ -215,6 +215,16 @@ def sigma_weighted_jinv(geometry, nominal=None) -> jax.Array:
 # --- the Theorem's terms for any mechanism (docs/theory.md#generic-bounds) -----------------
 
 
+@jax.jit
+def _sigma_w_jit(mechanism, nominal):
+    return sigma_weighted_jinv(mechanism, nominal)
+
+
+def _sigma_w(mechanism, nominal) -> float:
+    """``σ(W J_0^{-1})`` as a host float (one compiled call per mechanism type)."""
+    return float(_sigma_w_jit(mechanism, jnp.asarray(_nominal(mechanism, nominal))))
+
+
 def _radius(name, r) -> float:
     if not is_concrete(r):
         raise ValueError(f"{name} must be concrete (the Lipschitz bounds are host-side floats, not traced)")
@@ -292,7 +302,7 @@ def delta_lipschitz(mechanism, r, nominal=None) -> float:
     r = _radius("r", r)
     if r == 0.0:
         return 0.0
-    return float(sigma_weighted_jinv(mechanism, nominal)) * jacobian_lipschitz(mechanism, r, nominal, weighted=True) * r
+    return _sigma_w(mechanism, nominal) * jacobian_lipschitz(mechanism, r, nominal, weighted=True) * r
 
 
 def second_order_constant(mechanism, r, d, nominal=None) -> float:
@@ -327,7 +337,7 @@ def epsilon_lipschitz(mechanism, r, d, nominal=None) -> float:
     d = _radius("d", d)
     if d == 0.0:
         return 0.0
-    return float(sigma_weighted_jinv(mechanism, nominal)) * 0.5 * d * second_order_constant(mechanism, r, d, nominal)
+    return _sigma_w(mechanism, nominal) * 0.5 * d * second_order_constant(mechanism, r, d, nominal)
 
 
 def epsilon_bound(mechanism, r, d, nominal=None) -> float:
@@ -356,8 +366,13 @@ def r_star_lipschitz(mechanism, rho_target, d, *, tol: float = 1e-9, nominal=Non
     if not 0 < rho_target < 1:
         raise ValueError(f"rho_target must lie in (0, 1), got {rho_target!r}")
 
-    def rate(r):
-        return delta_lipschitz(mechanism, r, nominal) + epsilon_lipschitz(mechanism, r, d, nominal)
+    d = _radius("d", d)
+    sigma, lam = _sigma_w(mechanism, nominal), metric_lipschitz(mechanism, weighted=True)
+
+    def rate(r):  # delta_lipschitz + epsilon_lipschitz, with σ(W J_0^{-1}) and Λ_W computed once
+        H = jacobian_lipschitz(mechanism, r, nominal, weighted=True) if r > 0 else 0.0
+        second = lam * jacobian_lipschitz(mechanism, r + lam * d, nominal, weighted=True) if d > 0 else 0.0
+        return sigma * H * r + sigma * 0.5 * d * second
 
     floor = rate(0.0)
     if not floor <= rho_target:

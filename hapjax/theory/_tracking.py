@@ -1,13 +1,16 @@
-"""Real-time tracking simulation of the estimator (MATH.md §3, §5).
+"""Real-time tracking simulation of the estimator, for any mechanism
+(``docs/theory.md#estimator``, ``docs/theory.md#design-rules``).
 
-A batch of smooth random stylus trajectories with end-point speeds at most ``v`` is
+A batch of smooth random trajectories whose attachment points move at most ``v`` is
 sampled every ``T``; in each interval the estimator runs ``N`` iterations on the measured
-rod lengths (optionally noisy and quantised), seeded by the last estimate. Jacobian
-policies: the fixed nominal ``J_0``; ``J`` refreshed from the current estimate every ``K``
-intervals (the design rule's ``K``); full Newton (``J(x̂_k)`` every iteration).
+actuator coordinates (optionally noisy and quantised), seeded by the last estimate.
+Jacobian policies: the fixed nominal ``J_0``; ``J`` refreshed from the current estimate
+every ``K`` intervals (the design rule's ``K``); full Newton (``J(x̂_k)`` every iteration).
+The stylus moves its centre and direction; other mechanisms move in their chart.
 
-Layout: trajectories ``(steps + 1, n, 6)`` (time first, then the batch); the simulation is
-one ``lax.scan`` over intervals, broadcast over trajectories, with explicit keys.
+Layout: trajectories ``(steps + 1, n, dim)`` (time first, then the batch, then the chart);
+the simulation is one ``lax.scan`` over intervals, broadcast over trajectories, with
+explicit keys. Errors are measured in the mechanism's error norm (``error_weights``).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from ..theory import _bounds
 
 from ..theory import _numerical_bounds
 from ..estimator._contraction import roundoff_floor
+from ..mechanisms._base import check_mechanism
 from ..mechanisms._stylus import pose_from_centre, validate_geometry
 from ..mechanisms._workspace import theorem_distance
 from ..theory._reproduce import is_default_geometry
@@ -32,13 +36,15 @@ from ..theory._reproduce import is_default_geometry
 
 @dataclasses.dataclass(frozen=True)
 class MotionSettings:
-    """Random stylus motion (units mm, s, rad).
+    """Random motion (units mm, s, rad).
 
     Attributes:
-        v: greatest end-point speed, mm/s: ``|ṗ|, |q̇| <= |ṁ| + (L/2)|ω| <= v`` always.
+        v: greatest speed of the attachment points, mm/s (stylus: ``|ṗ|, |q̇| <= |ṁ| + (L/2)|ω|
+            <= v`` always; other mechanisms: ``distance(x_{j+1}, x_j) <= v T`` per interval).
         T: sampling interval, s.
-        amplitude: typical excursion of the centre from the nominal's, mm.
-        angle: typical excursion of the direction, rad.
+        amplitude: typical excursion from the nominal, mm (stylus: of the centre; others: of
+            each chart axis, in mm of the metric).
+        angle: typical excursion of the stylus's direction, rad (stylus only).
         speed: typical speed as a fraction of ``v`` before clipping.
     """
 
@@ -104,20 +110,69 @@ def _trajectories(key, nominal, n, steps, v, T, amplitude, angle, speed):
     return jnp.concatenate([jnp.broadcast_to(nominal, (1, n, 6)), xs])
 
 
-def random_trajectories(key, geometry, n: int, steps: int, motion: MotionSettings = MotionSettings()) -> jax.Array:
-    """Smooth random stylus trajectories starting at the nominal pose, ``(steps + 1, n, 6)`` mm.
+#: Rescalings of a chart step to the speed limit (the metric is not linear in the step; each
+#: pass multiplies the excess by about the relative curvature of one step).
+SPEED_PASSES = 4
 
-    Centre ``m`` and direction ``w`` follow damped oscillators about the nominal driven by
-    Ornstein-Uhlenbeck accelerations (smooth in time); the velocities are rescaled whenever
-    ``|ṁ| + (L/2)|ω| > v``, so both end points move at most ``v T`` per interval; ``w`` turns
-    by exact rotations, so ``|p - q| = L`` holds to round-off. Sample ``k`` of the motion
-    noise uses ``fold_in(key, k)``.
+
+@functools.partial(jax.jit, static_argnames=("n", "steps"))
+def _chart_trajectories(mechanism, key, nominal, n, steps, v, T, amplitude, speed):
+    dim = nominal.shape[-1]
+    dtype = nominal.dtype
+    # Chart units per mm of metric displacement along each axis at the nominal: the offsets
+    # y and velocities below are in mm, x = x0 + scale ⊙ y.
+    scale = _numerical_bounds.chart_scale(mechanism, nominal, 1.0)
+    wn = speed * v / amplitude
+    decay = jnp.exp(-wn * T)
+    kick = jnp.sqrt(1.0 - decay**2)
+    sig_a = 2.0 * wn * speed * v  # acceleration scale, mm/s^2
+    limit = v * T
+
+    def step(state, k):
+        y, vel, a, x = state
+        a = decay * a + kick * sig_a * jax.random.normal(jax.random.fold_in(key, k), (n, dim), dtype)
+        vel = vel + T * (a - wn**2 * y - 1.4 * wn * vel)
+        # Speed limit in the metric: the attachment points move at most vT per interval.
+        dx = scale * (T * vel)
+        c = jnp.ones((n,), dtype)
+        for _ in range(SPEED_PASSES):
+            dist = mechanism.distance(x + c[:, None] * dx, x)
+            c = c * jnp.minimum(1.0, limit / jnp.where(dist > 0, dist, 1.0))
+        vel = vel * c[:, None]
+        y = y + T * vel
+        x = x + c[:, None] * dx
+        return (y, vel, a, x), x
+
+    zeros = jnp.zeros((n, dim), dtype)
+    init = (zeros, zeros, zeros, jnp.broadcast_to(nominal, (n, dim)))
+    _, xs = jax.lax.scan(step, init, jnp.arange(steps, dtype=jnp.uint32))
+    return jnp.concatenate([jnp.broadcast_to(nominal, (1, n, dim)), xs])
+
+
+def random_trajectories(key, geometry, n: int, steps: int, motion: MotionSettings = MotionSettings()) -> jax.Array:
+    """Smooth random trajectories starting at the nominal pose, ``(steps + 1, n, dim)``.
+
+    Stylus (mm): centre ``m`` and direction ``w`` follow damped oscillators about the nominal
+    driven by Ornstein-Uhlenbeck accelerations (smooth in time); the velocities are rescaled
+    whenever ``|ṁ| + (L/2)|ω| > v``, so both end points move at most ``v T`` per interval;
+    ``w`` turns by exact rotations, so ``|p - q| = L`` holds to round-off.
+
+    Other mechanisms (chart units): the same oscillator for every chart axis, in mm of the
+    metric (axis ``i`` scaled by its :meth:`Mechanism.metric_scale` at the nominal, typical
+    excursion ``amplitude``), and each interval's chart step shrunk until the attachment
+    points move at most ``v T``: ``distance(x_{j+1}, x_j) <= v T`` (to round-off after
+    :data:`SPEED_PASSES` rescalings). ``motion.angle`` is unused.
+
+    Sample ``k`` of the motion noise uses ``fold_in(key, k)``.
     """
     if not isinstance(n, int) or n < 1 or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"n and steps must be positive integers, got {n!r}, {steps!r}")
     nominal = jnp.asarray(geometry.nominal)
     dt = nominal.dtype
     m = motion
+    if not _numerical_bounds.is_stylus(geometry):
+        return _chart_trajectories(geometry.astype(dt), key, nominal, n, steps,
+                                   *(jnp.asarray(a, dt) for a in (m.v, m.T, m.amplitude, m.speed)))
     return _trajectories(key, nominal, n, steps, *(jnp.asarray(a, dt) for a in (m.v, m.T, m.amplitude, m.angle, m.speed)))
 
 
@@ -129,13 +184,14 @@ class TrackingRun:
     """Per-interval results of :func:`simulate`, each ``(steps, n)`` (interval ``j`` = true pose ``x_{j+1}``).
 
     Attributes:
-        error: ``|x̂ - x|`` at the end of the interval, mm.
-        error_start: ``|x̂ - x|`` at its start (the previous estimate against the new pose), mm.
+        error: ``|x̂ - x|`` at the end of the interval, in the error norm (mm for the stylus).
+        error_start: ``|x̂ - x|`` at its start (the previous estimate against the new pose).
         ratio_max: largest per-step ``|e_{k+1}|/|e_k|`` counted while ``|e_k|`` is above the
             round-off floor and, with noise, ten times the measurement floor
-            ``σ(J_0^{-1}) √6 (3 σ_noise + q/2)`` (0 if none).
+            ``σ(W J_0^{-1}) √dim (3 σ_noise + q/2)`` (0 if none).
         counted: number of counted steps.
-        jump: largest ``max(|Δp̂|, |Δq̂|)`` of one iteration, mm (smoothness).
+        jump: largest metric displacement ``distance(x̂_{k+1}, x̂_k)`` of one iteration, mm
+            (stylus: ``max(|Δp̂|, |Δq̂|)``; smoothness).
         nominal_distance: Theorem distance of the true pose from the Jacobian's pose, mm
             (0 for Newton).
         finite: every iterate finite.
@@ -152,12 +208,14 @@ class TrackingRun:
 
 @functools.partial(jax.jit, static_argnames=("policy", "iters"))
 def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
-    n = traj.shape[1]
+    n, dim = traj.shape[1], traj.shape[2]
     dtype = traj.dtype
+    stylus = _numerical_bounds.is_stylus(geometry)
     jinv0 = jnp.linalg.inv(geometry.jacobian(geometry.nominal))
-    # Noisy lengths move the fixed point by up to about σ(J0^-1) |Δl|, |Δl| <= √6 (3 noise + q/2):
+    # Noisy lengths move the fixed point by up to about σ(W J0^-1) |Δl|, |Δl| <= √dim (3 noise + q/2):
     # ratios are counted only while the error is 10x above that, where they measure contraction.
-    noise_floor = 10.0 * jnp.linalg.norm(jinv0, 2) * math.sqrt(6.0) * (3.0 * noise + 0.5 * quantisation)
+    gain = jnp.linalg.norm(jinv0, 2) if stylus else _bounds.sigma_weighted_jinv(geometry)
+    noise_floor = 10.0 * gain * math.sqrt(float(dim)) * (3.0 * noise + 0.5 * quantisation)
 
     def measure(x, k):
         lm = geometry.lengths(x)
@@ -174,7 +232,7 @@ def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
             x_ref = jnp.where(due, x_hat, x_ref)
         lm = measure(x, j)
         floor = jnp.maximum(roundoff_floor(x.T), noise_floor)
-        e_start = jnp.linalg.norm(x_hat - x, axis=-1)
+        e_start = _bounds.error_norm(geometry, x_hat - x)
 
         def iteration(_, c):
             x_hat, e, rmax, count, jump, finite = c
@@ -183,22 +241,29 @@ def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
                 dx = jnp.linalg.solve(geometry.jacobian(x_hat), r[..., None])[..., 0]
             else:
                 dx = jnp.einsum("nij,nj->ni", jinv, r)
-            x_hat = x_hat + dx
-            e_next = jnp.linalg.norm(x_hat - x, axis=-1)
+            x_prev, x_hat = x_hat, x_hat + dx
+            e_next = _bounds.error_norm(geometry, x_hat - x)
             use = (e > floor) & jnp.isfinite(e_next)
             rmax = jnp.maximum(rmax, jnp.where(use, e_next / jnp.where(use, e, 1.0), 0.0))  # guarded ratio
             count = count + use.astype(jnp.int32)
-            jump = jnp.maximum(jump, jnp.maximum(jnp.linalg.norm(dx[:, :3], axis=-1), jnp.linalg.norm(dx[:, 3:], axis=-1)))
+            if stylus:
+                moved = jnp.maximum(jnp.linalg.norm(dx[:, :3], axis=-1), jnp.linalg.norm(dx[:, 3:], axis=-1))
+            else:
+                moved = geometry.distance(x_hat, x_prev)
+            jump = jnp.maximum(jump, moved)
             finite = finite & jnp.all(jnp.isfinite(x_hat), axis=-1)
             return x_hat, e_next, rmax, count, jump, finite
 
         zeros = jnp.zeros(n, dtype)
         x_hat, e, rmax, count, jump, finite = jax.lax.fori_loop(
             0, iters, iteration, (x_hat, e_start, zeros, jnp.zeros(n, jnp.int32), zeros, jnp.ones(n, bool)))
-        dist = jnp.zeros(n, dtype) if policy == "newton" else theorem_distance(x, x_ref)
+        if policy == "newton":
+            dist = jnp.zeros(n, dtype)
+        else:
+            dist = theorem_distance(x, x_ref) if stylus else geometry.distance(x, x_ref)
         return (x_hat, jinv, x_ref), (e, e_start, rmax, count, jump, dist, finite)
 
-    init = (traj[0], jnp.broadcast_to(jinv0, (n, 6, 6)), jnp.broadcast_to(geometry.nominal, (n, 6)))
+    init = (traj[0], jnp.broadcast_to(jinv0, (n, dim, dim)), jnp.broadcast_to(geometry.nominal, (n, dim)))
     steps = traj.shape[0] - 1
     _, out = jax.lax.scan(interval, init, (jnp.arange(1, steps + 1, dtype=jnp.int32), traj[1:]))
     return out
@@ -206,12 +271,13 @@ def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
 
 def simulate(geometry, trajectories, key, *, policy: str = "fixed", iters: int = 4, refresh: Optional[int] = None,
              noise: float = 0.0, quantisation: float = 0.0) -> TrackingRun:
-    """Run the estimator along ``trajectories (steps + 1, n, 6)`` and record every interval.
+    """Run the estimator along ``trajectories (steps + 1, n, dim)`` and record every interval.
 
-    The estimate starts at ``trajectories[0]`` (exact); in interval ``j`` the lengths of the
-    true pose ``x_j`` are measured (``+ noise · N(0, 1)`` mm, then rounded to multiples of
-    ``quantisation`` mm when positive) and ``iters`` iterations run from the last estimate:
-    ``x̂ <- x̂ + J^{-1}(l_m - l(x̂))`` (MATH.md eq. 2, ``α = 1``) with
+    Any mechanism. The estimate starts at ``trajectories[0]`` (exact); in interval ``j`` the
+    actuator coordinates of the true pose ``x_j`` are measured (``+ noise · N(0, 1)`` in
+    actuator units, then rounded to multiples of ``quantisation`` when positive) and ``iters``
+    iterations run from the last estimate: ``x̂ <- x̂ + J^{-1}(l_m - l(x̂))``
+    (``docs/theory.md#estimator``, ``α = 1``) with
 
     - ``policy="fixed"``: ``J = J(x_0)``, the geometry's nominal, throughout;
     - ``policy="refresh"``: ``J = J(x̂)`` re-taken from the current estimate at the start of
@@ -231,8 +297,9 @@ def simulate(geometry, trajectories, key, *, policy: str = "fixed", iters: int =
         if not (math.isfinite(val) and val >= 0):
             raise ValueError(f"{name} must be a non-negative length in mm, got {val!r}")
     traj = jnp.asarray(trajectories)
-    if traj.ndim != 3 or traj.shape[-1] != 6 or traj.shape[0] < 2:
-        raise ValueError(f"trajectories must have shape (steps + 1, n, 6) with steps >= 1, got {traj.shape}")
+    dim = int(np.shape(geometry.nominal)[-1])
+    if traj.ndim != 3 or traj.shape[-1] != dim or traj.shape[0] < 2:
+        raise ValueError(f"trajectories must have shape (steps + 1, n, {dim}) with steps >= 1, got {traj.shape}")
     g = geometry.astype(traj.dtype)
     out = _simulate(g, traj, key, policy, iters, jnp.asarray(refresh if policy == "refresh" else 1, jnp.int32),
                     jnp.asarray(noise, traj.dtype), jnp.asarray(quantisation, traj.dtype))
@@ -262,11 +329,11 @@ class StepResponse:
 
 def step_response(geometry, x_before, x_after, *, T: float, iters: int, intervals: int = 4,
                   policy: str = "fixed") -> StepResponse:
-    """The estimator's response to a jump of the true pose from ``x_before`` to ``x_after`` (6,).
+    """The estimator's response to a jump of the true pose from ``x_before`` to ``x_after`` ``(dim,)``.
 
     The estimate starts at ``x_before``; ``intervals`` sensor intervals of ``iters``
     iterations each run on the exact lengths of ``x_after`` (iteration ``k`` at time
-    ``k T / N``). The lag is fitted as ``|e(t)| ≈ |e_0| exp(-t/τ)``; MATH.md §4 predicts
+    ``k T / N``). The lag is fitted as ``|e(t)| ≈ |e_0| exp(-t/τ)``; ``docs/theory.md#time-constant`` predicts
     ``τ = -T/(N ln ρ)`` for a per-step rate ``ρ``.
     """
     x_before = jnp.asarray(x_before)
@@ -277,7 +344,7 @@ def step_response(geometry, x_before, x_after, *, T: float, iters: int, interval
         raise ValueError(f"step_response supports the policies 'fixed' and 'newton', got {policy!r}")
     traj = jnp.stack([x_before] + [x_after] * (intervals * iters))[:, None, :]
     run = simulate(geometry, traj, jax.random.key(0), policy=policy, iters=1)
-    errors = np.concatenate([[float(jnp.linalg.norm(x_after - x_before))], run.error[:, 0]])
+    errors = np.concatenate([[float(_bounds.error_norm(geometry, x_after - x_before))], run.error[:, 0]])
     times = np.arange(errors.size) * T / iters
     floor = float(roundoff_floor(x_after[:, None])[0])
     below = np.flatnonzero(errors <= floor)
@@ -351,65 +418,114 @@ def _summary(run: TrackingRun, rho_target: float) -> dict:
     }
 
 
-def track(geometry, settings: TrackSettings = TrackSettings()) -> dict:
-    """Simulate real-time tracking under each Jacobian policy and summarise (JSON-ready ``dict``).
+def _unattainable_note(fn, *args, **kwargs):
+    """``(value, None)``, or ``(None, note)`` where ``ρ*`` is unattainable (``ValueError``)."""
+    try:
+        return fn(*args, **kwargs), None
+    except ValueError as err:
+        return None, str(err)
 
-    Policies: ``fixed`` (the nominal ``J_0``), ``refresh K`` with the design rule's ``K`` from
-    the Lemmas and ``K_cert`` from the certified bound, and ``newton``. For each: tracking
-    error at the end of each interval (max, RMS), the largest per-step error ratio (counted
-    above the round-off floor) against ``ρ*``, the largest distance of the true pose from the
-    pose the Jacobian was taken at (against ``r*``), and the largest jump of the estimate in
-    one iteration (smoothness). Step responses (a jump of ``d = 2vT``) with the Jacobian
-    taken ``0``, ``r*`` and ``r*_cert`` from the true pose, and with Newton: fitted lag
-    against ``τ`` from the measured per-step rate and the guaranteed ``τ(ρ*)``.
-    """
-    geometry = validate_geometry(geometry)
-    s, mo = settings, settings.motion
-    d = float(_bounds.initial_error(mo.v, mo.T))
-    r_star = float(_bounds.r_star(geometry, s.rho_target, d))
-    K = int(_bounds.refresh_intervals(r_star, mo.v, mo.T))
-    r_cert = _numerical_bounds.r_star_certified(geometry, s.rho_target, d, budget=s.cert_budget, tol=0.01)
-    K_cert = int(_bounds.refresh_intervals(r_cert, mo.v, mo.T))
-    key = jax.random.key(s.seed)
-    traj = random_trajectories(jax.random.fold_in(key, 0), geometry, s.trajectories, s.steps, mo)
-    k_noise = jax.random.fold_in(key, 1)
-    policies = {}
-    for name, policy, refresh, r_rule in (
-        ("fixed nominal", "fixed", None, None),
-        (f"refresh K={K} (Lemmas)", "refresh", max(K, 1), r_star),
-        (f"refresh K_cert={K_cert} (certified)", "refresh", max(K_cert, 1), r_cert),
-        ("full Newton", "newton", None, None),
-    ):
-        run = simulate(geometry, traj, k_noise, policy=policy, iters=s.iters, refresh=refresh,
-                       noise=s.noise, quantisation=s.quantisation)
-        policies[name] = {"policy": policy, "K": refresh, "r_rule_mm": r_rule, **_summary(run, s.rho_target)}
 
+def _step_cases_stylus(geometry, d, r_star, r_cert):
     nominal = np.asarray(geometry.nominal, np.float64)
     L = float(geometry.stylus_length)
     m0, w0 = 0.5 * (nominal[:3] + nominal[3:]), (nominal[3:] - nominal[:3]) / L
     side = np.cross(w0, [0.0, 0.0, 1.0]) if abs(w0[2]) < 0.9 else np.cross(w0, [1.0, 0.0, 0.0])
     side /= np.linalg.norm(side)
     up = np.cross(side, w0)
-    tau_star = float(_bounds.time_constant(s.rho_target, mo.T, s.iters))
-    steps = []
     for label, offset, policy in (("J at the true pose", 0.0, "fixed"), ("J at r* from it", r_star, "fixed"),
                                   ("J at r*_cert from it", r_cert, "fixed"), ("full Newton", 0.0, "newton")):
         # True pose after the jump: both end points `offset` from the nominal; before: centre d/√2 lower.
         x_after = np.asarray(pose_from_centre(m0 + offset * side, np.arctan2(w0[1], w0[0]), np.arcsin(w0[2]), L))
         x_before = x_after - np.concatenate([up, up]) * d / math.sqrt(2.0)
+        yield label, offset, policy, x_after, x_before
+
+
+def _step_cases_chart(geometry, d, r_cert):
+    """The generic step responses: the true pose at metric distance ``offset`` from the
+    nominal along the chart diagonal, the estimate ``d`` away (error norm) along the same ray."""
+    nominal = jnp.asarray(geometry.nominal)
+    dim = nominal.shape[-1]
+    ray = jnp.ones((dim,), nominal.dtype)
+    unit = ray / _bounds.error_norm(geometry, ray)
+    cases = [("J at the true pose", 0.0, "fixed")]
+    if r_cert is not None:
+        cases.append(("J at r*_cert from it", r_cert, "fixed"))
+    cases.append(("full Newton", 0.0, "newton"))
+    for label, offset, policy in cases:
+        x_after = nominal if offset == 0 else geometry.on_sphere(nominal, ray, offset)
+        yield label, offset, policy, np.asarray(x_after), np.asarray(x_after - d * unit)
+
+
+def track(geometry, settings: TrackSettings = TrackSettings()) -> dict:
+    """Simulate real-time tracking under each Jacobian policy and summarise (JSON-ready ``dict``).
+
+    Any mechanism. Policies: ``fixed`` (the nominal ``J_0``), ``refresh K`` with the design
+    rule's ``K`` from the Lemmas (mechanisms with Lemma constants only) and ``K_cert`` from the
+    certified bound (where ``ρ*`` is attainable), and ``newton``. For each: tracking error at
+    the end of each interval (max, RMS), the largest per-step error ratio (counted above the
+    round-off floor) against ``ρ*``, the largest distance of the true pose from the pose the
+    Jacobian was taken at (against ``r*``), and the largest jump of the estimate in one
+    iteration (smoothness). Step responses (a jump of ``d = 2vT``) with the Jacobian taken
+    ``0``, ``r*`` (Lemmas) and ``r*_cert`` from the true pose, and with Newton: fitted lag
+    against ``τ`` from the measured per-step rate and the guaranteed ``τ(ρ*)``.
+
+    The result's ``r_star_mm`` and ``K_intervals`` are the Lemmas' rule (``None`` without
+    Lemma constants); ``r_star_certified_mm``/``K_certified`` the certified rule and
+    ``r_star_lipschitz_mm`` the generic closed-form rule (``None`` with a ``*_note`` where
+    ``ρ*`` is unattainable).
+    """
+    stylus = _numerical_bounds.is_stylus(geometry)
+    geometry = validate_geometry(geometry) if stylus else check_mechanism(geometry)
+    lemmas = _bounds.has_lemma_constants(geometry)
+    s, mo = settings, settings.motion
+    d = float(_bounds.initial_error(mo.v, mo.T))
+    notes = {}
+    r_star = K = None
+    if lemmas:
+        r_star = float(_bounds.r_star(geometry, s.rho_target, d))
+        K = int(_bounds.refresh_intervals(r_star, mo.v, mo.T))
+    r_cert, notes["r_star_certified_note"] = _unattainable_note(
+        _numerical_bounds.r_star_certified, geometry, s.rho_target, d, budget=s.cert_budget, tol=0.01)
+    K_cert = None if r_cert is None else int(_bounds.refresh_intervals(r_cert, mo.v, mo.T))
+    r_lip, notes["r_star_lipschitz_note"] = _unattainable_note(_bounds.r_star_lipschitz, geometry, s.rho_target, d)
+    key = jax.random.key(s.seed)
+    traj = random_trajectories(jax.random.fold_in(key, 0), geometry, s.trajectories, s.steps, mo)
+    k_noise = jax.random.fold_in(key, 1)
+    policies = {}
+    rules = [("fixed nominal", "fixed", None, None)]
+    if lemmas:
+        rules.append((f"refresh K={K} (Lemmas)", "refresh", max(K, 1), r_star))
+    if r_cert is not None:
+        rules.append((f"refresh K_cert={K_cert} (certified)", "refresh", max(K_cert, 1), r_cert))
+    rules.append(("full Newton", "newton", None, None))
+    for name, policy, refresh, r_rule in rules:
+        run = simulate(geometry, traj, k_noise, policy=policy, iters=s.iters, refresh=refresh,
+                       noise=s.noise, quantisation=s.quantisation)
+        policies[name] = {"policy": policy, "K": refresh, "r_rule_mm": r_rule, **_summary(run, s.rho_target)}
+
+    tau_star = float(_bounds.time_constant(s.rho_target, mo.T, s.iters))
+    cases = _step_cases_stylus(geometry, d, r_star, r_cert) if stylus else _step_cases_chart(geometry, d, r_cert)
+    steps = []
+    for label, offset, policy, x_after, x_before in cases:
         sr = step_response(geometry, jnp.asarray(x_before), jnp.asarray(x_after), T=mo.T, iters=s.iters, policy=policy)
         steps.append({"case": label, "offset_mm": offset, "tau_fit_s": sr.tau_fit, "tau_rate_s": sr.tau_rate,
                       "rho_geo": sr.rho_geo, "iterations_counted": sr.counted,
                       "tau_guaranteed_s": tau_star if policy == "fixed" else None})
+    distance = theorem_distance(traj, geometry.nominal) if stylus else geometry.distance(traj, geometry.nominal)
     return {
+        "mechanism": _bounds.mechanism_name(geometry),
+        "has_lemma_constants": lemmas,
         "geometry_is_default": is_default_geometry(geometry),
         "v_mm_per_s": mo.v, "T_s": mo.T, "d_mm": d, "vT_mm": mo.v * mo.T, "iters": s.iters,
         "trajectories": s.trajectories, "duration_s": s.duration, "intervals": s.steps,
         "noise_mm": s.noise, "quantisation_mm": s.quantisation, "seed": s.seed,
         "motion": dataclasses.asdict(mo),
         "rho_target": s.rho_target, "r_star_mm": r_star, "K_intervals": K,
-        "r_star_certified_mm": r_cert, "K_certified": K_cert, "tau_guaranteed_s": tau_star,
-        "trajectory_distance_max_mm": float(jnp.max(theorem_distance(traj, geometry.nominal))),
+        "r_star_certified_mm": r_cert, "K_certified": K_cert, "r_star_lipschitz_mm": r_lip,
+        **{k: v for k, v in notes.items() if v is not None},
+        "tau_guaranteed_s": tau_star,
+        "trajectory_distance_max_mm": float(jnp.max(distance)),
         "policies": policies,
         "step_response": steps,
     }
@@ -426,8 +542,8 @@ def format_table(result: dict) -> str:
         f"{result['trajectories']} trajectories x {result['intervals']} intervals (T = {result['T_s'] * 1e3:g} ms, "
         f"end-point speed <= {result['v_mm_per_s']:g} mm/s), N = {result['iters']} iterations per interval, "
         f"noise {result['noise_mm']:g} mm, quantisation {result['quantisation_mm']:g} mm",
-        f"rule: rho* = {result['rho_target']:g}, r* = {result['r_star_mm']:.4g} mm (K = {result['K_intervals']}), "
-        f"r*_cert = {result['r_star_certified_mm']:.4g} mm (K_cert = {result['K_certified']}); trajectories reach "
+        f"rule: rho* = {result['rho_target']:g}, r* = {f(result['r_star_mm'], 0, 4)} mm (K = {result['K_intervals']}), "
+        f"r*_cert = {f(result['r_star_certified_mm'], 0, 4)} mm (K_cert = {result['K_certified']}); trajectories reach "
         f"{result['trajectory_distance_max_mm']:.3g} mm from the nominal",
         "",
         f"{'policy':<34}{'err max':>10}{'err rms':>10}{'ratio max':>10}{'>rho*':>7}{'J dist':>10}{'jump max':>10}",
