@@ -125,7 +125,8 @@ def test_measured_contraction_runs_and_is_below_one_near_nominal(mech):
     x = jnp.broadcast_to(mech.nominal, (16, mech.n))
     e = jax.random.normal(jax.random.key(8), x.shape)
     w = _w(mech)
-    e = 0.5 * e / jnp.linalg.norm(e * w, axis=-1, keepdims=True) / w
+    e = e / w
+    e = 0.5 * e / jnp.linalg.norm(e * w, axis=-1, keepdims=True)  # |w ⊙ e| = 0.5
     c = hj.measure_contraction(mech, x, e, iters=4)
     np.testing.assert_allclose(c.e0, 0.5, rtol=1e-12)
     assert np.all(np.asarray(c.rho_max) < 0.5)
