@@ -298,11 +298,12 @@ class Delta(Mechanism):
     def default_workspace(self) -> Box:
         """The box of ``±WORKSPACE_HALF_WIDTH_MM`` (40 mm) on each axis about the nominal.
 
-        For :func:`default_delta` (the box ``[-40, 40]² x [-240, -160]`` mm): on an 11³ grid
-        of it (tests check it) every point is reachable, ``cond J ≤ 1.84`` (1.40 at the
-        nominal), the motor angles span -30.0° to 53.3°, and every arm keeps
-        ``|∂g/∂θ| / (2 l_a l_f) ≥ 0.555`` (the forearm at least 33.7° off the line of its
-        upper arm, the singular configuration). Beyond the grid, :meth:`jacobian_lipschitz`
+        For :func:`default_delta` (the box ``[-40, 40]² x [-240, -160]`` mm): on an 8³ grid
+        of it, corners included (tests check it), every point is reachable, ``cond J ≤ 1.84``
+        (1.40 at the nominal), the motor angles span -30.0° to 53.3°, the elbows stay at
+        least 165 mm from the z axis, and every arm keeps ``|∂g/∂θ| / (2 l_a l_f) ≥ 0.555``
+        (the forearm at least 33.7° off the line of its upper arm, the singular
+        configuration). Beyond the grid, :meth:`jacobian_lipschitz`
         is finite on the ball of radius ``40 √3`` mm about the nominal, which contains the
         box: its interval argument proves every point of the box reachable with no arm
         singular.
@@ -494,8 +495,8 @@ def default_delta() -> Delta:
     Check values: ``θ(x0) = 0.286670 rad`` (16.425°) on every arm; singular values of
     ``J(x0)`` 0.012651 (vertical) and 0.009031 (twice, horizontal) rad/mm, so
     ``cond J(x0) = 1.401`` and ``σ(J(x0)^-1) = 110.73`` mm/rad;
-    :meth:`Delta.jacobian_lipschitz` at the nominal gives ``H = 9.43e-5`` rad/mm² for
-    radius 1 mm and ``1.17e-4`` for 6 mm.
+    :meth:`Delta.jacobian_lipschitz` at the nominal gives ``H = 9.426e-5`` rad/mm² for
+    radius 1 mm and ``1.1685e-4`` for 6 mm.
     """
     return Delta(
         base_radius=jnp.asarray(np.float64(100.0)),
