@@ -274,6 +274,8 @@ class OutputFolder:
         """
         path = check_path_text(path, what)
         outputs = list(outputs)
+        if os.path.isdir(path):  # refuse before creating anything (checked again under the lock)
+            cls._check(path, command, outputs, overwrite, fingerprint, what, keep_previous)
         created = make_folder(path, what)
         fd = cls._lock(path, what)
         try:

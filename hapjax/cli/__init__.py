@@ -36,7 +36,19 @@ def _configure_xla() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
 
 
+_PARSERS: dict = {}
+
+
 def build_parser() -> Parser:
+    """The parser of every subcommand in :data:`SUBCOMMANDS` (built once per set)."""
+    key = tuple(SUBCOMMANDS.items())
+    if key not in _PARSERS:
+        _PARSERS.clear()
+        _PARSERS[key] = _build_parser()
+    return _PARSERS[key]
+
+
+def _build_parser() -> Parser:
     parser = Parser(
         prog="hapjax",
         description=(

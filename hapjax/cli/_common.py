@@ -207,45 +207,29 @@ def load_geometry(path):
         raise ValueError(f"--geometry {path}: {one_line(err)}") from None
 
 
-#: Optional keys of a nominal-pose file besides ``nominal_poses_mm``.
-NOMINAL_KEYS = ("count", "comment")
-
-
 def load_nominals(path, geometry):
-    """The ``(M, n)`` nominal poses in ``path`` (``--nominals``), checked against ``geometry``
-    (``n`` its pose size, 6 for the stylus).
+    """The ``(M, n)`` nominal poses in ``path`` (``--nominals``), checked against ``geometry``.
 
-    Accepted: a plain list ``[[n numbers], ...]`` or ``{"nominal_poses_mm": [...]}`` with the
-    optional keys :data:`NOMINAL_KEYS` (``count``: the number of poses, checked).
+    The file is read strictly here (:func:`read_json`), then interpreted by
+    :func:`hapjax.mechanisms._io.load_nominals` (a plain list ``[[n numbers], ...]`` or
+    ``{"nominal_poses_mm": [...], ...}``); the optional ``count`` and ``mechanism`` must
+    agree with the poses and the geometry.
     """
-    from .._strict import check_keys, number_array
-    from ..maps import _maps
+    from ..mechanisms._io import load_nominals as interpret
 
     data = read_json(path, "--nominals")
-    name = f"--nominals {path}"
-    n = geometry.n
     try:
-        if isinstance(data, dict):
-            check_keys(name, data, ["nominal_poses_mm"], NOMINAL_KEYS)
-            poses = data["nominal_poses_mm"]
-        elif isinstance(data, list):
-            poses = data
-        else:
-            raise ValueError(f"{name} must hold a list of poses or {{\"nominal_poses_mm\": [[{n} numbers], ...]}}, "
-                             f"got a JSON {type(data).__name__}")
-        arr = number_array("nominal_poses_mm", poses)
-        if arr.ndim != 2 or arr.shape[1] != n or arr.shape[0] < 1:
-            raise ValueError(f"nominal_poses_mm must have shape (M, {n}) with M >= 1, got {arr.shape}")
-        if isinstance(data, dict) and "count" in data:
-            c = data["count"]
-            if isinstance(c, bool) or not isinstance(c, int) or c != arr.shape[0]:
-                raise ValueError(f"count is {c!r} but the file holds {arr.shape[0]} poses")
-        if isinstance(data, dict) and not isinstance(data.get("comment", ""), str):
-            raise ValueError("comment must be a string")
-        return _maps.validate_nominals(geometry, arr)
+        arr = interpret(path, geometry)
     except ValueError as err:
-        text = one_line(err)
-        raise ValueError(text if text.startswith(name) else f"{name}: {text}") from None
+        raise ValueError(f"--nominals: {one_line(err)}") from None
+    if isinstance(data, dict):
+        c, mech = data.get("count", arr.shape[0]), data.get("mechanism", geometry.name)
+        if isinstance(c, bool) or not isinstance(c, int) or c != arr.shape[0]:
+            raise ValueError(f"--nominals {path}: count is {c!r} but the file holds {arr.shape[0]} poses")
+        if mech != geometry.name:
+            raise ValueError(f"--nominals {path}: the poses are for the {mech!r} mechanism, the geometry is a "
+                             f"{geometry.name}")
+    return arr
 
 
 # ---------------------------------------------------------------------------- outputs

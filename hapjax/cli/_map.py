@@ -10,6 +10,7 @@ count; each array's meaning and unit in ``summary.json`` under ``"map_npz_arrays
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 
@@ -34,12 +35,17 @@ def _outputs():
     return _run.OUTPUTS
 
 
+@functools.lru_cache(maxsize=1)
+def _default_workspace():
+    from ..mechanisms._io import default_geometry
+
+    return default_geometry().default_workspace()
+
+
 def _add_workspace_arguments(p: argparse.ArgumentParser, spec) -> None:
     """The workspace options: the ball, or the stylus's box (default: the mechanism's
     default workspace about its nominal pose)."""
-    from ..mechanisms._io import default_geometry
-
-    ws = default_geometry().default_workspace()
+    ws = _default_workspace()
     about = "for the default geometry"
     p.add_argument("--workspace", choices=("default", "ball"), default="ball" if spec.kind == "ball" else "default",
                    help="default: the mechanism's box of map coordinates about its nominal (stylus: centres times "
@@ -136,12 +142,12 @@ def _maybe_distributed() -> None:
 
 def _inputs(args):
     """Geometry, nominals, spec and whether the geometry is the reconstructed default."""
-    from ..maps import _maps
-    from ..mechanisms._io import default_geometry, geometry_to_dict
+    from ..maps import _maps, _run
+    from ..mechanisms._io import geometry_to_dict
     from ._common import load_geometry, load_nominals
 
     g = load_geometry(args.geometry)
-    is_default = geometry_to_dict(g) == geometry_to_dict(default_geometry(g.name))
+    is_default = geometry_to_dict(g) == _run._default_dict(g.name)
     nominals = None if args.nominals is None else load_nominals(args.nominals, g)
     kind, ws = _workspace(args, g)
     spec = _maps.MapSpec(
@@ -170,6 +176,11 @@ def _rounding_note(spec) -> str | None:
     return f"--samples {spec.samples:,} runs {spec.n_samples:,} ({how})"
 
 
+def _g(v, spec: str = ".4g") -> str:
+    """A summary figure (``None``: infinite or undefined)."""
+    return "undefined" if v is None else format(v, spec)
+
+
 def _arguments(args) -> dict:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if not k.startswith("_")}
 
@@ -179,7 +190,7 @@ def run(args) -> int:
 
     _check_run_options(args)
     g, nominals, spec, is_default = _inputs(args)
-    prob = _maps.make_problem(spec, g, nominals)  # every check, nothing compiled
+    prob = _run.plan_map(spec, g, nominals)  # every check, nothing compiled
     spec = prob.spec
     note = _rounding_note(spec)
     if args.dry_run:
@@ -206,7 +217,7 @@ def run(args) -> int:
     if not s:  # not the process that writes
         return 0
     print(f"hapjax map: {s['samples']:,} samples over {s['cells']} cells in {s['wall_s']:.1f} s "
-          f"({s['samples_per_s']:.3g} samples/s); rho_max {s['rho_max']:.4g}, median <= "
-          f"{s['rho_median']:.4g}, p99 <= {s['rho_p99']:.4g}, divergent {s['divergent_fraction']:.3%}; "
+          f"({_g(s['samples_per_s'], '.3g')} samples/s); rho_max {_g(s['rho_max'])}, median <= "
+          f"{_g(s['rho_median'])}, p99 <= {_g(s['rho_p99'])}, divergent {_g(s['divergent_fraction'], '.3%')}; "
           f"wrote {args.out}")
     return 0

@@ -184,5 +184,7 @@ def load(directory: str, *, expected: dict | None = None) -> Checkpoint | None:
         if a.dtype != dt or a.ndim != 2 or (expected is not None and a.shape != tuple(expected[k])):
             want = f" {tuple(expected[k])}" if expected is not None else ""
             raise Damaged(f"{bad} (array {k} is {a.dtype} {a.shape}, expected {np.dtype(dt)}{want}): {remedy}")
+    if np.isnan(arrays["fmax"]).any() or (arrays["hist"] < 0).any() or (arrays["isum"][:, 0] < 0).any():
+        raise Damaged(f"{bad} (its aggregates hold NaN maxima or negative counts, which no map produces): {remedy}")
     return Checkpoint({k: arrays[k] for k in AGGREGATES}, ints["next_pose"], ints["n_poses"], ints["per_pose"],
                       meta["fingerprint"])

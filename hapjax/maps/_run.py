@@ -281,6 +281,18 @@ def _prepare(spec, geometry, nominals, fp, chunk_size, block_samples, devices, i
     return run
 
 
+def _decide(save_now: bool, stop: bool) -> tuple[bool, bool]:
+    """Whether to checkpoint and whether to stop after this chunk. Under
+    ``jax.distributed`` process 0 decides for all (merging is a collective, so every
+    process must checkpoint, and stop, after the same chunk)."""
+    if jax.process_count() == 1:
+        return save_now, stop
+    from jax.experimental import multihost_utils
+
+    flags = np.asarray(multihost_utils.broadcast_one_to_all(np.array([save_now, stop], np.int32)))
+    return bool(flags[0]), bool(flags[1])
+
+
 def _progress_fn(progress, total: int, done: int) -> tuple[Callable[[int], None], Callable[[], None]]:
     if callable(progress):
         return (lambda n: progress(n, total)), (lambda: None)
@@ -372,12 +384,39 @@ def _existing(out, fp, expected, n_poses, k, overwrite):
     return None, ckpt
 
 
+_PLANS: dict = {}
+
+
+def _default_dict(name: str) -> dict:
+    key = ("default", name)
+    if key not in _PLANS:
+        _PLANS[key] = geometry_to_dict(default_geometry(name))
+    return _PLANS[key]
+
+
 def _plan(spec, geometry, nominals):
+    """``(problem, nominals, fingerprint, aggregate shapes)``: every check of the inputs,
+    nothing compiled; remembered for the last few settings (the command line plans a map
+    once to check it and once to run it)."""
+    gdict = geometry_to_dict(geometry)
+    key = _checkpoint.fingerprint({"spec": spec.to_dict(), "geometry": gdict,
+                                   "nominals": None if nominals is None else np.asarray(nominals, np.float64).tolist()})
+    if key in _PLANS:
+        return _PLANS[key]
     prob = _maps.make_problem(spec, geometry, nominals)  # validates everything, compiles nothing big
     nominals = None if nominals is None else prob.nominals
-    fp = map_fingerprint(prob.spec, geometry, nominals)
+    fp = _checkpoint.fingerprint(settings(prob.spec, geometry, nominals))
     expected = {n: a.shape for n, a in _aggregate.empty(prob.cells, prob.nominals.shape[0]).items()}
-    return prob, nominals, fp, expected
+    _PLANS[key] = plan = (prob, nominals, fp, expected)
+    while len(_PLANS) > 16:
+        _PLANS.pop(next(iter(_PLANS)))
+    return plan
+
+
+def plan_map(spec: _maps.MapSpec, geometry, nominals=None):
+    """The checked problem of a map (:func:`hapjax.maps._maps.make_problem`), ``ValueError``
+    for bad inputs; nothing is compiled."""
+    return _plan(spec, geometry, nominals)[0]
 
 
 def inspect_folder(out_dir, spec: _maps.MapSpec, geometry, nominals=None, *, overwrite: bool = False) -> str:
@@ -445,7 +484,7 @@ def run_map_to(
     prob, nominals, fp, expected = _plan(spec, geometry, nominals)
     spec = prob.spec  # its workspace resolved for the mechanism
     k, n_poses = spec.per_pose, spec.n_poses
-    is_default = geometry_to_dict(geometry) == geometry_to_dict(default_geometry(geometry.name))
+    is_default = geometry_to_dict(geometry) == _default_dict(geometry.name)
     lead = jax.process_index() == 0
 
     folder = None
@@ -487,20 +526,22 @@ def _compute(folder, out, spec, geometry, nominals, prob, fp, ckpt, lead, is_def
                 run = _prepare(spec, geometry, nominals, fp, chunk_size, block_samples, devices, merged)
                 compile_s, chunk_poses = run.compile_s, run.chunk_poses
                 t0 = last = time.perf_counter()
-                while first < n_poses and not caught:
+                stop = False
+                while first < n_poses and not stop:
                     run.run_chunk(first)
                     run.block_until_ready()
                     first = min(first + chunk_poses, n_poses)
                     update(first * k)
                     now = time.perf_counter()
-                    if now - last >= checkpoint_every and first < n_poses:
+                    save_now, stop = _decide(now - last >= checkpoint_every and first < n_poses, bool(caught))
+                    if save_now and not stop:
                         save(first, run.merged())
                         last = now
                 merged = run.merged()
-                if caught and first < n_poses:
+                if stop and first < n_poses:
                     if first > next_pose:
                         save(first, merged)
-                    raise MapInterrupted(caught[0], first * k, total, out)
+                    raise MapInterrupted(caught[0] if caught else signal.SIGINT, first * k, total, out)
         finally:
             close()
     wall = time.perf_counter() - t0
