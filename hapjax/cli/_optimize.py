@@ -133,6 +133,8 @@ def _plan(args) -> dict:
     check_range("--steps", args.steps, 0, MAX_STEPS)
     check_range("--seed", args.seed, 0, 2**63 - 1)
     geometry = load_geometry(args.geometry)
+    if geometry.name != "stylus":
+        raise ValueError(f"hapjax optimize works on the stylus; --geometry {args.geometry} is a {geometry.name}")
     workspace = hj.default_workspace()
     cls = pl.PlacementSettings if args.target == "nominals" else go.GeometrySettings
     if args.smooth == "lse":
@@ -267,7 +269,8 @@ def _run_nominals(args, folder, jax, hj, plan) -> int:
         print(f"smallest M with held-out worst rho <= {de.RHO_TARGET}: {out['count_search']['smallest']}")
     out["run_time_s"] = time.perf_counter() - t0
     noms = np.asarray(placement.nominals, np.float64)
-    folder.write_json("nominals.json", {"nominal_poses_mm": noms.tolist(), "count": int(noms.shape[0])})
+    folder.write_json("nominals.json", {"nominal_poses_mm": noms.tolist(), "count": int(noms.shape[0]),
+                                        "mechanism": geometry.name})
     folder.write_json("result.json", _to_json(out))
     folder.write_json("history.json", _to_json(placement.history))
     if not args.no_plot:
