@@ -178,8 +178,8 @@ class Delta(Mechanism):
 
     # --- inverse kinematics ----------------------------------------------------------------
     def _arm_rows(self, i, X, Y, Z, dims):
-        """Arm ``i`` at world poses given as rows: ``(θ, cos θ, sin θ, d, σ)``, ``d`` the
-        arm-frame vector elbow - end (3-tuple), ``σ = sign(B)``."""
+        """Arm ``i`` at world poses given as rows: ``(θ, cos θ, sin θ, d)``, ``d`` the
+        arm-frame vector elbow - end (3-tuple), on the elbow-out root."""
         R_b, R_e, l_a, l_f = dims
         px, py, pz = _to_arm(i, X, Y, Z)
         u = px - (R_b - R_e)
@@ -195,7 +195,7 @@ class Delta(Mechanism):
         theta = jnp.arctan2(sin_n, cos_n)
         cos_t, sin_t = cos_n / rho2, sin_n / rho2
         d = (l_a * cos_t - u, -py, w - l_a * sin_t)
-        return theta, cos_t, sin_t, d, sigma
+        return theta, cos_t, sin_t, d
 
     def _theta_rows(self, X, Y, Z):
         dtype = _float_dtype(X, Y, Z)
@@ -228,7 +228,7 @@ class Delta(Mechanism):
         l_a = dims[2]
         rows = []
         for i in range(3):
-            _, c, s, d, _ = self._arm_rows(i, x[..., 0], x[..., 1], x[..., 2], dims)
+            _, c, s, d = self._arm_rows(i, x[..., 0], x[..., 1], x[..., 2], dims)
             dg = -l_a * (s * d[0] + c * d[2])  # d · e'
             rows.append(jnp.stack([v / dg for v in _from_arm(i, *d)], axis=-1))
         return jnp.stack(rows, axis=-2)
@@ -303,10 +303,9 @@ class Delta(Mechanism):
         (1.40 at the nominal), the motor angles span -30.0° to 53.3°, the elbows stay at
         least 165 mm from the z axis, and every arm keeps ``|∂g/∂θ| / (2 l_a l_f) ≥ 0.555``
         (the forearm at least 33.7° off the line of its upper arm, the singular
-        configuration). Beyond the grid, :meth:`jacobian_lipschitz`
-        is finite on the ball of radius ``40 √3`` mm about the nominal, which contains the
-        box: its interval argument proves every point of the box reachable with no arm
-        singular.
+        configuration). Beyond the grid, :meth:`jacobian_lipschitz` is finite on the ball of
+        radius ``40 √3`` mm about the nominal, which contains the box: its interval argument
+        proves every point of the box reachable with no arm singular.
         """
         x0 = np.asarray(self.nominal, np.float64)
         h = WORKSPACE_HALF_WIDTH_MM
