@@ -21,6 +21,13 @@ V, T = 2000.0, 0.25e-3  # the paper's rod speed (mm/s) and sensor interval (s)
 sample_ball = jax.jit(hj.sample_ball, static_argnums=3)
 measure = jax.jit(hj.measure_contraction, static_argnames="iters")
 SAMPLED = dict(samples=4096, starts=64, steps=200)  # one compilation of the ascent (shared with reproduce)
+#: Float64 figures of the default geometry's sampled and certified bounds, recorded before the
+#: bounds went through the mechanism protocol: the stylus keeps its own paths, and these values.
+STYLUS_FIGURES = {
+    "delta_sampled_6": 0.13433785088048877,  # delta_sampled(r = 6, key 0, SAMPLED)
+    "rho_certified_6": 0.2697120585578905,  # rho_certified(r = 6, d = 1, budget 16384)
+    "r_star_certified_8192": 11.857079134567657,  # r_star_certified(0.5, 1, budget 8192, tol 0.1)
+}
 
 
 def test_check_values(geometry):
@@ -126,6 +133,8 @@ def test_measured_ratios_below_bounds(geometry, r):
     assert int(jnp.min(c.counted)) > 0
     rho_a = float(bounds.rho(geometry, r, d))
     rho_c = nb.rho_certified(geometry, r, d, budget=16384)
+    if r == 6.0:
+        assert rho_c == pytest.approx(STYLUS_FIGURES["rho_certified_6"], rel=1e-12)
     assert rho_c <= rho_a
     assert float(jnp.max(c.rho_max)) <= rho_c
     assert float(jnp.max(c.rho_max)) <= rho_a
@@ -136,6 +145,7 @@ def test_bound_ordering(geometry):
     """δ_num <= δ_cert <= δ, and δ_cert strictly below the analytic δ."""
     r = 6.0
     num = float(nb.delta_sampled(geometry, r, jax.random.key(0), **SAMPLED))
+    assert num == pytest.approx(STYLUS_FIGURES["delta_sampled_6"], rel=1e-12)
     cert = nb.delta_certified(geometry, r, budget=32768)
     assert num <= cert.value < float(bounds.delta(geometry, r))
     # The sampled supremum beats an independent random sample of the ball.
@@ -196,6 +206,7 @@ def test_certified_design_rule(geometry):
     d = 1.0
     r_a = float(bounds.r_star(geometry, 0.5, d))
     r_c = nb.r_star_certified(geometry, 0.5, d, budget=8192, tol=0.1)
+    assert r_c == pytest.approx(STYLUS_FIGURES["r_star_certified_8192"], rel=1e-12)
     assert r_c >= r_a
     assert nb.rho_certified(geometry, r_c, d, budget=8192) <= 0.5
 
@@ -242,3 +253,30 @@ def test_certified_bound_compiles_once_per_batch_shape(geometry):
     for r in (3.0, 7.5):  # other radii reuse the same two batch shapes
         nb.delta_certified(geometry, r, budget=20000)
     assert nb._cell_bounds._cache_size() == size
+
+
+def test_stylus_lipschitz_data(geometry):
+    """The stylus's data for the generic bounds (docs/stylus.md#lipschitz): its chart box holds
+    the ball, its cell radius is exact, H dominates sampled Jacobian differences (off the
+    constraint too), and the generic terms dominate what they bound, though Lemmas 1 and 2 are
+    sharper."""
+    r = 6.0
+    nom = np.asarray(geometry.nominal)
+    lo, hi = geometry.chart_box(nom, r)
+    x = np.asarray(sample_ball(jax.random.key(2), geometry.nominal, r, 512))
+    assert np.all((lo <= x) & (x <= hi))
+    a = np.array([[1.0, 2.0, 2.0, 3.0, 0.0, 4.0]])
+    assert float(geometry.cell_metric_radius(np.zeros(6), a)[0]) == pytest.approx(5.0)
+    y = x + np.asarray(jax.random.normal(jax.random.key(3), x.shape, jnp.float64))  # off the constraint
+    both = np.maximum(np.asarray(hj.theorem_distance(x, nom)), np.asarray(hj.theorem_distance(y, nom)))
+    ratio = (np.linalg.norm(np.asarray(geometry.jacobian(x) - geometry.jacobian(y)), ord=2, axis=(-2, -1))
+             / np.asarray(hj.theorem_distance(x, y)))
+    for R in (6.0, 12.0):
+        assert np.all(ratio[both <= R] <= geometry.jacobian_lipschitz(nom, R))
+    assert geometry.jacobian_lipschitz(nom, 80.0) == math.inf  # 2R >= L
+    assert geometry.metric_lipschitz() == 1.0
+    assert bounds.delta_lipschitz(geometry, r) >= float(bounds.delta(geometry, r))
+    assert bounds.epsilon_lipschitz(geometry, r, 1.0) >= float(bounds.epsilon(geometry, r, 1.0))
+    assert bounds.epsilon_bound(geometry, r, 1.0) == float(bounds.epsilon(geometry, r, 1.0))
+    assert float(jnp.max(bounds.sigma_e(geometry, x))) <= bounds.delta_lipschitz(geometry, r)
+    assert bounds.r_star_lipschitz(geometry, 0.5, 1.0) <= float(bounds.r_star(geometry, 0.5, 1.0))

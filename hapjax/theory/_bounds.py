@@ -161,20 +161,27 @@ def jacobian_error(geometry, x, nominal=None) -> jax.Array:
 
 def error_weights(mechanism):
     """The error norm's weights ``w`` (``Mechanism.error_weights``, mm per chart unit) as a
-    float64 ``(n,)`` array, or ``None`` for the Euclidean chart norm
-    (``docs/theory.md#error-norm``)."""
+    float64 ``(n,)`` NumPy array, or ``None`` for the Euclidean chart norm
+    (``docs/theory.md#error-norm``). Host-side (concrete mechanisms)."""
     w = getattr(mechanism, "error_weights", None)
     return None if w is None else np.asarray(w, np.float64)
+
+
+def _weights(mechanism, dtype):
+    """``error_weights`` as a ``dtype`` array (traceable: the weights may be computed from the
+    mechanism's leaves), or ``None``."""
+    w = getattr(mechanism, "error_weights", None)
+    return None if w is None else jnp.asarray(w, dtype)
 
 
 def error_matrix(geometry, x, nominal=None) -> jax.Array:
     """``W E(x) W^{-1}``, ``(..., n, n)``: the Jacobian error in the error norm ``|W e|``
     (``W = diag(error_weights)``; ``E(x)`` itself when the mechanism declares none)."""
     E = jacobian_error(geometry, x, nominal)
-    w = error_weights(geometry)
+    w = _weights(geometry, E.dtype)
     if w is None:
         return E
-    return E * jnp.asarray(w[:, None] / w[None, :], E.dtype)
+    return E * (w[:, None] / w[None, :])
 
 
 def sigma_e(geometry, x, nominal=None) -> jax.Array:
@@ -191,25 +198,24 @@ def worst_linear_direction(geometry, x, d=1.0, nominal=None) -> jax.Array:
     ``v`` of ``W E W^{-1}``, mapped back as ``W^{-1} v`` (so ``|W e| = d``)."""
     _, _, vt = jnp.linalg.svd(error_matrix(geometry, x, nominal))
     v = d * vt[..., 0, :]
-    w = error_weights(geometry)
-    return v if w is None else v / jnp.asarray(w, v.dtype)
+    w = _weights(geometry, v.dtype)
+    return v if w is None else v / w
 
 
 def error_norm(geometry, e) -> jax.Array:
     """``|W e|``, ``(...)``: the error norm of chart vectors ``e (..., n)``."""
     e = jnp.asarray(e)
-    w = error_weights(geometry)
-    return jnp.linalg.norm(e if w is None else e * jnp.asarray(w, e.dtype), axis=-1)
+    w = _weights(geometry, e.dtype)
+    return jnp.linalg.norm(e if w is None else e * w, axis=-1)
 
 
 def sigma_weighted_jinv(geometry, nominal=None) -> jax.Array:
     """``σ(W J_0^{-1})``: the factor of the generic bounds in the error norm (``σ(J_0^{-1})``
     without ``error_weights``)."""
-    w = error_weights(geometry)
-    if w is None:
+    if getattr(geometry, "error_weights", None) is None:
         return sigma_jinv(geometry, nominal)
     jinv = jnp.linalg.inv(geometry.jacobian(_nominal(geometry, nominal)))
-    return jnp.linalg.svd(jinv * jnp.asarray(w[:, None], jinv.dtype), compute_uv=False)[..., 0]
+    return jnp.linalg.svd(jinv * _weights(geometry, jinv.dtype)[:, None], compute_uv=False)[..., 0]
 
 
 # --- the Theorem's terms for any mechanism (docs/theory.md#generic-bounds) -----------------

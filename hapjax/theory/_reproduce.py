@@ -56,8 +56,8 @@ def _directions(mechanism, key, d, n: int):
     dim = mechanism.nominal.shape[-1]
     z = jax.random.normal(key, (n, dim), mechanism.nominal.dtype)
     e = d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)
-    w = _bounds.error_weights(mechanism)
-    return e if w is None else e / jnp.asarray(w, e.dtype)
+    w = _bounds._weights(mechanism, e.dtype)
+    return e if w is None else e / w
 
 
 @dataclasses.dataclass(frozen=True)
