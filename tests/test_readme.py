@@ -10,10 +10,16 @@ README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
 
 
 def test_quick_example_runs(capsys):
-    code = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)[0]
-    exec(compile(code, "README.md", "exec"), {})
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    ns = {}
+    exec(compile(blocks[0], "README.md", "exec"), ns)
     out = capsys.readouterr().out
     assert "'OK'" in out and "0.634" in out
+    for code in blocks[1:]:  # the later blocks continue the first one's session
+        exec(compile(code, "README.md", "exec"), ns)
+    assert ns["s"].x.shape == (1000, 6) and ns["exact"].x.shape == (1000, 3)
+    assert int((ns["exact"].status == 0).sum()) == 1000  # the closed form is exact everywhere
+    assert int((ns["s"].status == 0).sum()) >= 990  # 8 fixed-Jacobian steps from 0.87 mm off
 
 
 def test_readme_command_lines_parse():
