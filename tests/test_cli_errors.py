@@ -394,8 +394,8 @@ def test_help_shows_every_default_from_the_settings(capsys):
                                           next(a for a in sub["optimize"]._actions if a.dest == "target").choices.items()]:
         fmt = p._get_formatter()
         for action in p._actions:
-            if action.option_strings and action.help not in (None, "==SUPPRESS==") and action.default not in (
-                    None, False, "==SUPPRESS=="):
+            if (action.option_strings and action.help not in (None, "==SUPPRESS==") and action.default is not None
+                    and action.default is not False and action.default != "==SUPPRESS=="):
                 assert "default" in fmt._get_help_string(action), (name, action.dest)
     text = sub["map"].format_help()
     assert "--samples 3 runs 4" in " ".join(text.split())
