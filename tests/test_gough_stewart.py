@@ -38,18 +38,20 @@ NEWTON_N = 256
 
 def _batched(f):
     """``f(g, x, ...)`` compiled, for up to ``N`` poses ``x``: padded to ``N`` rows (with
-    copies of the first) and trimmed back."""
+    copies of the first) and trimmed back, in NumPy (no eager JAX operations to compile)."""
     jf = jax.jit(f)
 
+    def pad(a):
+        a = np.asarray(a)
+        return np.concatenate([a, np.repeat(a[:1], N - len(a), 0)])
+
     def call(g, x, *rest):
-        x = jnp.asarray(x)
+        x = np.asarray(x)
         single = x.ndim == 1
-        x = jnp.atleast_2d(x)
-        n = x.shape[0]
+        x = np.atleast_2d(x)
+        n = len(x)
         assert n <= N
-        pad = jnp.concatenate([x, jnp.broadcast_to(x[:1], (N - n, 6))])
-        rest = [jnp.concatenate([r, jnp.broadcast_to(r[:1], (N - n,) + r.shape[1:])]) for r in map(jnp.asarray, rest)]
-        out = jf(g, pad, *rest)[:n]
+        out = np.asarray(jf(g, pad(x), *(pad(r) for r in rest)))[:n]
         return out[0] if single else out
 
     return call
@@ -80,20 +82,32 @@ def _newton(g, q, x, iters=30, max_step=np.inf):
     max-norm) from starts ``x`` ``(n, 6)``, in blocks of ``NEWTON_N``; ``(x, max residual)``."""
     x = np.asarray(x)
     dtype = x.dtype
-    q = jnp.broadcast_to(jnp.asarray(q, dtype), x.shape)
+    q = np.broadcast_to(np.asarray(q, dtype), x.shape)
     n = len(x)
     pad = (-n) % NEWTON_N
     x = np.concatenate([x, np.repeat(x[:1], pad, 0)])
-    q = jnp.concatenate([q, jnp.broadcast_to(q[:1], (pad, 6))])
-    outs = [_newton_block(g, q[i:i + NEWTON_N], jnp.asarray(x[i:i + NEWTON_N]), iters, jnp.asarray(max_step, dtype))
+    q = np.concatenate([q, np.repeat(q[:1], pad, 0)])
+    outs = [_newton_block(g, q[i:i + NEWTON_N], x[i:i + NEWTON_N], iters, np.asarray(max_step, dtype))
             for i in range(0, len(x), NEWTON_N)]
     return np.concatenate([np.asarray(o[0]) for o in outs])[:n], np.concatenate([np.asarray(o[1]) for o in outs])[:n]
+
+
+def _fixed_jacobian(g, x, q, jinv):
+    """The estimator ``x <- x + J0^-1 (q - q(x))``, 60 steps, ``J0^-1 r`` row by row."""
+
+    def body(_, x):
+        return x + jnp.sum(jinv * (q - g.lengths(x))[..., None, :], axis=-1)
+
+    return jax.lax.fori_loop(0, 60, body, x)
+
+
+_estimate = _batched(_fixed_jacobian)
 
 
 def workspace_poses(g, n, seed=0):
     box = g.default_workspace()
     c = np.random.default_rng(seed).uniform(box.lo, box.hi, (n, 6))
-    return np.array(g.poses_from_coordinates(c))
+    return np.concatenate([c[:, :3], np.deg2rad(c[:, 3:])], axis=1)  # poses_from_coordinates, in NumPy
 
 
 def special_poses(g):
@@ -132,8 +146,8 @@ def test_default_check_values(default):
     assert np.linalg.cond(J0) == pytest.approx(280.03, abs=5e-3)
     assert np.linalg.norm(np.linalg.inv(J0), 2) == pytest.approx(1.2318, abs=1e-4)
     assert np.linalg.cond(J0 * np.array([1, 1, 1, 1 / 150, 1 / 150, 1 / 150])) == pytest.approx(2.68, abs=5e-3)
-    assert default.jacobian_lipschitz(x0, 1.0) == pytest.approx(5.058, abs=1e-3)
-    assert default.jacobian_lipschitz(x0, 6.0) == pytest.approx(5.160, abs=1e-3)
+    assert default.jacobian_lipschitz(x0, 1.0) == pytest.approx(5.036, abs=1e-3)
+    assert default.jacobian_lipschitz(x0, 6.0) == pytest.approx(5.137, abs=1e-3)
     box = default.default_workspace()
     assert isinstance(box, Box)
     assert box.lower == (-30.0, -30.0, 270.0, -10.0, -10.0, -10.0)
@@ -193,13 +207,12 @@ def test_rotation_is_the_matrix_exponential(default):
 # optimisation uses it), and forward-mode derivatives of the closed-form Jacobian.
 @jax.jit
 def _scalar_grads(g, x, c):
-    def f(g, x):
-        return jnp.sum(c * g.lengths(x)) + 1e-3 * jnp.sum(g.attachment_points(x) ** 2)
-
-    return jax.grad(f, argnums=(0, 1))(g, x)
+    return jax.grad(lambda g, x: jnp.sum(c * g.lengths(x)), argnums=(0, 1))(g, x)
 
 
-_scalar = _batched(lambda g, x, c: jnp.sum(c * g.lengths(x), axis=-1) + 1e-3 * jnp.sum(g.attachment_points(x) ** 2, axis=(-2, -1)))
+def _scalar(g, x, c):
+    """``Σ_j c_j q_j(x)`` per pose, from the shared compiled lengths."""
+    return np.sum(c * _lengths(g, x), axis=-1)
 _jacobian_jvp = jax.jit(lambda g, x, dg, dx: jax.jvp(lambda g, x: g.jacobian(x), (g, x), (dg, dx))[1])
 
 
@@ -246,13 +259,13 @@ def test_closed_form_jacobian_matches_autodiff(which, request):
 
 
 def test_lengths_soa_rows_match_lengths_and_leg_norms(default):
-    x = np.concatenate([workspace_poses(default, N - 11, seed=5), special_poses(default)])
-    rows = _soa(default, jnp.asarray(x.T))
-    assert len(rows) == 6 and rows[0].shape == (N,)
-    q = np.asarray(_lengths(default, x))
+    x = np.concatenate([workspace_poses(default, 1000 - 11, seed=5), special_poses(default)])
+    rows = _soa(default, jnp.asarray(x.T))  # the batch size of the batch-independence test
+    assert len(rows) == 6 and rows[0].shape == (1000,)
+    q = np.concatenate([_lengths(default, x[i:i + N]) for i in range(0, 1000, N)])
     np.testing.assert_allclose(np.stack(rows, -1), q, rtol=1e-15, atol=0)
-    p = np.asarray(_attach(default, x))
-    np.testing.assert_allclose(q, np.linalg.norm(p - np.asarray(default.base_points), axis=-1), rtol=1e-14)
+    p = np.asarray(_attach(default, x[-N:]))
+    np.testing.assert_allclose(q[-N:], np.linalg.norm(p - np.asarray(default.base_points), axis=-1), rtol=1e-14)
 
 
 def test_jit_and_vmap_match_python_loops(default, dietmaier):
@@ -264,13 +277,9 @@ def test_jit_and_vmap_match_python_loops(default, dietmaier):
     xs = np.stack([np.asarray(g.nominal) + rng.normal(size=6) * 0.01 for g in geoms])
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *geoms)
     batched = jax.jit(jax.vmap(lambda g, x: (g.lengths(x), g.jacobian(x))))(stacked, jnp.asarray(xs))
-    one = jax.jit(lambda g, x: (g.lengths(x), g.jacobian(x)))
-    for i, (g, x) in enumerate(zip(geoms, xs)):
-        q, J = one(g, jnp.asarray(x))
-        np.testing.assert_allclose(batched[0][i], q, rtol=1e-14, atol=1e-14)
-        np.testing.assert_allclose(batched[1][i], J, rtol=1e-14, atol=1e-14)
-        # and the padded batch of the shared helpers
-        np.testing.assert_allclose(_jacobian(g, x), J, rtol=1e-14, atol=1e-14)
+    for i, (g, x) in enumerate(zip(geoms, xs)):  # one sample per call
+        np.testing.assert_allclose(batched[0][i], _lengths(g, x), rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(batched[1][i], _jacobian(g, x), rtol=1e-14, atol=1e-14)
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
@@ -332,15 +341,8 @@ def test_newton_inverts_the_lengths_over_the_default_workspace(default):
 def test_fixed_jacobian_estimator_converges_over_the_default_workspace(default):
     x_true = workspace_poses(default, N, seed=12)
     q = _lengths(default, x_true)
-    jinv = jnp.linalg.inv(jnp.asarray(default.nominal_jacobians(default.nominal)))
-
-    def estimate(g, x, q):
-        def body(_, x):
-            return x + jnp.sum(jinv * (q - g.lengths(x))[..., None, :], axis=-1)  # J0^-1 r, row by row
-
-        return jax.lax.fori_loop(0, 60, body, x)
-
-    x = _batched(estimate)(default, np.repeat(np.asarray(default.nominal)[None], N, 0), q)
+    jinv = np.linalg.inv(default.nominal_jacobians(default.nominal))
+    x = _estimate(default, np.repeat(np.asarray(default.nominal)[None], N, 0), q, np.repeat(jinv[None], N, 0))
     np.testing.assert_allclose(x, x_true, rtol=0, atol=1e-9)
 
 
@@ -378,59 +380,72 @@ def test_on_sphere_is_at_metric_distance_r(which, r, request):
 # --- the Lipschitz bound ------------------------------------------------------------------------------
 
 
-def _ratio(g, x, y):
-    dj = g.jacobian(x) - g.jacobian(y)
-    return jnp.linalg.norm(dj, ord=2, axis=(-2, -1)) / g.distance(x, y)
-
-
-_ratio_b = _batched(_ratio)
-
-
-def _retract(g, x0, x, r):
-    """Scale ``x`` towards ``x0`` to metric radius ``r`` (twice, as the metric is not exactly
-    linear along a chart ray); callers keep only points that end inside."""
-    for _ in range(2):
-        d = g.distance(x, x0)
-        x = x0 + (x - x0) * jnp.minimum(1.0, r / jnp.maximum(d, 1e-300))[..., None]
-    return x
+def _ratio_b(g, x, y):
+    """``‖J(x) - J(y)‖₂ / distance(x, y)`` for up to ``N`` pairs, from the shared compiled
+    Jacobian and distance, with NumPy's SVD."""
+    dj = np.asarray(_jacobian(g, x)) - np.asarray(_jacobian(g, y))
+    return np.linalg.norm(dj, ord=2, axis=(-2, -1)) / np.asarray(_distance(g, x, y))
 
 
 ASCENT_STARTS = 16
 
 
+def _sigma_max(m, iters=12):
+    """Largest singular value of ``(..., 6, 6)`` by power iteration on ``mᵀm`` (a lower
+    estimate; exact SVD is used wherever a value is asserted)."""
+    mtm = jnp.sum(m[..., :, :, None] * m[..., :, None, :], axis=-3)
+
+    def step(_, v):
+        v = jnp.sum(mtm * v[..., None, :], axis=-1)
+        return v / jnp.sqrt(jnp.sum(v * v, axis=-1, keepdims=True))
+
+    v = jax.lax.fori_loop(0, iters, step, jnp.ones(m.shape[:-2] + (6,), m.dtype))
+    return jnp.sqrt(jnp.sqrt(jnp.sum(jnp.sum(mtm * v[..., None, :], axis=-1) ** 2, axis=-1)))
+
+
+def _max_norm(d):
+    return jnp.sqrt(jnp.max(jnp.sum(d * d, axis=-1), axis=-1))
+
+
 @functools.partial(jax.jit, static_argnames=("steps",))
 def _ascend(g, x0, r, x, y, steps=80):
     """Gradient ascent of ``log(‖J(x) - J(y)‖₂ / distance(x, y))`` over both poses (12 chart
-    coordinates scaled to the ball, central differences), each step accepted only when it
-    improves the ratio and keeps both poses in the ball; the step adapts (×1.5 / ×0.5)."""
+    coordinates scaled to the ball, central differences). Each step evaluates, in one batch,
+    the trial point and its 24 probes; the trial is accepted when it improves the ratio with
+    both poses in the ball (then the step grows ×1.5 and the next trial follows the trial's
+    own gradient), else the step halves from the last accepted point along its gradient."""
     a_max = jnp.max(jnp.sqrt(jnp.sum(g.platform_points**2, axis=-1)))
     sc = r * jnp.concatenate([jnp.ones(3, x0.dtype), jnp.ones(3, x0.dtype) / a_max])
-    z = jnp.concatenate([(x - x0) / sc, (y - x0) / sc], axis=-1)
     eye = jnp.eye(12, dtype=x0.dtype)
-    probe = jnp.concatenate([eye, -eye])
-    h = 1e-6
+    offsets = jnp.concatenate([jnp.zeros((1, 12), x0.dtype), 1e-6 * eye, -1e-6 * eye])  # (25, 12)
+    p0 = g.attachment_points(x0)
 
-    def poses(z):
-        return _retract(g, x0, x0 + sc * z[..., :6], r), _retract(g, x0, x0 + sc * z[..., 6:], r)
-
-    def objective(z):
-        xx, yy = poses(z)
-        return jnp.log(_ratio(g, xx, yy))
+    def evaluate(z):
+        """Log ratio at ``z``, its unit ascent direction, and whether ``z`` is in the ball."""
+        zz = z[:, None, :] + offsets[None]
+        xx, yy = x0 + sc * zz[..., :6], x0 + sc * zz[..., 6:]
+        px, py = g.attachment_points(xx), g.attachment_points(yy)
+        f = jnp.log(_sigma_max(g.jacobian(xx) - g.jacobian(yy)) / _max_norm(px - py))
+        grad = (f[:, 1:13] - f[:, 13:]) / 2e-6
+        unit = grad / jnp.maximum(jnp.sqrt(jnp.sum(grad * grad, axis=-1, keepdims=True)), 1e-300)
+        inside = (_max_norm(px[:, 0] - p0) <= r) & (_max_norm(py[:, 0] - p0) <= r)
+        return f[:, 0], unit, inside
 
     def body(_, carry):
-        z, f, step = carry
-        fz = objective(z[:, None, :] + h * probe[None])
-        grad = (fz[:, :12] - fz[:, 12:]) / (2 * h)
-        xx, yy = poses(z + step[:, None] * grad / jnp.maximum(jnp.linalg.norm(grad, axis=-1, keepdims=True), 1e-300))
-        inside = (g.distance(xx, x0) <= r) & (g.distance(yy, x0) <= r)
-        fc = jnp.log(_ratio(g, xx, yy))
-        better = inside & jnp.isfinite(fc) & (fc > f)
-        cand = jnp.concatenate([(xx - x0) / sc, (yy - x0) / sc], axis=-1)
-        return (jnp.where(better[:, None], cand, z), jnp.where(better, fc, f), jnp.where(better, 1.5 * step, 0.5 * step))
+        z_best, f_best, u_best, z_try, step = carry
+        f, u, inside = evaluate(z_try)
+        better = inside & jnp.isfinite(f) & (f > f_best)
+        z_best = jnp.where(better[:, None], z_try, z_best)
+        f_best = jnp.where(better, f, f_best)
+        u_best = jnp.where(better[:, None], u, u_best)
+        step = jnp.where(better, 1.5 * step, 0.5 * step)
+        return z_best, f_best, u_best, z_best + step[:, None] * u_best, step
 
-    z, _, _ = jax.lax.fori_loop(0, steps, body, (z, jnp.log(_ratio(g, x, y)), jnp.full(z.shape[:1], 0.1, x0.dtype)))
-    xx, yy = x0 + sc * z[:, :6], x0 + sc * z[:, 6:]
-    return _ratio(g, xx, yy), xx, yy
+    # The first pass evaluates the starts themselves (always accepted: they are in the ball).
+    z = jnp.concatenate([(x - x0) / sc, (y - x0) / sc], axis=-1)
+    start = (z, jnp.full(z.shape[:1], -jnp.inf, x0.dtype), jnp.zeros_like(z), z, jnp.full(z.shape[:1], 0.1 / 1.5, x0.dtype))
+    z, _, _, _, _ = jax.lax.fori_loop(0, steps, body, start)
+    return x0 + sc * z[:, :6], x0 + sc * z[:, 6:]
 
 
 def _ball_pairs(g, r, blocks, seed):
@@ -462,11 +477,11 @@ def test_lipschitz_bound_holds_on_sampled_and_ascended_pairs(which, r, request):
                                   for i in range(0, len(x), N))
     sampled = np.concatenate([np.asarray(_ratio_b(g, x[i:i + N], y[i:i + N])) for i in range(0, len(x), N)])
     best = np.argsort(-sampled)[:ASCENT_STARTS]
-    ratios, xa, ya = _ascend(g, g.nominal, r, jnp.asarray(x[best]), jnp.asarray(y[best]))
-    ratios = np.asarray(ratios)
+    xa, ya = _ascend(g, g.nominal, r, jnp.asarray(x[best]), jnp.asarray(y[best]))
+    ratios = np.asarray(_ratio_b(g, xa, ya))
     assert np.all(np.asarray(_distance(g, xa, x0[:ASCENT_STARTS])) <= r)
     assert np.all(np.asarray(_distance(g, ya, x0[:ASCENT_STARTS])) <= r)
-    assert np.all(ratios >= sampled[best] * (1 - 1e-12))  # the ascent only improves
+    assert np.all(ratios >= sampled[best] * (1 - 1e-6))  # the ascent only improves (to power-iteration accuracy)
     found = float(ratios.max())
     assert sampled.max() <= H and found <= H, (found, H)
     # The bound is rigorous, not tight: on these designs it is within a factor 5 of the search.
@@ -474,7 +489,7 @@ def test_lipschitz_bound_holds_on_sampled_and_ascended_pairs(which, r, request):
 
 
 def test_lipschitz_bound_requirements(default, dietmaier):
-    legs = float(jnp.min(default.lengths(default.nominal)))
+    legs = float(np.min(_lengths(default, default.nominal)))
     with pytest.raises(ValueError, match="shortest leg"):
         default.jacobian_lipschitz(default.nominal, legs)
     with pytest.raises(ValueError, match="sin"):
@@ -493,13 +508,13 @@ def test_lipschitz_bound_requirements(default, dietmaier):
 def test_rotation_spread_is_a_lower_bound(which, request):
     a = np.asarray(request.getfixturevalue(which).platform_points)
     rho = gs.rotation_spread(a)
-    n = np.random.default_rng(18).normal(size=(200_000, 3))
+    n = np.random.default_rng(18).normal(size=(100_000, 3))
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
     i, j = np.triu_indices(6, 1)
     v = a[i] - a[j]
     proj = n @ v.T
     sampled = np.sqrt(np.maximum(np.sum(v * v, -1)[None] - proj**2, 0)).max(1).min()
-    assert 0.98 * sampled <= rho <= sampled
+    assert 0.995 * sampled <= rho <= sampled
     collinear = np.outer(np.arange(6.0), [1.0, 2.0, 2.0])
     assert gs.rotation_spread(collinear) == 0.0
 
@@ -609,8 +624,9 @@ def test_validate_names_what_is_wrong(default):
         _with(default, platform_points=collinear).validate()
     # Traced geometries are not checked (their values are unknown there).
     bad = _with(default, platform_points=nan)
-    out = jax.jit(lambda g: g.validate().lengths(g.nominal))(bad)
+    out = jax.jit(lambda g: g.validate().platform_points)(bad)
     assert not np.all(np.isfinite(out))
+    assert not np.all(np.isfinite(_lengths(bad, bad.nominal)))  # NaN in, NaN out
 
 
 # --- float32 -----------------------------------------------------------------------------------------------
@@ -620,19 +636,23 @@ def test_float32(default):
     g32 = default.astype(jnp.float32)
     assert all(a.dtype == jnp.float32 for a in jax.tree_util.tree_leaves(g32))
     assert g32.validate() is g32
-    x = workspace_poses(default, N, seed=19)
+    x = workspace_poses(default, 1000, seed=19)
     x32 = jnp.asarray(x, jnp.float32)
-    q32 = _lengths(g32, x32)
-    assert q32.dtype == jnp.float32
-    np.testing.assert_allclose(q32, _lengths(default, x), rtol=2e-6)
-    J32 = _jacobian(g32, x32)
+    q32 = np.stack(_soa(g32, x32.T), -1)
+    assert q32.dtype == np.float32
+    np.testing.assert_allclose(q32, np.stack(_soa(default, jnp.asarray(x.T)), -1), rtol=2e-6)
+    J32 = _jacobian(g32, x32[:N])
     assert J32.dtype == jnp.float32
-    np.testing.assert_allclose(J32, _jacobian(default, x), rtol=0, atol=2e-5 * 300)
+    np.testing.assert_allclose(J32, _jacobian(default, x[:N]), rtol=0, atol=2e-5 * 300)
     # Float32 poses with the float64 geometry compute in float32 (no promotion error).
-    assert _lengths(default, x32).dtype == jnp.float32
-    # Newton in float32 reaches float32 round-off from the nominal.
-    _, res = _newton(g32, q32, np.repeat(np.asarray(g32.nominal)[None], N, 0), iters=8)
-    assert res.dtype == np.float32 and res.max() < 1e-3
+    for f in (GS.lengths, GS.jacobian, GS.attachment_points):
+        assert jax.eval_shape(lambda x: f(default, x), x32).dtype == jnp.float32
+    assert jax.eval_shape(lambda x: default.distance(x, x), x32).dtype == jnp.float32
+    # The fixed-Jacobian estimator in float32 reaches float32 round-off from the nominal.
+    jinv = np.linalg.inv(default.nominal_jacobians(default.nominal)).astype(np.float32)
+    x_n = _estimate(g32, np.repeat(np.asarray(g32.nominal)[None], N, 0), q32[:N], np.repeat(jinv[None], N, 0))
+    assert x_n.dtype == np.float32
+    np.testing.assert_allclose(x_n, x[:N], rtol=0, atol=1e-3)
     assert g32.jacobian_lipschitz(None, 6.0) == pytest.approx(default.jacobian_lipschitz(None, 6.0), rel=1e-5)
 
 
@@ -660,7 +680,7 @@ def test_dietmaier_data_agree_with_the_ibex_benchmark(dietmaier):
                   (1, 2): 0.4512414822, (1, 3): 2.107211052, (2, 3): 2.082590368}
     for (i, j), want in bch_pairs2.items():
         assert np.sum((a[i] - a[j]) ** 2) == pytest.approx(want, rel=2e-9)
-    q0 = np.asarray(dietmaier.lengths(dietmaier.nominal))
+    q0 = _lengths(dietmaier, dietmaier.nominal)
     np.testing.assert_allclose(q0, gs.DIETMAIER_LEG_LENGTHS_MM, rtol=0, atol=1e-14)
 
 

@@ -181,32 +181,60 @@ def numpy_jacobian(base_points, platform_points, x) -> np.ndarray:
     return np.concatenate([u, np.cross(p, u) @ jl], axis=-1)
 
 
-def rotation_spread(points, *, faces_n: int = 256) -> float:
+def rotation_spread(points, *, rtol: float = 1e-3, max_level: int = 16) -> float:
     """A rigorous lower bound ``ρ`` (mm) of ``min_n max_{i<j} |(a_i - a_j)_⊥n|`` over unit
-    axes ``n``: a rotation by angle ``φ`` about ``n`` moves some pair difference by at least
-    ``2 sin(φ/2) ρ``.
+    axes ``n``: a rotation by angle ``φ`` about any axis moves some pair difference
+    ``a_i - a_j`` by at least ``2 sin(φ/2) ρ``.
 
-    Evaluated on a grid of ``faces_n + 1`` squared nodes on each of three cube faces
-    (``n`` and ``-n`` are equivalent, and every ``±n`` meets one of the faces ``n_k = 1``
-    after scaling by ``1/|n_k|``). The nearest node of a face point is within ``h/√2``
-    (``h = 2/faces_n``), radial projection of the cube's surface onto the sphere is
-    1-Lipschitz, and ``n -> |v_⊥n|`` is ``|v|``-Lipschitz (``‖nnᵀ - n'n'ᵀ‖₂ <= |n - n'|``),
-    so the grid minimum minus ``max|v| h/√2`` is a lower bound. Clipped at zero.
+    Branch and bound over the axes: ``n`` and ``-n`` are equivalent and every ``±n``, scaled
+    by ``1/max_k |n_k|``, lies on one of the three cube faces ``n_k = 1``; those are covered
+    by square cells. Radial projection of the cube's surface onto the sphere is 1-Lipschitz
+    and ``n -> |v_⊥n|`` is ``|v|``-Lipschitz (``‖nnᵀ - n'n'ᵀ‖₂ <= |n - n'|``), so on a cell
+    of half-width ``w`` the value at its centre minus ``max|v| w √2`` is a lower bound.
+    Cells whose bound is below the smallest centre value (less ``rtol`` of it) are split in
+    four, up to ``max_level`` times; the result is the smallest bound of the final cells,
+    clipped at zero.
     """
     a = np.asarray(points, np.float64)
     i, j = np.triu_indices(len(a), 1)
     v = a[i] - a[j]  # (pairs, 3)
-    g = np.linspace(-1.0, 1.0, faces_n + 1)
-    u1, u2 = (c.ravel() for c in np.meshgrid(g, g, indexing="ij"))
-    ones = np.ones_like(u1)
-    faces = [np.stack([ones, u1, u2], -1), np.stack([u1, ones, u2], -1), np.stack([u1, u2, ones], -1)]
-    n = np.concatenate(faces)
-    n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    vn = n @ v.T  # (nodes, pairs)
-    perp2 = np.sum(v * v, axis=-1)[None, :] - vn * vn
-    f = np.sqrt(np.maximum(perp2, 0.0)).max(axis=1)
-    h = 2.0 / faces_n
-    return max(0.0, float(f.min()) - float(np.linalg.norm(v, axis=-1).max()) * h / math.sqrt(2.0))
+    v2 = np.sum(v * v, axis=-1)
+    vmax = float(np.sqrt(v2.max()))
+    if vmax == 0.0:
+        return 0.0
+
+    def values(face, c1, c2):
+        n = np.empty((len(face), 3))
+        for k in range(3):
+            rest = [m for m in range(3) if m != k]
+            sel = face == k
+            n[sel, k] = 1.0
+            n[sel, rest[0]], n[sel, rest[1]] = c1[sel], c2[sel]
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        vn = n @ v.T
+        return np.sqrt(np.maximum(v2[None, :] - vn * vn, 0.0)).max(axis=1)
+
+    g = (np.arange(8) + 0.5) / 4.0 - 1.0  # 8 × 8 cells per face, half-width 1/8
+    c1, c2 = (c.ravel() for c in np.meshgrid(g, g, indexing="ij"))
+    face = np.repeat(np.arange(3), len(c1))
+    c1, c2 = np.tile(c1, 3), np.tile(c2, 3)
+    w = 1.0 / 8.0
+    best, done = np.inf, np.inf
+    for level in range(max_level + 1):
+        f = values(face, c1, c2)
+        lower = f - vmax * w * math.sqrt(2.0) - 1e-12 * vmax
+        best = min(best, float(f.min()))
+        split = lower < best * (1.0 - rtol)
+        if level == max_level or not split.any():
+            return max(0.0, min(done, float(lower.min())))
+        if (~split).any():
+            done = min(done, float(lower[~split].min()))
+        face, c1, c2 = face[split], c1[split], c2[split]
+        w *= 0.5
+        face = np.repeat(face, 4)
+        c1 = np.repeat(c1, 4) + np.tile([-w, -w, w, w], len(c1))
+        c2 = np.repeat(c2, 4) + np.tile([-w, w, -w, w], len(c2))
+    raise AssertionError("unreachable")
 
 
 def _kappa(angle: float) -> float:
@@ -527,7 +555,9 @@ def default_gough_stewart() -> GoughStewart:
     Check values: every nominal leg is 342.851 mm; ``cond J(x0) = 280.03`` (translation
     columns per mm, rotation columns mm per rad; 2.68 with the rotation columns divided by
     the platform radius), ``σ(J(x0)^-1) = 1.2318``; :meth:`GoughStewart.jacobian_lipschitz`
-    about the nominal gives ``H = 5.00`` /mm at ``r = 1`` mm and ``5.08`` /mm at ``r = 6`` mm.
+    about the nominal gives ``H = 5.036`` /mm at ``r = 1`` mm and ``5.137`` /mm at ``r = 6`` mm
+    (sampling and ascent find ratios up to about 1.22 /mm there: the bound is rigorous,
+    not tight).
     """
     return symmetric_gough_stewart()
 
