@@ -49,7 +49,7 @@ def _add_workspace_arguments(p: argparse.ArgumentParser, spec) -> None:
     about = "for the default geometry"
     p.add_argument("--workspace", choices=("default", "ball"), default="ball" if spec.kind == "ball" else "default",
                    help="default: the mechanism's box of map coordinates about its nominal (stylus: centres times "
-                        "orientation ranges, MATH.md §2); ball: both end points within --r of the (first) nominal")
+                        "orientation ranges, docs/stylus.md#workspace-coordinates); ball: both end points within --r of the (first) nominal")
     p.add_argument("--r", type=real, default=spec.r, metavar="MM", help="ball radius, mm")
     p.add_argument("--centre", type=numbers(3), metavar="X,Y,Z",
                    help=f"stylus box centre, mm (default: the nominal's centre, {fmt_numbers(ws.centre)} {about})")
