@@ -336,7 +336,8 @@ def _plots(folder, merged, prob, spec, is_default) -> list[str]:
         edges.pop()
     stats = _aggregate.statistics(merged, prob.nominals.shape[0])
     with folder.staging_folder() as tmp:
-        paths = write_heatmaps(stats, edges, tuple(axes), tmp, _subtitle(spec, prob.geometry.name, is_default, fold))
+        paths = write_heatmaps(stats, edges, tuple(axes), tmp, _subtitle(spec, prob.geometry.name, is_default, fold),
+                               units=dict(zip(prob.geometry.workspace_axes, prob.geometry.workspace_units)))
         return [folder.adopt(p) for p in paths]
 
 
