@@ -216,9 +216,14 @@ def _scalar(g, x, c):
 _jacobian_jvp = jax.jit(lambda g, x, dg, dx: jax.jvp(lambda g, x: g.jacobian(x), (g, x), (dg, dx))[1])
 
 
-def test_derivatives_finite_and_exact_at_zero_rotation(default):
-    x = np.concatenate([np.repeat(np.asarray(default.nominal)[None], 6, 0), workspace_poses(default, N - 6, seed=2)])
+def _zero_rotation_poses(g):
+    x = np.concatenate([np.repeat(np.asarray(g.nominal)[None], 6, 0), workspace_poses(g, N - 6, seed=2)])
     x[1:6, 3:] = np.outer([1e-300, 1e-12, 1e-6, 0.5 - 1e-15, 0.5], [0.48, -0.6, 0.64])
+    return x
+
+
+def test_derivatives_finite_and_exact_at_zero_rotation(default):
+    x = _zero_rotation_poses(default)
     c = np.random.default_rng(3).normal(size=(N, 6))
     gg, gx = _scalar_grads(default, jnp.asarray(x), jnp.asarray(c))
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves((gg, gx)))
@@ -229,8 +234,21 @@ def test_derivatives_finite_and_exact_at_zero_rotation(default):
         e[k] = h
         fd = (np.asarray(_scalar(default, x + e, c)) - np.asarray(_scalar(default, x - e, c))) / (2 * h)
         np.testing.assert_allclose(gx[:, k], fd, rtol=1e-6, atol=1e-6)
-    # d(R a)/dω at ω = 0 is -[a]×, from the series branch.
+    # d(R a)/dω at ω = 0 is -[a]× (the series branch).
     a = np.asarray(default.platform_points)
+    for k in range(3):
+        e = np.zeros(6)
+        e[3 + k] = h
+        dp = (np.asarray(_attach(default, x[0] + e)) - np.asarray(_attach(default, x[0] - e))) / (2 * h)
+        np.testing.assert_allclose(dp, np.cross(np.eye(3)[k], a), atol=1e-7)  # e_k × a = -[a]× e_k
+
+
+@pytest.mark.slow
+def test_closed_form_jacobian_derivatives_match_central_differences(default):
+    """Forward-mode derivatives of the closed-form Jacobian (what ascent on σ(E) takes),
+    along the rotation axes at and near ω = 0 and along a geometry direction."""
+    x = _zero_rotation_poses(default)
+    h = 1e-6
     zero_g = jax.tree_util.tree_map(jnp.zeros_like, default)
     for k in range(3):
         dx = np.zeros((N, 6))
@@ -239,8 +257,13 @@ def test_derivatives_finite_and_exact_at_zero_rotation(default):
         assert np.all(np.isfinite(dj))
         fd = (np.asarray(_jacobian(default, x + h * dx)) - np.asarray(_jacobian(default, x - h * dx))) / (2 * h)
         np.testing.assert_allclose(dj, fd, rtol=0, atol=1e-6 * 300)
-        dp = (np.asarray(_attach(default, x[:1] + h * dx[:1])) - np.asarray(_attach(default, x[:1] - h * dx[:1]))) / (2 * h)
-        np.testing.assert_allclose(dp[0], np.cross(np.eye(3)[k], a), atol=1e-7)  # e_k × a = -[a]× e_k
+    rng = np.random.default_rng(10)
+    direction = GS(jnp.asarray(rng.normal(size=(6, 3))), jnp.asarray(rng.normal(size=(6, 3))), jnp.zeros(6))
+    dj = _jacobian_jvp(default, jnp.asarray(x), direction, jnp.zeros((N, 6)))
+    h = 1e-4
+    shifted = [jax.tree_util.tree_map(lambda a, d: a + s * d, default, direction) for s in (h, -h)]
+    fd = (np.asarray(_jacobian(shifted[0], x)) - np.asarray(_jacobian(shifted[1], x))) / (2 * h)
+    np.testing.assert_allclose(dj, fd, rtol=0, atol=1e-8)
 
 
 # --- inverse kinematics, Jacobian, rows ---------------------------------------------------------
@@ -315,13 +338,6 @@ def test_geometry_gradients_match_central_differences(default):
             minus = float(np.sum(_scalar(dataclass_replace(default, name, leaf - e), x, c)))
             fd[idx] = (plus - minus) / (2 * h)
         np.testing.assert_allclose(getattr(grads, name), fd, rtol=1e-6, atol=1e-6)
-    # The closed-form Jacobian's derivative along a geometry direction (forward mode).
-    rng = np.random.default_rng(10)
-    direction = GS(jnp.asarray(rng.normal(size=(6, 3))), jnp.asarray(rng.normal(size=(6, 3))), jnp.zeros(6))
-    dj = _jacobian_jvp(default, jnp.asarray(x), direction, jnp.zeros((N, 6)))
-    shifted = [jax.tree_util.tree_map(lambda a, d: a + s * d, default, direction) for s in (h, -h)]
-    fd = (np.asarray(_jacobian(shifted[0], x)) - np.asarray(_jacobian(shifted[1], x))) / (2 * h)
-    np.testing.assert_allclose(dj, fd, rtol=0, atol=1e-8)
 
 
 # --- forward kinematics by Newton ------------------------------------------------------------------
@@ -423,9 +439,10 @@ def _ascend(g, x0, r, x, y, steps=80):
     def evaluate(z):
         """Log ratio at ``z``, its unit ascent direction, and whether ``z`` is in the ball."""
         zz = z[:, None, :] + offsets[None]
-        xx, yy = x0 + sc * zz[..., :6], x0 + sc * zz[..., 6:]
-        px, py = g.attachment_points(xx), g.attachment_points(yy)
-        f = jnp.log(_sigma_max(g.jacobian(xx) - g.jacobian(yy)) / _max_norm(px - py))
+        both = x0 + sc * jnp.stack([zz[..., :6], zz[..., 6:]])  # x and y in one batch
+        p, j = g.attachment_points(both), g.jacobian(both)
+        px, py = p[0], p[1]
+        f = jnp.log(_sigma_max(j[0] - j[1]) / _max_norm(px - py))
         grad = (f[:, 1:13] - f[:, 13:]) / 2e-6
         unit = grad / jnp.maximum(jnp.sqrt(jnp.sum(grad * grad, axis=-1, keepdims=True)), 1e-300)
         inside = (_max_norm(px[:, 0] - p0) <= r) & (_max_norm(py[:, 0] - p0) <= r)
