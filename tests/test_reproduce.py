@@ -41,11 +41,14 @@ def test_reproduce_end_to_end(tmp_path, capsys):
     for key in REQUIRED:
         assert key in data, key
     assert data["geometry_is_default"] is True
+    assert data["mechanism"] == "stylus" and data["has_lemma_constants"] is True
+    assert data["r_star_lipschitz_mm"] <= data["r_star_mm"]  # Lemmas 1 and 2 are sharper than the generic terms
     assert [row["r_mm"] for row in data["rows"]] == [1.0, 6.0]
     for row in data["rows"]:
         for key in ROW:
             assert key in row, key
-        assert row["delta_sampled"] <= row["delta_certified"] <= row["delta_analytic"]
+        assert row["delta_sampled"] <= row["delta_certified"] <= row["delta_analytic"] <= row["delta_lipschitz"]
+        assert row["epsilon"] <= row["epsilon_lipschitz"] and row["rho_analytic"] <= row["rho_lipschitz"]
         assert row["rho_empirical_median"] <= row["rho_empirical_max"] <= row["rho_certified"] <= row["rho_analytic"]
         assert row["samples"] > 0
     assert data["r_star_mm"] <= data["r_star_certified_mm"]
