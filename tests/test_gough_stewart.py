@@ -505,6 +505,44 @@ def test_lipschitz_bound_holds_on_sampled_and_ascended_pairs(which, r, request):
     assert found >= H / 5, (found, H)
 
 
+@pytest.mark.parametrize("which,r", [("default", 6.0), ("default", 30.0), ("dietmaier", 0.1)])
+def test_chart_box_cell_radius_and_metric_constants(which, r, request):
+    g = request.getfixturevalue(which)
+    x, y = _ball_pairs(g, r, blocks=4, seed=19)  # half of x on or near the sphere (u^(1/6))
+    lo, hi = g.chart_box(g.nominal, r)
+    assert np.all((lo <= x) & (x <= hi)) and np.all((lo <= y) & (y <= hi))
+    clo, chi = g.ball_coordinate_box(g.nominal, r)
+    c = np.concatenate([x[:, :3], np.rad2deg(x[:, 3:])], axis=1)
+    assert np.all((clo <= c) & (c <= chi))
+    # The weighted Jacobian bound on the sampled pairs (the error norm's scaled chart).
+    w = np.asarray(g.error_weights)
+    h_w = g.jacobian_lipschitz_weighted(g.nominal, r)
+    for i in range(0, len(x), N):
+        dj = (np.asarray(_jacobian(g, x[i:i + N])) - np.asarray(_jacobian(g, y[i:i + N]))) / w
+        d = np.asarray(_distance(g, x[i:i + N], y[i:i + N]))
+        assert np.all(np.linalg.norm(dj, ord=2, axis=(-2, -1)) <= h_w * d)
+    # Chart-to-metric constants on pairs far apart in the chart, and cell radii on boxes.
+    rng = np.random.default_rng(20)
+    scale = np.array([1, 1, 1, 1 / g._a_max(), 1 / g._a_max(), 1 / g._a_max()]) * 10 * r
+    u, v = (np.asarray(g.nominal) + rng.normal(size=(N, 6)) * scale for _ in range(2))
+    d = np.asarray(_distance(g, u, v))
+    assert np.all(d <= g.metric_lipschitz() * np.linalg.norm(u - v, axis=-1))
+    assert np.all(d <= g.metric_lipschitz_weighted() * np.linalg.norm(w * (u - v), axis=-1) * (1 + 1e-12))
+    half = np.abs(rng.normal(size=(N, 6))) * scale
+    signs = rng.choice([-1.0, 1.0], size=(N, 6))
+    signs[: N // 2] *= rng.uniform(size=(N // 2, 6))  # inside, and corners
+    radius = np.asarray(jax.jit(g.cell_metric_radius)(jnp.asarray(u), jnp.asarray(half)))
+    assert np.all(np.asarray(_distance(g, u + signs * half, u)) <= radius)
+
+
+def test_chart_box_beyond_the_rotation_bound(default):
+    lo, hi = default.chart_box(default.nominal, 200.0)  # the ball's rotations may exceed 90°
+    np.testing.assert_allclose(hi[3:], np.pi)
+    np.testing.assert_allclose(lo[3:], -np.pi)
+    x0 = np.asarray(default.nominal)
+    assert np.all(hi[:3] - x0[:3] >= 200.0)
+
+
 def test_lipschitz_bound_requirements(default, dietmaier):
     legs = float(np.min(_lengths(default, default.nominal)))
     with pytest.raises(ValueError, match="shortest leg"):
