@@ -64,6 +64,7 @@ _attach = _batched(lambda g, x: g.attachment_points(x))
 _distance = _batched(lambda g, x, y: g.distance(x, y))
 _on_sphere = _batched(lambda g, x0, u, r: g.on_sphere(x0, u, r[:, 0]))
 _soa = jax.jit(lambda g, x: g.lengths_soa(x))
+_soa_more = jax.jit(lambda g, x, x0: (g.jacobian_soa(x), g.distance_soa(x, x0)))
 
 
 @jax.jit
@@ -194,7 +195,7 @@ def _expm(k: np.ndarray) -> np.ndarray:
 
 def test_rotation_is_the_matrix_exponential(default):
     rng = np.random.default_rng(1)
-    x = np.concatenate([special_poses(default), np.concatenate([rng.normal(size=(16, 3)), rng.normal(size=(16, 3))], 1)])
+    x = np.concatenate([special_poses(default), rng.normal(size=(16, 6))])
     a = np.asarray(default.platform_points)
     got = np.asarray(_attach(default, x))
     for xi, p in zip(x, got):
@@ -289,6 +290,14 @@ def test_lengths_soa_rows_match_lengths_and_leg_norms(default):
     np.testing.assert_allclose(np.stack(rows, -1), q, rtol=1e-15, atol=0)
     p = np.asarray(_attach(default, x[-N:]))
     np.testing.assert_allclose(q[-N:], np.linalg.norm(p - np.asarray(default.base_points), axis=-1), rtol=1e-14)
+    # The other row forms the maps use: the Jacobian and the distance from one pose.
+    jac_rows, dist_rows = _soa_more(default, jnp.asarray(x[-N:].T), jnp.asarray(default.nominal))
+    np.testing.assert_allclose(np.moveaxis(np.asarray(jac_rows), -1, 0), _jacobian(default, x[-N:]), rtol=0, atol=1e-13)
+    x0 = np.repeat(np.asarray(default.nominal)[None], N, 0)
+    np.testing.assert_allclose(dist_rows, _distance(default, x[-N:], x0), rtol=1e-14, atol=1e-12)
+    # Rows of any batch shape (6, ...).
+    more = _soa(default, jnp.asarray(x.T.reshape(6, 10, 100)))
+    np.testing.assert_array_equal(np.stack(more).reshape(6, 1000), np.stack(rows))
 
 
 def test_jit_and_vmap_match_python_loops(default, dietmaier):
@@ -296,7 +305,8 @@ def test_jit_and_vmap_match_python_loops(default, dietmaier):
     rng = np.random.default_rng(6)
     k = 8
     geoms = [default if i % 2 == 0 else dietmaier for i in range(k)]
-    geoms = [dataclass_replace(g, "platform_points", np.asarray(g.platform_points) * (1 + 0.01 * i)) for i, g in enumerate(geoms)]
+    geoms = [dataclass_replace(g, "platform_points", np.asarray(g.platform_points) * (1 + 0.01 * i))
+             for i, g in enumerate(geoms)]
     xs = np.stack([np.asarray(g.nominal) + rng.normal(size=6) * 0.01 for g in geoms])
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *geoms)
     batched = jax.jit(jax.vmap(lambda g, x: (g.lengths(x), g.jacobian(x))))(stacked, jnp.asarray(xs))
@@ -460,7 +470,8 @@ def _ascend(g, x0, r, x, y, steps=80):
 
     # The first pass evaluates the starts themselves (always accepted: they are in the ball).
     z = jnp.concatenate([(x - x0) / sc, (y - x0) / sc], axis=-1)
-    start = (z, jnp.full(z.shape[:1], -jnp.inf, x0.dtype), jnp.zeros_like(z), z, jnp.full(z.shape[:1], 0.1 / 1.5, x0.dtype))
+    full = functools.partial(jnp.full, z.shape[:1], dtype=x0.dtype)
+    start = (z, full(-jnp.inf), jnp.zeros_like(z), z, full(0.1 / 1.5))
     z, _, _, _, _ = jax.lax.fori_loop(0, steps, body, start)
     return x0 + sc * z[:, :6], x0 + sc * z[:, 6:]
 

@@ -8,7 +8,14 @@ lengths ``q_i(x) = |P_i(x) - b_i|`` (mm). The Theorem's metric is the largest di
 of the six platform joints (:meth:`Mechanism.distance` on :meth:`GoughStewart.attachment_points`).
 
 Every per-sample formula is written elementwise (explicit multiply-adds, no matrix product
-across the batch), so a sample's result never depends on the batch it is computed in.
+across the batch), so a sample's result never depends on the batch it is computed in. The
+bounds' data (:meth:`GoughStewart.jacobian_lipschitz`, :meth:`GoughStewart.chart_box`,
+:meth:`GoughStewart.metric_lipschitz`, ...) are host-side float64 computations on concrete
+values, each with its derivation in its docstring.
+
+Presets: :func:`default_gough_stewart` (a symmetric design of haptic size) and
+:func:`dietmaier_gough_stewart` (Dietmaier's instance with 40 real assembly modes,
+:data:`DIETMAIER_ASSEMBLY_MODES`).
 """
 
 from __future__ import annotations
@@ -329,14 +336,34 @@ class GoughStewart(Mechanism):
         """Leg lengths ``q_i = |t + R a_i - b_i|``, ``(..., 6) -> (..., 6)`` mm."""
         return _array_legs(*self._operands(x))[1]
 
+    def _soa_legs(self, x, *, jacobian: bool = False):
+        """:func:`_legs` for structure-of-arrays poses ``(6, ...)``: legs on a new first axis."""
+        base, platform, x = self._operands(x)
+        rows = tuple(x[k][None] for k in range(6))
+        shape = (6,) + (1,) * (x.ndim - 1)
+        return _legs(tuple(base[:, k].reshape(shape) for k in range(3)),
+                     tuple(platform[:, k].reshape(shape) for k in range(3)), rows[:3], rows[3:], jacobian=jacobian)
+
     def lengths_soa(self, x: jax.Array) -> list[jax.Array]:
         """Leg lengths of structure-of-arrays poses ``(6, B)``: a list of 6 rows ``(B,)``,
         per-row (elementwise) formulas. The fast estimator kernel's only access."""
-        base, platform, x = self._operands(x)
-        rows = tuple(x[k][None, :] for k in range(6))
-        _, q = _legs(tuple(base[:, k, None] for k in range(3)), tuple(platform[:, k, None] for k in range(3)),
-                     rows[:3], rows[3:])
+        q = self._soa_legs(x)[1]
         return [q[i] for i in range(6)]
+
+    def jacobian_soa(self, x) -> list[list]:
+        """The closed-form :meth:`jacobian` of SoA poses ``(6, B)`` as a 6 x 6 nested list
+        of ``(B,)`` rows (``[i][j]`` = ``∂q_i/∂x_j``), elementwise."""
+        cols = self._soa_legs(x, jacobian=True)
+        return [[cols[j][i] for j in range(6)] for i in range(6)]
+
+    def distance_soa(self, x, x0) -> jax.Array:
+        """:meth:`distance` of SoA poses ``(6, B)`` from one pose ``x0`` ``(6,)``, ``(B,)``
+        mm, elementwise (the maximum runs over the six joints only)."""
+        p, _ = self._soa_legs(x)
+        p0 = self.attachment_points(jnp.asarray(x0, p[0].dtype))  # (6, 3)
+        shape = (6,) + (1,) * (p[0].ndim - 1)
+        d2 = sum((p[k] - p0[:, k].reshape(shape)) ** 2 for k in range(3))
+        return jnp.sqrt(jnp.max(d2, axis=0))
 
     def jacobian(self, x: jax.Array) -> jax.Array:
         """Closed-form ``∂q/∂x``, ``(..., 6) -> (..., 6, 6)``: row ``i`` is
@@ -466,7 +493,9 @@ class GoughStewart(Mechanism):
         4. Rows. ``|Δu_i| <= 2|ΔP_i|/(q_i(x) + q_i(y)) <= d/ℓ_i`` and
            ``|Δm_i| <= |Δp_i| |u_i| + |p_i| |Δu_i| <= d |a_i| (2/ρ + 1/ℓ_i)``; so
            ``‖ΔG‖_F <= d · g`` with ``g = sqrt(Σ_i [1/ℓ_i² + |a_i|² (2/ρ + 1/ℓ_i)²])``,
-           and ``‖M(y)‖₂ <= μ = min(sqrt(Σ_i |a_i|²), ‖M(x0)‖₂ + r · sqrt(Σ_i |a_i|² (2/ρ + 1/ℓ_i)²))``.
+           and ``‖M(y)‖₂ <= μ = min(sqrt(Σ_i |a_i|²),
+           ‖M(x0)‖₂ + r · sqrt(Σ_i |a_i|² (2/ρ + 1/ℓ_i)²))`` (``|m_i| <= |a_i|``; ``M`` moves
+           from ``M(x0)`` by at most the row bounds with ``d <= r``).
 
         Altogether ``H = g + μ κ(Θ) κ(2 φ_max) / ρ``. Requires ``r < min_i q_i(x0)``,
         ``r < ρ sin(π/4)`` and ``|ω0| + φ_max < π`` (``ValueError`` otherwise). Computed in
