@@ -210,7 +210,7 @@ def test_tracking_on_a_chart_mechanism(m=M):
     assert "n/a" in _tracking.format_table(result)
 
 
-def test_reproduce_on_a_chart_mechanism(m=M):
+def test_reproduce_on_a_chart_mechanism(tmp_path, m=M):
     settings = _reproduce.ReproduceSettings(samples=128, radii=(1.0, 6.0), cert_budget=2048,
                                             sampled=(("samples", 2048), ("starts", 64), ("steps", 100)))
     result = _reproduce.reproduce(m, settings)
@@ -226,6 +226,8 @@ def test_reproduce_on_a_chart_mechanism(m=M):
     assert "d_lip" in _reproduce.format_table(result)
     json_ready = _reproduce.to_json(result)
     assert json_ready["rows"][0]["r_mm"] == 1.0
+    # Figure 5 draws the generic closed-form rate in place of the Lemmas' (no Lemma rows to read).
+    assert _reproduce.plot_figure5(result, str(tmp_path / "figure5.png")) in (True, False)
 
 
 # --- the delta and the Gough–Stewart platform (slow: each compiles its own kinematics) ---------

@@ -411,13 +411,6 @@ def plot_figure5(result: dict, path: str) -> bool:
     return _plot_theory.plot_rates(result, path)
 
 
-def plot_figure5(result: dict, path: str) -> bool:
-    """Figure 5: rates against ``r``. Returns ``False`` (and writes nothing) without matplotlib."""
-    from ..plots import _plot_theory
-
-    return _plot_theory.plot_rates(result, path)
-
-
 def write_outputs(result: dict, out_dir: str) -> dict:
     """Write ``out_dir/reproduce.json`` and ``out_dir/figure5.png``; returns their paths
     (``figure`` is ``None`` when matplotlib is missing)."""
