@@ -386,6 +386,16 @@ class Delta(Mechanism):
         return m.validate() if validate else m
 
     # --- the bounds' Lipschitz data --------------------------------------------------------------
+    def chart_box(self, x0, radius):
+        """A chart box holding the metric ball of ``radius`` about ``x0``: the metric is the
+        Euclidean distance of the chart, so ``x0 ± radius`` per axis."""
+        x0 = np.asarray(x0, np.float64)
+        return x0 - float(radius), x0 + float(radius)
+
+    def metric_lipschitz(self) -> float:
+        """``distance(x, y) <= Λ |x - y|`` with ``Λ = 1``: the chart is the metric."""
+        return 1.0
+
     def jacobian_lipschitz(self, x0, radius) -> float:
         """``H`` (rad/mm²) with ``‖J(x) - J(y)‖₂ ≤ H |x - y|`` for ``x, y`` in the ball of
         ``radius`` (mm) about ``x0`` (the metric :meth:`distance` is ``|x - y|``); ``inf``
