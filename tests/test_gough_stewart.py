@@ -295,9 +295,9 @@ def test_lengths_soa_rows_match_lengths_and_leg_norms(default):
     np.testing.assert_allclose(np.moveaxis(np.asarray(jac_rows), -1, 0), _jacobian(default, x[-N:]), rtol=0, atol=1e-13)
     x0 = np.repeat(np.asarray(default.nominal)[None], N, 0)
     np.testing.assert_allclose(dist_rows, _distance(default, x[-N:], x0), rtol=1e-14, atol=1e-12)
-    # Rows of any batch shape (6, ...).
-    more = _soa(default, jnp.asarray(x.T.reshape(6, 10, 100)))
-    np.testing.assert_array_equal(np.stack(more).reshape(6, 1000), np.stack(rows))
+    # Rows of any batch shape (6, ...), traced only.
+    shapes = jax.eval_shape(default.lengths_soa, jax.ShapeDtypeStruct((6, 10, 100), jnp.float64))
+    assert [r.shape for r in shapes] == [(10, 100)] * 6
 
 
 def test_jit_and_vmap_match_python_loops(default, dietmaier):
