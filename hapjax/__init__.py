@@ -20,6 +20,8 @@ from .mechanisms._io import save_geometry as save_geometry
 from .mechanisms._io import sample_poses as sample_poses
 from .mechanisms._io import save_nominals as save_nominals
 from .mechanisms._stylus import Geometry as Geometry
+from .mechanisms._delta import Delta as Delta
+from .mechanisms._gough_stewart import GoughStewart as GoughStewart
 from .mechanisms._stylus import centre_direction as centre_direction
 from .mechanisms._stylus import hexagonal_geometry as hexagonal_geometry
 from .mechanisms._stylus import nominal_pose as nominal_pose
@@ -50,7 +52,9 @@ from . import bounds as bounds
 from .theory._reproduce import ReproduceSettings as ReproduceSettings
 from .theory._reproduce import reproduce as reproduce
 from .theory._tracking import MotionSettings as MotionSettings
+from .theory._tracking import StepResponse as StepResponse
 from .theory._tracking import TrackSettings as TrackSettings
+from .theory._tracking import TrackingRun as TrackingRun
 from .theory._tracking import random_trajectories as random_trajectories
 from .theory._tracking import simulate as simulate_tracking
 from .theory._tracking import step_response as step_response
@@ -59,13 +63,17 @@ from .theory._tracking import track as track
 # --- maps ---
 from .maps._maps import MapSpec as MapSpec
 from .maps._maps import run_map as run_map
+from .maps._run import MapResult as MapResult
+from .maps._run import run_map_to as run_map_to
 from .maps._maps import sample_metrics as map_sample_metrics
 
 # --- design ---
+from .design._design import Placement as Placement
 from .design._design import evaluate_nominals as evaluate_nominals
 from .design._design import place_nominals as place_nominals
 from .design._design import smallest_count as smallest_count
 from .design._geometry_opt import GeometryConstraints as GeometryConstraints
+from .design._geometry_opt import GeometryResult as GeometryResult
 from .design._geometry_opt import GeometrySettings as GeometrySettings
 from .design._geometry_opt import optimize_geometry as optimize_geometry
 from .design._objectives import Smooth as Smooth

@@ -35,7 +35,7 @@ def safe_norm(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array
     s = jnp.sum(v * v, axis=axis, keepdims=keepdims)
     positive = s > 0
     # Guard the sqrt's input too, or its gradient at 0 is inf and poisons grad through where.
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, s, 1.0)), 0.0)
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, s, 1.0)), 0.0 * s)  # NaN stays NaN
 
 
 #: name -> mechanism class, filled by :func:`register`.
