@@ -246,13 +246,20 @@ def test_small_batches_are_not_sharded():
 
 
 @pytest.mark.slow
-def test_benchmark_quick_run(tmp_path):
+def test_benchmark_quick_run(tmp_path, request):
+    """The benchmark's quick mode covers the three mechanisms, and hapjax and its C
+    references agree. JAX's persistent compilation cache (under pytest's cache directory)
+    keeps repeated runs fast: compiling dominates a quick run."""
     out = tmp_path / "bench.json"
+    env = dict(os.environ)
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(request.config.cache.mkdir("jax-compilation-cache")))
+    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     proc = subprocess.run(
         [sys.executable, os.path.join(ROOT, "benchmarks", "estimator_throughput.py"), "--quick", "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=900,
+        env=env,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     import json
@@ -261,6 +268,25 @@ def test_benchmark_quick_run(tmp_path):
     rows = data["hapjax"]["float32"]
     assert all(r["pose_iterations_per_s"] > 0 and math.isfinite(r["max_error_mm"]) for r in rows)
     assert "float32" in data["ratios"]
+    env_out = data["environment"]
+    assert env_out["cpu_cores"] >= 1 and len(env_out["load_average_start"]) == 3 and len(env_out["load_average_end"]) == 3
+    assert isinstance(env_out["machine_loaded"], bool)
+    assert set(data["mechanisms"]) == {"stylus", "gough_stewart", "delta"}
+    has_c = "c" in data
+    for mech, block in data["mechanisms"].items():
+        s = block["summary"]["float32"]
+        assert s["hapjax_pose_iterations_per_s"] > 0, mech
+        entry = block["rows_by_dtype"]["float32"]["rows"][-1]
+        assert all(math.isfinite(v) for v in entry["hapjax"]["max_error"].values()), mech
+        # 1 mm off, 8 iterations: nothing diverges and nearly every sample converges.
+        counts = entry["hapjax"]["status_counts"]
+        assert counts["DIVERGED"] == counts["NONFINITE_INPUT"] == counts["INFEASIBLE"] == 0, (mech, counts)
+        assert counts["OK"] >= 0.95 * entry["n"], (mech, counts)
+        if has_c:
+            assert s["c_pose_iterations_per_s"] > 0 and s["hapjax_over_c"] > 0, mech
+            assert s["agrees"] and entry["c"]["agrees_with_hapjax"], (mech, entry["c"]["max_abs_diff_vs_hapjax"])
+            assert all(v <= s["agreement_tolerance"][u] for u, v in s["max_abs_diff_hapjax_vs_c"].items()), mech
+    assert data["table"]["gough_stewart"]["float32"]["n"] == data["table"]["delta"]["float32"]["n"]
 
 
 def test_demo_runs_and_reports_every_solver(capsys):
