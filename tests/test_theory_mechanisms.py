@@ -231,91 +231,15 @@ def test_reproduce_on_a_chart_mechanism(tmp_path, m=M):
 
 
 # --- the delta and the Gough–Stewart platform (slow: each compiles its own kinematics) ---------
-#
-# The theory needs from a mechanism, beyond jacobian_lipschitz: chart_box and metric_lipschitz
-# (docs/certified.md#other-mechanisms), and, with error_weights, sharper weighted constants
-# (docs/theory.md#error-norm). Until the mechanism modules supply them, these tests lend them the
-# implementations below (only where the class lacks one), which double as their reference.
-
-
-def _gs_rotation(m, x0, r):
-    """``(a, ρ, φ_max, Θ)`` of the Gough–Stewart ball: joints, rotation spread, the ball's
-    largest rotation angle ``2 asin(r/ρ)`` and ``|ω0| + φ_max`` (``None`` out of reach)."""
-    from hapjax.mechanisms import _gough_stewart as gsm
-
-    a = np.asarray(m.platform_points, np.float64)
-    rho = gsm.rotation_spread(a)
-    if not r < rho * math.sin(math.pi / 4):
-        return None
-    phi = 2.0 * math.asin(r / rho)
-    theta = float(np.linalg.norm(np.asarray(x0, np.float64)[3:])) + phi
-    return (a, rho, phi, theta) if theta < math.pi else None
-
-
-def _gs_chart_box(m, x0, r):
-    # t = P_i - R a_i: |Δt| <= r + 2 sin(φ/2) min|a_i|; |ω - ω0| <= κ(Θ) φ_max (docs/gough_stewart.md#lipschitz).
-    from hapjax.mechanisms import _gough_stewart as gsm
-
-    x0 = np.asarray(x0, np.float64)
-    a, _, phi, theta = _gs_rotation(m, x0, r)
-    half = np.array([r + 2.0 * math.sin(phi / 2.0) * float(np.linalg.norm(a, axis=-1).min())] * 3
-                    + [gsm._kappa(theta) * phi] * 3)
-    return x0 - half, x0 + half
-
-
-def _gs_cell_metric_radius(m, centre, half_widths):
-    # |ΔP_i| <= |Δt| + |a_i| |Δω| on a convex cell (σ(J_l) <= 1).
-    h = jnp.asarray(half_widths)
-    a_max = jnp.max(jnp.linalg.norm(jnp.asarray(m.platform_points, h.dtype), axis=-1))
-    return jnp.linalg.norm(h[..., :3], axis=-1) + a_max * jnp.linalg.norm(h[..., 3:], axis=-1)
-
-
-def _gs_metric_lipschitz(m):
-    return math.sqrt(1.0 + float(np.max(np.linalg.norm(np.asarray(m.platform_points, np.float64), axis=-1))) ** 2)
-
-
-def _gs_metric_lipschitz_weighted(m):
-    a_max = float(np.max(np.linalg.norm(np.asarray(m.platform_points, np.float64), axis=-1)))
-    return math.sqrt(1.0 + (a_max / float(np.asarray(m.error_weights, np.float64)[3])) ** 2)
-
-
-def _gs_jacobian_lipschitz_weighted(m, x0, radius):
-    """σ((J(x) - J(y)) W^-1) <= H_W dist(x, y): the module's derivation of jacobian_lipschitz
-    with the rotation columns divided by their weight w."""
-    from hapjax.mechanisms import _gough_stewart as gsm
-
-    x0, r = np.asarray(x0, np.float64), float(radius)
-    base, a = np.asarray(m.base_points, np.float64), np.asarray(m.platform_points, np.float64)
-    legs0 = np.linalg.norm(x0[:3] + a @ gsm._np_rotation(x0[3:]).T - base, axis=-1)
-    ball = _gs_rotation(m, x0, r)
-    if r >= legs0.min() or ball is None:
-        return math.inf
-    _, rho, phi, theta = ball
-    w, ell, na = float(np.asarray(m.error_weights, np.float64)[3]), legs0 - r, np.linalg.norm(a, axis=-1)
-    rows = math.sqrt(float(np.sum(1.0 / ell**2 + (na / w) ** 2 * (2.0 / rho + 1.0 / ell) ** 2)))
-    return (rows + math.sqrt(float(np.sum(na**2))) / w * gsm._kappa(theta) * gsm._kappa(2.0 * phi) / rho) * (1 + 1e-9)
-
-
-HOOKS = {
-    "gough_stewart": {"chart_box": _gs_chart_box, "cell_metric_radius": _gs_cell_metric_radius,
-                      "metric_lipschitz": _gs_metric_lipschitz,
-                      "metric_lipschitz_weighted": _gs_metric_lipschitz_weighted,
-                      "jacobian_lipschitz_weighted": _gs_jacobian_lipschitz_weighted},
-    "delta": {"chart_box": lambda m, x0, r: (np.asarray(x0, np.float64) - r, np.asarray(x0, np.float64) + r),
-              "metric_lipschitz": lambda m: 1.0},
-}
 
 
 @pytest.fixture(params=["delta", "gough_stewart"])
-def real(request, monkeypatch):
-    """A default delta or Gough–Stewart platform, with any bound hook it lacks lent for the test."""
+def real(request):
+    """A default delta or Gough–Stewart platform (with their bound data: chart_box,
+    metric_lipschitz and, for the platform's weighted error norm, the weighted constants)."""
     from hapjax.mechanisms import _io
 
-    m = _io.default_geometry(request.param)
-    for name, fn in HOOKS[request.param].items():
-        if not hasattr(type(m), name):
-            monkeypatch.setattr(type(m), name, fn, raising=False)
-    return m
+    return _io.default_geometry(request.param)
 
 
 @pytest.mark.slow
@@ -325,7 +249,7 @@ def test_real_mechanisms_bounds(real):
     with pytest.raises(ValueError, match=f"{m.name} mechanism has no Lemma constants"):
         bounds.rho(m, 1.0, D)
     key = jax.random.key(0)
-    # The lent or supplied constants dominate sampled ratios, in the error norm's scaled chart.
+    # The mechanism's constants dominate sampled ratios, in the error norm's scaled chart.
     x = _poses(m, jnp.asarray(6.0), 256, key)
     y = _poses(m, jnp.asarray(6.0), 256, jax.random.fold_in(key, 1))
     w = 1.0 if bounds.error_weights(m) is None else bounds.error_weights(m)
