@@ -402,7 +402,8 @@ def test_help_shows_every_default_from_the_settings(capsys):
     d = parser.parse_args(["map"])
     spec = _maps.MapSpec()
     assert (d.samples, d.axes, d.bins, d.iters, d.seed, d.errors_per_pose) == (
-        spec.samples, ",".join(spec.axes), spec.bins, spec.iters, spec.seed, spec.errors_per_pose)
+        spec.samples, spec.axes, spec.bins, spec.iters, spec.seed, spec.errors_per_pose)
+    assert spec.for_mechanism(hj.default_geometry()).axes == ("azimuth", "elevation")
     assert d.chunk_size == _run.DEFAULT_CHUNK and d.block_size == _maps.BLOCK_SAMPLES
     t, ts = parser.parse_args(["track"]), _tracking.TrackSettings()
     assert (t.trajectories, t.duration, t.iters, t.cert_budget, t.v, t.T) == (

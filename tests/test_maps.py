@@ -73,7 +73,9 @@ def test_per_sample_metrics_match_library(small):
     x, e0 = s["x_true"].T, s["e0"].T
     np.testing.assert_allclose(np.linalg.norm(x[:, :3] - x[:, 3:], axis=1), 145.0, rtol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(e0, axis=1), spec.d, rtol=1e-12)
-    lo, hi = spec.workspace.lower, spec.workspace.upper
+    ws = spec.for_mechanism(g).workspace  # the default: the geometry's own, about its nominal
+    assert ws == hj.default_workspace()
+    lo, hi = ws.lower, ws.upper
     c = np.asarray(hj.workspace_coordinates(x))
     assert np.all(c >= lo - 1e-9) and np.all(c <= hi + 1e-9)
     idx, r = hj.nearest_nominal(x, noms)
@@ -109,7 +111,7 @@ def test_aggregates_equal_numpy(small):
     # Cells and bins from the coordinates and values, by NumPy's own comparisons.
     cell = np.zeros(s["rho_max"].shape, np.int64)
     for a, e in zip(spec.axes, prob.edges):
-        i = np.clip(np.searchsorted(e, s["coords"][hj._pose.WORKSPACE_AXES.index(a)], side="right") - 1, 0, spec.bins - 1)
+        i = np.clip(np.searchsorted(e, s["coords"][hj.Geometry.workspace_axes.index(a)], side="right") - 1, 0, spec.bins - 1)
         cell = cell * spec.bins + i
     np.testing.assert_array_equal(cell, s["cell"])
     b = np.searchsorted(_aggregate.hist_edges(), s["rho_max"], side="right")

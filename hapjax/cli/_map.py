@@ -107,8 +107,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iters", type=count, default=spec.iters, metavar="N", help="estimator iterations per sample")
     p.add_argument("--alpha", type=real, default=spec.alpha, help="step size α")
     p.add_argument("--tol", type=real, default=spec.tol, metavar="MM", help="error tolerance for OK and iterations-to-tol, mm")
-    p.add_argument("--axes", default=",".join(spec.axes),
-                   help="1-3 map axes from the mechanism's coordinates (stylus: x,y,z,azimuth,elevation)")
+    p.add_argument("--axes", default=None,
+                   help="1-3 map axes from the mechanism's coordinates (stylus: x,y,z,azimuth,elevation); "
+                        "default: the mechanism's (stylus: azimuth,elevation; others: their first two)")
     p.add_argument("--bins", type=count, default=spec.bins, metavar="B", help="cells per map axis")
     p.add_argument("--chunk-size", type=count, default=_run.DEFAULT_CHUNK, metavar="C",
                    help="samples per chunk (progress and checkpoint unit), rounded up to whole blocks on every "
@@ -154,7 +155,7 @@ def _inputs(args):
         workspace=ws, kind=kind, r=args.r, poses=args.poses,
         samples=args.samples, errors_per_pose=args.errors_per_pose, worst_direction=args.worst_direction,
         d=args.d, iters=args.iters, alpha=args.alpha, tol=args.tol,
-        axes=tuple(a.strip() for a in args.axes.split(",")), bins=args.bins, seed=args.seed, dtype=args.dtype,
+        axes=None if args.axes is None else tuple(a.strip() for a in args.axes.split(",")), bins=args.bins, seed=args.seed, dtype=args.dtype,
     )
     return g, nominals, spec, is_default
 

@@ -64,8 +64,8 @@ class MapSpec:
             points within ``r`` of the first nominal, ``|p - q| = L``).
         r: mm, radius of the ball.
         poses: ``"random"`` or ``"grid"`` (box only: cell-centred, ``grid`` points per axis).
-        samples: requested number of samples; rounded up to whole poses (random) or set by
-            the grid.
+        samples: requested number of samples (default 3·10^7, the command line's main job);
+            rounded up to whole poses (random) or set by the grid.
         errors_per_pose: ``E`` random initial errors of size ``d`` per pose.
         worst_direction: add the top right singular vector of ``E(x)`` as one more error.
         d: mm, size of the initial errors.
@@ -73,7 +73,8 @@ class MapSpec:
         alpha: step size ``α``.
         tol: mm, error for the iterations-to-tolerance count and ``Status.OK``.
         axes: 1-3 of the mechanism's ``workspace_axes`` (stylus: ``x, y, z, azimuth,
-            elevation``): the axes of the cell grid.
+            elevation``): the axes of the cell grid; ``None`` (the default): the mechanism's
+            ``default_map_axes`` (stylus: azimuth, elevation; otherwise its first two).
         bins: cells per axis.
         seed: integer seed.
         dtype: ``"float64"`` or ``"float32"``.
@@ -83,20 +84,21 @@ class MapSpec:
     kind: str = "box"
     r: float = 6.0
     poses: str = "random"
-    samples: int = 100_000
+    samples: int = 30_000_000
     errors_per_pose: int = 4
     worst_direction: bool = False
     d: float = 1.0
     iters: int = 8
     alpha: float = 1.0
     tol: float = 1e-6
-    axes: tuple = ("x", "y")
+    axes: tuple | None = None
     bins: int = 24
     seed: int = 0
     dtype: str = "float64"
 
     def __post_init__(self):
-        object.__setattr__(self, "axes", tuple(self.axes))
+        if self.axes is not None:
+            object.__setattr__(self, "axes", tuple(self.axes))
         if self.kind not in ("box", "ball"):
             raise ValueError(f"workspace kind must be 'box' or 'ball', got {self.kind!r}")
         if self.poses not in ("random", "grid"):
@@ -123,7 +125,7 @@ class MapSpec:
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
-        if not 1 <= len(self.axes) <= 3 or len(set(self.axes)) != len(self.axes):
+        if self.axes is not None and (not 1 <= len(self.axes) <= 3 or len(set(self.axes)) != len(self.axes)):
             raise ValueError(f"axes must be 1 to 3 distinct names, got {','.join(self.axes)!r}")
         if self.workspace is not None and not (hasattr(self.workspace, "lower") and hasattr(self.workspace, "upper")):
             raise ValueError(f"workspace must be a hapjax Workspace or Box, got {type(self.workspace).__name__}")
@@ -132,14 +134,15 @@ class MapSpec:
         """This spec with its workspace resolved (``None``: the mechanism's default) and its
         axes checked against the mechanism's ``workspace_axes``; ``ValueError`` otherwise."""
         names = tuple(mechanism.workspace_axes)
-        bad = [a for a in self.axes if a not in names]
+        axes = tuple(mechanism.default_map_axes) if self.axes is None else self.axes
+        bad = [a for a in axes if a not in names]
         if bad:
             raise ValueError(f"unknown axis {bad[0]!r} for the {mechanism.name} mechanism; choose from {', '.join(names)}")
         ws = mechanism.default_workspace() if self.workspace is None else self.workspace
         if np.asarray(ws.lower).shape != (len(names),):
             raise ValueError(f"the {mechanism.name} workspace has {len(names)} coordinates ({', '.join(names)}), "
                              f"got a box of {np.asarray(ws.lower).size}")
-        return dataclasses.replace(self, workspace=ws)
+        return dataclasses.replace(self, workspace=ws, axes=axes)
 
     @property
     def per_pose(self) -> int:
@@ -170,7 +173,7 @@ class MapSpec:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["workspace"] = None if self.workspace is None else dataclasses.asdict(self.workspace)
-        d["axes"] = list(self.axes)
+        d["axes"] = None if self.axes is None else list(self.axes)
         return d
 
 

@@ -246,6 +246,11 @@ class Mechanism:
             return np.asarray(jax.jit(m.jacobian)(jnp.asarray(nominals, jnp.float64)), np.float64)
 
     # --- workspace ---------------------------------------------------------------------------
+    @property
+    def default_map_axes(self) -> tuple:
+        """The map axes a map uses when none are given: the first two map coordinates."""
+        return tuple(self.workspace_axes[:2])
+
     def coordinates(self, x: jax.Array) -> jax.Array:
         """Map coordinates (``workspace_axes``) of poses ``(..., n)``; default: the chart."""
         return jnp.asarray(x)

@@ -302,6 +302,7 @@ class Geometry(Mechanism):
     design_parameters: ClassVar[tuple] = ("base_points",)
     has_closed_form: ClassVar[bool] = True
     has_lemma_constants: ClassVar[bool] = True
+    default_map_axes: ClassVar[tuple] = ("azimuth", "elevation")
 
     def lengths(self, x: jax.Array) -> jax.Array:
         """Rod lengths ``l(x)``, ``(..., 6) -> (..., 6)`` mm; see :func:`hapjax.rod_lengths`."""
