@@ -63,6 +63,8 @@ def number_array(key: str, value, shape: tuple[int, ...] | None = None, *, finit
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:  # ragged lists
         raise ValueError(f"{key} must be a regular array of numbers, got {value!r}") from err
+    except OverflowError:  # an integer beyond float64
+        raise ValueError(f"{key} holds a number too large for float64") from None
     if shape is not None and arr.shape != tuple(shape):
         raise ValueError(f"{key} must have shape {tuple(shape)}, got {arr.shape}")
     if finite and not np.all(np.isfinite(arr)):

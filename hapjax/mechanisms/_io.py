@@ -150,9 +150,17 @@ def _read_json(path, what: str):
     path = os.fspath(path)
     if os.path.isdir(path):
         raise ValueError(f"{what} {path} is a directory; give the path of a JSON file")
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise ValueError(f"{what} {path} is not a regular file")
+
+    def no_constant(name):
+        raise ValueError(f"{what} {path} holds {name}, which is not JSON; write a finite number")
+
     try:
         with open(path) as f:
-            return json.load(f)
+            return json.load(f, parse_constant=no_constant)
+    except RecursionError:
+        raise ValueError(f"{what} {path} is nested too deeply") from None
     except FileNotFoundError:
         raise ValueError(f"{what} {path} does not exist") from None
     except PermissionError:
