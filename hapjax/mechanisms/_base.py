@@ -243,7 +243,7 @@ class Mechanism:
         (evaluated eagerly, even inside a trace)."""
         with jax.ensure_compile_time_eval():
             m = self.astype(jnp.float64)
-            return np.asarray(jax.jit(m.jacobian)(jnp.asarray(nominals, jnp.float64)), np.float64)
+            return np.asarray(_jacobian_jit(m, jnp.asarray(nominals, jnp.float64)), np.float64)
 
     # --- workspace ---------------------------------------------------------------------------
     @property
@@ -292,6 +292,13 @@ class Mechanism:
         """``H`` with ``‖J(x) - J(y)‖₂ ≤ H · distance(x, y)`` for ``x, y`` in the metric ball
         of ``radius`` about ``x0`` (per mm); used by the certified covering."""
         raise NotImplementedError
+
+
+@jax.jit
+def _jacobian_jit(mechanism, x):
+    """``mechanism.jacobian(x)``, compiled once per mechanism type and shape (the mechanism is
+    a pytree argument, not a fresh bound method)."""
+    return mechanism.jacobian(x)
 
 
 def is_mechanism(obj) -> bool:
