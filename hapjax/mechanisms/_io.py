@@ -71,21 +71,9 @@ def geometry_from_dict(data, *, validate: bool = True):
 def save_geometry(mechanism, path: str | os.PathLike) -> None:
     """Write a mechanism to ``path`` as JSON, atomically (a unique temporary file in the
     same folder, then a rename)."""
-    import tempfile
+    from .._files import write_json
 
-    data = geometry_to_dict(mechanism)
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".geometry-", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_json(path, geometry_to_dict(mechanism))
 
 
 def load_geometry(path: str | os.PathLike, *, validate: bool = True):
@@ -210,8 +198,6 @@ def load_nominals(path: str | os.PathLike, geometry=None):
 def save_nominals(nominals, path: str | os.PathLike, *, table: dict | None = None, **extra) -> None:
     """Write ``(M, n)`` nominal poses as ``{"nominal_poses_mm": [...], "count": M}`` (plus a
     selection ``table`` and ``extra`` keys of :data:`NOMINAL_FILE_KEYS`), atomically."""
-    import tempfile
-
     import numpy as np
 
     arr = np.asarray(nominals, np.float64)
@@ -223,17 +209,9 @@ def save_nominals(nominals, path: str | os.PathLike, *, table: dict | None = Non
     data = {"nominal_poses_mm": arr.tolist(), "count": int(arr.shape[0]), **extra}
     if table is not None:
         data["table"] = table
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(prefix=".nominals-", suffix=".tmp", dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from .._files import write_json
+
+    write_json(path, data)
 
 
 def sample_poses(key, mechanism, n: int, workspace=None) -> jax.Array:
