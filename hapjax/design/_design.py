@@ -1,10 +1,13 @@
 """Design studies: held-out evaluation of a nominal set, placement with baselines, and the
-search for the smallest number of nominals that reaches a target rate.
+search for the smallest number of nominals that reaches a target rate (docs/design.md), for
+any mechanism of the protocol.
 
 Every reported figure uses the nearest-nominal rule in the Theorem's metric
-``max(|p - p0_j|, |q - q0_j|)`` and a held-out set drawn from the same key as the training
-samples but from a disjoint index range (:attr:`TrainingSamples.held_out_start` onwards), at
-least five times as large as everything the optimiser looked at.
+(:meth:`hapjax.Mechanism.distance`; for the stylus ``max(|p - p0_j|, |q - q0_j|)``) and a
+held-out set drawn from the same key as the training samples but from a disjoint index range
+(:attr:`TrainingSamples.held_out_start` onwards), at least five times as large as everything
+the optimiser looked at. ``σ(E)`` and ``ρ̂`` are measured in the mechanism's error norm
+(``Mechanism.error_weights``).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import optax
 from ..estimator import _contraction
 from ..design import _objectives as obj
 from ..design import _placement as pl
-from ..mechanisms._workspace import Workspace, nearest_nominal, sample_workspace
+from ..theory import _bounds
 
 #: The paper's design values (docs/theory.md#design-rules): contraction target, error size d = 2 v T (mm),
 #: rod speed times sensor interval v T (mm).
@@ -30,11 +33,12 @@ ERROR_MM = 1.0
 STEP_MM = 0.5
 
 
-def held_out_set(key, workspace: Workspace, samples: pl.TrainingSamples, stylus_length, factor: int = 5) -> jax.Array:
-    """``(factor * samples.total, 6)`` uniform poses disjoint from every training index."""
+def held_out_set(key, workspace, samples: pl.TrainingSamples, mechanism, factor: int = 5) -> jax.Array:
+    """``(factor * samples.total, n)`` uniform poses of the workspace box disjoint from every
+    training index (``mechanism``: the mechanism, or for the stylus its length)."""
     if factor < 5:
         raise ValueError(f"the held-out set must be at least 5x the training set, got factor {factor}")
-    return sample_workspace(key, workspace, factor * samples.total, stylus_length, start=samples.held_out_start)
+    return pl.sample_box(key, workspace, factor * samples.total, mechanism, start=samples.held_out_start)
 
 
 def _chunks(n: int, size: int):
@@ -48,18 +52,21 @@ def _pad(a: jax.Array, size: int) -> jax.Array:
 
 @functools.partial(jax.jit, static_argnames=("iters", "random_directions"))
 def _chunk_figures(geometry, nominals, x, key, d, iters, random_directions):
-    """``σ(E) (n,)``, worst-direction ``ρ̂ (n,)`` (inf where it diverged) and ``r (n,)`` of a chunk."""
-    e = obj.jacobian_error_assigned(geometry, nominals, x)
+    """``σ(E) (s,)``, worst-direction ``ρ̂ (s,)`` (inf where it diverged) and ``r (s,)`` of a
+    chunk, in the error norm ``|W e|`` (initial errors of size ``d`` in it)."""
+    e = obj.error_matrix_assigned(geometry, nominals, x)
     v = obj.top_right_singular_vector(e)
-    idx, r = nearest_nominal(x, nominals)
+    idx, r = obj.nearest(geometry, x, nominals)
     jinv = jnp.moveaxis(jnp.linalg.inv(geometry.jacobian(nominals))[idx], 0, -1)
-    dirs = [d * v]
+    w = obj.weights(geometry, x.dtype)
+    dirs = [d * v if w is None else d * v / w]
     for k in range(random_directions):
         z = jax.random.normal(jax.random.fold_in(key, k), x.shape, x.dtype)
-        dirs.append(d * z / jnp.linalg.norm(z, axis=-1, keepdims=True))
+        dirs.append(d * z / jnp.linalg.norm(z if w is None else z * w, axis=-1, keepdims=True))
     worst = jnp.zeros(x.shape[0], x.dtype)
     for e0 in dirs:
-        out = _contraction.contraction_soa(geometry.lengths_soa, x.T, (x + e0).T, jinv, jnp.ones((), x.dtype), iters)
+        out = _contraction.contraction_soa(geometry.lengths_soa, x.T, (x + e0).T, jinv, jnp.ones((), x.dtype), iters,
+                                           weights=w)
         worst = jnp.maximum(worst, jnp.where(out.diverged | ~jnp.isfinite(out.rho_max), jnp.inf, out.rho_max))
     return jnp.linalg.norm(jnp.einsum("nij,nj->ni", e, v), axis=-1), worst, r
 
@@ -82,11 +89,12 @@ def evaluate_nominals(
     geometry, nominals, x, key, *, d: float = ERROR_MM, iters: int = 8, rho_target: float = RHO_TARGET,
     random_directions: int = 1, chunk: int = 32768,
 ) -> dict:
-    """Held-out figures of a nominal set ``(M, 6)`` on poses ``x (n, 6)``.
+    """Held-out figures of a nominal set ``(M, n)`` on poses ``x (s, n)`` of any mechanism.
 
-    Each pose uses its nearest nominal (Theorem metric). ``σ(E)`` is exact (SVD). ``ρ̂`` is the
-    measured contraction of :func:`hapjax.estimator._contraction.contraction_soa` (α = 1, ``iters``
-    iterations) from initial errors of size ``d`` mm: the worst linear direction and
+    Each pose uses its nearest nominal (Theorem metric). ``σ(E)`` is exact (SVD), in the error
+    norm. ``ρ̂`` is the measured contraction of
+    :func:`hapjax.estimator._contraction.contraction_soa` (α = 1, ``iters`` iterations) from
+    initial errors of size ``d`` (mm in the error norm): the worst linear direction and
     ``random_directions`` random ones from ``key``, the worst of them per pose. A non-finite
     ``ρ̂`` (divergence) counts as ``inf``: worst becomes ``inf`` and the pose fails the target.
 
@@ -95,8 +103,10 @@ def evaluate_nominals(
         "rho_target", "d_mm", "iters", "samples", "count", "r_max_mm"}``.
     """
     nominals = jnp.asarray(nominals, x.dtype)
-    if nominals.ndim != 2 or nominals.shape[1] != 6:
-        raise ValueError(f"nominals must be (M, 6), got {tuple(nominals.shape)}")
+    if nominals.ndim != 2 or nominals.shape[1] != geometry.n:
+        raise ValueError(f"nominals must be (M, {geometry.n}), got {tuple(nominals.shape)}")
+    if x.ndim != 2 or x.shape[1] != geometry.n:
+        raise ValueError(f"poses must be (s, {geometry.n}), got {tuple(x.shape)}")
     g = geometry.astype(x.dtype)
     n = x.shape[0]
     size = min(chunk, n)
@@ -123,8 +133,8 @@ def evaluate_nominals(
 
 @dataclasses.dataclass
 class Placement:
-    """Outcome of :func:`place_nominals`: the chosen nominals ``(M, 6)``, the candidate
-    baselines ``{label: (M, 6)}``, their selection-set scores, the optimiser's history, and
+    """Outcome of :func:`place_nominals`: the chosen nominals ``(M, n)``, the candidate
+    baselines ``{label: (M, n)}``, their selection-set scores, the optimiser's history, and
     which candidate was chosen (``"optimised from <label>"`` or a baseline's label) with its
     selection-set score (never above the best baseline's), and the baselines the optimiser
     started from."""
@@ -140,38 +150,41 @@ class Placement:
 
 def _balanced(shape, max_factor: int) -> bool:
     """A grid with at most ``max_factor`` points per axis whose used axes differ by at most 2x
-    in count, using as many axes as it can (every axis once it has more than 32 points)."""
+    in count, using as many axes as it can (every axis once it has more than ``2^k`` points)."""
     used = [k for k in shape if k > 1]
     if not used or max(used) > max_factor or max(used) > 2 * min(used):
         return False
-    return len(used) == 5 or all(k == 2 for k in used)
+    return len(used) == len(shape) or all(k == 2 for k in used)
 
 
-def baseline_candidates(key, geometry, workspace: Workspace, x_train, count: int, *, grids: bool = True,
+def baseline_candidates(key, geometry, workspace, x_train, count: int, *, grids: bool = True,
                         max_grid_factor: int | None = None) -> dict:
-    """``{label: (count, 6)}``: the workspace centre (``count == 1``), every product grid of
-    ``count`` points (:func:`hapjax.design._placement.grid_shapes`; with ``max_grid_factor``, only the
-    balanced ones, see :func:`_balanced`) and k-means of ``x_train``."""
-    L = geometry.stylus_length
+    """``{label: (count, n)}``: the workspace centre (``count == 1``), every product grid of
+    ``count`` points over the workspace's map coordinates
+    (:func:`hapjax.design._placement.grid_shapes`; with ``max_grid_factor``, only the balanced
+    ones, see :func:`_balanced`) and k-means of ``x_train``
+    (:func:`hapjax.design._placement.kmeans_nominals`)."""
     dtype = x_train.dtype
+    k, names = pl.workspace_width(geometry), pl.axis_names(geometry)
     out = {}
     if count == 1:
-        out["centre"] = pl.centre_nominals(workspace, L, dtype)
+        out["centre"] = pl.centre_nominals(workspace, geometry, dtype)
     if grids:
-        for shape in pl.grid_shapes(count):
+        for shape in pl.grid_shapes(count, k):
             if count > 1 and (max_grid_factor is None or _balanced(shape, max_grid_factor)):
-                out[pl.grid_label(shape)] = pl.grid_nominals(workspace, shape, L, dtype)
+                out[pl.grid_label(shape, names)] = pl.grid_nominals(workspace, shape, geometry, dtype)
     if count <= x_train.shape[0]:
-        out["k-means"] = pl.kmeans_nominals(key, x_train, count, L)
+        out["k-means"] = pl.kmeans_nominals(key, x_train, count, geometry, workspace=workspace)
     return out
 
 
 def place_nominals(
-    key, geometry, workspace: Workspace, count: int, *, samples: pl.TrainingSamples = pl.TrainingSamples(),
+    key, geometry, workspace, count: int, *, samples: pl.TrainingSamples = pl.TrainingSamples(),
     settings: pl.PlacementSettings = pl.PlacementSettings(), starts: int = 3, grids: bool = True,
     max_grid_factor: int | None = None, progress=None,
 ) -> Placement:
-    """Place ``count`` nominals: score the baselines on the selection set
+    """Place ``count`` nominals of ``geometry`` (any mechanism) over ``workspace`` (a box of its
+    map coordinates; ``None``: ``geometry.default_workspace()``): score the baselines on the selection set
     (:func:`hapjax.design._placement.selection_score`), start the optimiser from the ``starts``
     baselines with the lowest upper tail there (mean of the top 1 % of ``σ(E)``), and return
     the lowest-scoring of every run's best iterate *and every baseline*, so the result is
@@ -183,9 +196,9 @@ def place_nominals(
         raise ValueError(f"count must be a positive number of nominals, got {count}")
     if starts < 1:
         raise ValueError(f"starts must be >= 1, got {starts}")
-    L = geometry.stylus_length
-    base = samples.base_set(key, workspace, L)
-    selection = samples.selection_set(key, workspace, L)
+    workspace = pl.check_workspace(workspace, geometry)
+    base = samples.base_set(key, workspace, geometry)
+    selection = samples.selection_set(key, workspace, geometry)
     cands = baseline_candidates(jax.random.fold_in(key, 7), geometry, workspace, base, count, grids=grids,
                                 max_grid_factor=max_grid_factor)
     hard, ascend = pl.hard_values_fn(geometry), pl.ascent_fn(geometry, workspace)
@@ -221,14 +234,27 @@ def place_nominals(
 
 
 def r_star_and_k(geometry, nominal=None, rho_target: float = RHO_TARGET, d: float = ERROR_MM, step_mm: float = STEP_MM):
-    """``(r* mm, K)`` of the Jacobian-refresh rule ``K = floor(r* / (v T))`` (docs/theory.md#refresh)."""
-    r = float(obj.r_star(geometry, rho_target, d, nominal))
-    return r, int(math.floor(r / step_mm))
+    """``(r* mm, K)`` of the Jacobian-refresh rule ``K = floor(r* / (v T))`` (docs/theory.md#refresh).
 
+    The stylus uses its Lemma constants (:func:`hapjax.design._objectives.r_star`); an
+    unattainable target gives ``(0, 0)``. Another mechanism uses the generic constants
+    (:func:`hapjax.bounds.r_star_lipschitz`, ``d`` in its error norm): ``(0, 0)`` where the
+    target is unattainable, ``(nan, None)`` where the mechanism cannot supply the bound's data
+    (its Lipschitz constants) for this nominal and radius."""
+    if _bounds.has_lemma_constants(geometry):
+        r = float(obj.r_star(geometry, rho_target, d, nominal))
+        return r, int(math.floor(r / step_mm))
+    try:
+        r = float(_bounds.r_star_lipschitz(geometry, rho_target, d, nominal=nominal))
+    except ValueError as err:
+        if "unattainable" in str(err):
+            return 0.0, 0
+        return math.nan, None
+    return r, int(math.floor(r / step_mm)) if math.isfinite(r) else None
 
 
 def smallest_count(
-    key, geometry, workspace: Workspace, *, samples: pl.TrainingSamples = pl.TrainingSamples(),
+    key, geometry, workspace, *, samples: pl.TrainingSamples = pl.TrainingSamples(),
     settings: pl.PlacementSettings = pl.PlacementSettings(), rho_target: float = RHO_TARGET, count_max: int = 256,
     factor: int = 5, progress=None,
 ) -> dict:
@@ -241,7 +267,8 @@ def smallest_count(
     """
     if count_max < 1:
         raise ValueError(f"count_max must be positive, got {count_max}")
-    held = held_out_set(key, workspace, samples, geometry.stylus_length, factor)
+    workspace = pl.check_workspace(workspace, geometry)
+    held = held_out_set(key, workspace, samples, geometry, factor)
     tried = {}
 
     def worst(m):

@@ -1,10 +1,13 @@
 """Differentiable design objectives over a set of workspace samples (docs/design.md#objectives).
 
-Every objective is a function of ``(geometry, nominals (M, 6), x (n, 6))`` plus static
-settings, jit-able and differentiable in the geometry's leaves and in the nominals. A pose
-uses the nominal nearest it in the Theorem's metric ``max(|p - p0_j|, |q - q0_j|)``
-(:func:`hapjax.nearest_nominal`); that assignment is piecewise constant, so it carries no
-gradient (the optimisers re-assign at every step).
+Every objective is a function of ``(mechanism, nominals (M, n), x (s, n))`` plus static
+settings, for any mechanism of the protocol (:class:`hapjax.Mechanism`), jit-able and
+differentiable in the mechanism's leaves and in the nominals. A pose uses the nominal nearest
+it in the Theorem's metric, :meth:`hapjax.Mechanism.distance` (for the stylus
+``max(|p - p0_j|, |q - q0_j|)``, :func:`hapjax.nearest_nominal`); that assignment is piecewise
+constant, so it carries no gradient (the optimisers re-assign at every step). ``σ(E)`` is
+taken in the mechanism's error norm ``|W e|`` (``Mechanism.error_weights``; ``W = I`` when it
+declares none): ``σ(W E W^{-1})``, as :func:`hapjax.bounds.sigma_e` takes it.
 
 The worst case over the samples is smoothed by :class:`Smooth`: a log-mean-exp with
 temperature ``T`` (``T log mean_i exp(v_i / T)``, between the mean and the max, tending to the
@@ -20,8 +23,58 @@ import jax.numpy as jnp
 
 from ..theory import _bounds
 from ..estimator._contraction import roundoff_floor
-from ..mechanisms._base import safe_norm
+from ..mechanisms._base import Mechanism, safe_norm
+from ..mechanisms._stylus import Geometry
 from ..mechanisms._workspace import nearest_nominal
+
+
+# ----------------------------------------------------------------------------- the mechanism
+
+
+def is_stylus(mechanism) -> bool:
+    """Whether ``mechanism`` is the stylus (its own code paths keep its results bit for bit)."""
+    return isinstance(mechanism, Geometry)
+
+
+def nearest(mechanism, x, nominals) -> tuple[jax.Array, jax.Array]:
+    """``(index (...) int32, r (...) mm)``: the nominal nearest each pose ``x (..., n)`` among
+    ``nominals (M, n)`` in the mechanism's metric (:meth:`hapjax.Mechanism.distance`), and that
+    distance; ties go to the lowest index. The stylus uses :func:`hapjax.nearest_nominal`."""
+    if is_stylus(mechanism):
+        return nearest_nominal(x, nominals)
+    r = mechanism.distance(jnp.asarray(x)[..., None, :], jnp.asarray(nominals))
+    idx = jnp.argmin(r, axis=-1).astype(jnp.int32)
+    return idx, jnp.take_along_axis(r, idx[..., None], axis=-1)[..., 0]
+
+
+def metric(mechanism, x, y) -> jax.Array:
+    """The Theorem's metric between broadcasting poses ``x`` and ``y`` (mm), with a finite
+    gradient where they coincide: the largest attachment-point displacement, each through
+    :func:`safe_norm` (a mechanism that overrides ``distance`` is used as it is)."""
+    if is_stylus(mechanism):
+        d = x - y
+        return jnp.maximum(safe_norm(d[..., :3]), safe_norm(d[..., 3:]))
+    if type(mechanism).distance is Mechanism.distance:
+        return jnp.max(safe_norm(mechanism.attachment_points(x) - mechanism.attachment_points(y)), axis=-1)
+    return mechanism.distance(x, y)
+
+
+def weights(mechanism, dtype):
+    """The error norm's weights ``w (n,)`` (``Mechanism.error_weights``) in ``dtype``, or ``None``."""
+    w = getattr(mechanism, "error_weights", None)
+    return None if w is None else jnp.asarray(w, dtype)
+
+
+def weigh(mechanism, e: jax.Array) -> jax.Array:
+    """``W e W^{-1}`` of ``(..., n, n)`` matrices (``e`` itself without error weights)."""
+    w = weights(mechanism, e.dtype)
+    return e if w is None else e * (w[:, None] / w[None, :])
+
+
+def error_norm(mechanism, e: jax.Array, keepdims: bool = False) -> jax.Array:
+    """``|W e|`` of chart vectors ``e (..., n)``, with a finite gradient at 0."""
+    w = weights(mechanism, e.dtype)
+    return safe_norm(e if w is None else w * e, keepdims=keepdims)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,10 +119,12 @@ def smooth_min(v: jax.Array, smooth: Smooth) -> jax.Array:
     return -smooth_max(-v, smooth)
 
 
-def assigned_nominals(x: jax.Array, nominals: jax.Array) -> jax.Array:
-    """``(n, 6)``: for each pose its nearest nominal (Theorem metric); gradient flows to the
-    chosen nominal, not through the (piecewise constant) choice."""
-    idx, _ = nearest_nominal(jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals))
+def assigned_nominals(x: jax.Array, nominals: jax.Array, mechanism=None) -> jax.Array:
+    """``(s, n)``: for each pose its nearest nominal (Theorem metric of ``mechanism``; the
+    stylus's without one); gradient flows to the chosen nominal, not through the (piecewise
+    constant) choice."""
+    x, nominals = jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals)
+    idx, _ = nearest_nominal(x, nominals) if mechanism is None else nearest(mechanism, x, nominals)
     return nominals[idx]
 
 
@@ -97,15 +152,21 @@ def bottom_singular_value(a: jax.Array) -> jax.Array:
 
 
 def jacobian_error_assigned(geometry, nominals: jax.Array, x: jax.Array) -> jax.Array:
-    """``E(x) = I - J(x0_j)^{-1} J(x)`` with ``x0_j`` the nearest nominal, ``(n, 6, 6)``."""
-    jinv = jnp.linalg.inv(geometry.jacobian(nominals))  # (M, 6, 6), one inverse per nominal
-    idx, _ = nearest_nominal(jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals))
-    return jnp.eye(6, dtype=x.dtype) - jinv[idx] @ geometry.jacobian(x)
+    """``E(x) = I - J(x0_j)^{-1} J(x)`` with ``x0_j`` the nearest nominal, ``(s, n, n)``."""
+    jinv = jnp.linalg.inv(geometry.jacobian(nominals))  # (M, n, n), one inverse per nominal
+    idx, _ = nearest(geometry, jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals))
+    return jnp.eye(x.shape[-1], dtype=x.dtype) - jinv[idx] @ geometry.jacobian(x)
+
+
+def error_matrix_assigned(geometry, nominals: jax.Array, x: jax.Array) -> jax.Array:
+    """``W E(x) W^{-1}`` (:func:`jacobian_error_assigned` in the error norm), ``(s, n, n)``."""
+    return weigh(geometry, jacobian_error_assigned(geometry, nominals, x))
 
 
 def sigma_e_assigned(geometry, nominals: jax.Array, x: jax.Array) -> jax.Array:
-    """``σ(E(x))`` of each pose with its nearest nominal, ``(n,)``, differentiable."""
-    return top_singular_value(jacobian_error_assigned(geometry, nominals, x))
+    """``σ(E(x))`` of each pose with its nearest nominal, in the error norm, ``(s,)``,
+    differentiable."""
+    return top_singular_value(error_matrix_assigned(geometry, nominals, x))
 
 
 def sigma_objective(geometry, nominals, x, smooth: Smooth = Smooth()) -> jax.Array:
@@ -114,23 +175,25 @@ def sigma_objective(geometry, nominals, x, smooth: Smooth = Smooth()) -> jax.Arr
 
 
 def unrolled_contraction(geometry, nominals, x, e0, iters: int = 4) -> jax.Array:
-    """``(n,)`` measured contraction ``ρ̂ = max_k |e_{k+1}| / |e_k|`` (docs/theory.md#measured-contraction), with the
-    estimator ``x̂_{k+1} = x̂_k + J0^{-1} (l(x) - l(x̂_k))`` (α = 1, eq. 2) unrolled ``iters``
-    times so that it differentiates; ``e0 (n, k, 6)`` are ``k`` initial errors per pose (mm,
-    held fixed) and the worst over them is returned. Steps with ``|e_k|`` under the round-off
-    floor ``1e3 eps max|x|`` are not counted (ratio 0), as in :mod:`hapjax.estimator._contraction`.
+    """``(s,)`` measured contraction ``ρ̂ = max_k |e_{k+1}| / |e_k|``
+    (docs/theory.md#measured-contraction), with the estimator
+    ``x̂_{k+1} = x̂_k + J0^{-1} (q(x) - q(x̂_k))`` (α = 1) unrolled ``iters`` times so that it
+    differentiates; ``e0 (s, k, n)`` are ``k`` initial errors per pose (chart units, held
+    fixed) and the worst over them is returned. Errors are measured in the error norm
+    (:func:`error_norm`). Steps with ``|e_k|`` under the round-off floor ``1e3 eps max|x|`` are
+    not counted (ratio 0), as in :mod:`hapjax.estimator._contraction`.
     """
     jinv = jnp.linalg.inv(geometry.jacobian(nominals))
-    idx, _ = nearest_nominal(jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals))
-    jinv = jinv[idx][:, None]  # (n, 1, 6, 6)
-    lm = geometry.lengths(x)[:, None]  # (n, 1, 6)
+    idx, _ = nearest(geometry, jax.lax.stop_gradient(x), jax.lax.stop_gradient(nominals))
+    jinv = jinv[idx][:, None]  # (s, 1, n, n)
+    lm = geometry.lengths(x)[:, None]  # (s, 1, n)
     floor = roundoff_floor(x.T)[:, None]
     xh = x[:, None] + e0
-    e_prev = safe_norm(e0)
+    e_prev = error_norm(geometry, e0)
     worst = jnp.zeros_like(e_prev)
     for _ in range(iters):
         xh = xh + jnp.einsum("...ij,...j->...i", jinv, lm - geometry.lengths(xh))
-        e_next = safe_norm(xh - x[:, None])
+        e_next = error_norm(geometry, xh - x[:, None])
         use = e_prev > floor
         # Guard the divisor too, so the unused branch's gradient is not inf * 0 = NaN.
         worst = jnp.maximum(worst, jnp.where(use, e_next / jnp.where(use, e_prev, 1.0), 0.0))
@@ -140,7 +203,7 @@ def unrolled_contraction(geometry, nominals, x, e0, iters: int = 4) -> jax.Array
 
 def rho_objective(geometry, nominals, x, e0, smooth: Smooth = Smooth(), iters: int = 4) -> jax.Array:
     """(b) Smooth worst case over ``x`` of the unrolled measured ``ρ̂`` (see
-    :func:`unrolled_contraction`; ``e0 (n, k, 6)`` fixed initial errors of size ``d``)."""
+    :func:`unrolled_contraction`; ``e0 (s, k, n)`` fixed initial errors of size ``d``)."""
     return smooth_max(unrolled_contraction(geometry, nominals, x, e0, iters), smooth)
 
 
@@ -150,8 +213,11 @@ def r_star(geometry, rho_target, d, nominal=None) -> jax.Array:
 
     The root and its implicit-function gradient are those of :func:`hapjax.bounds.r_star`
     (at ``α = 1``); unlike it, an unattainable target gives 0 instead of an error, so that an
-    optimiser can pass through such a geometry.
+    optimiser can pass through such a geometry. Needs the stylus's Lemma constants
+    (``ValueError`` for another mechanism, whose ``r*`` is the host-side
+    :func:`hapjax.bounds.r_star_lipschitz`, without a gradient).
     """
+    _bounds.require_lemma_constants(geometry)
     nominal = geometry.nominal if nominal is None else nominal
     dtype = geometry.stylus_length.dtype
     rho_target, d = jnp.asarray(rho_target, dtype), jnp.asarray(d, dtype)

@@ -1,12 +1,17 @@
-"""Placement of ``M`` nominal points over a workspace, and the baselines it is judged against.
+"""Placement of ``M`` nominal points over a workspace, and the baselines it is judged against
+(docs/design.md#placement), for any mechanism of the protocol.
 
-A nominal is parametrised by its normalised workspace coordinates ``u (5,)``: centre
-``m = c + h u_{0:3}`` (mm) and direction angles ``φ, θ = mid + half u_{3:5}`` (degrees), so
-that ``|p0 - q0| = L`` holds by construction (:func:`hapjax.pose_from_centre`). The optimiser
+The workspace is a box of the mechanism's map coordinates (``Mechanism.workspace_axes``; the
+stylus's :class:`hapjax.Workspace` or a :class:`hapjax.Box`). A nominal is parametrised by its
+normalised coordinates ``u ∈ [-1, 1]^k`` in that box: the pose
+``m.poses_from_coordinates(mid + half u)``, valid by construction. For the stylus these are
+the centre ``m = c + h u_{0:3}`` (mm) and the direction angles ``φ, θ = mid + half u_{3:5}``
+(degrees), so that ``|p0 - q0| = L`` holds (:func:`hapjax.pose_from_centre`). The optimiser
 (Adam, :mod:`optax`) minimises a smooth worst case (:mod:`hapjax.design._objectives`) of the
 per-pose value (``σ(E)`` by default). During training a pose is assigned *pessimistically*
 to its nearest nominals: its value is ``max_j σ_j - (r_j - r_min) / τ`` over the few nominals
-nearest in the Theorem's metric ``r_j = max(|p - p0_j|, |q - q0_j|)``, an upper bound of the
+nearest in the Theorem's metric ``r_j`` (:meth:`hapjax.Mechanism.distance`; for the stylus
+``max(|p - p0_j|, |q - q0_j|)``), an upper bound of the
 nearest-nominal value that equals it as τ -> 0 (τ is annealed towards 0). A pose near a cell
 boundary thus counts against every nominal that a small move could hand it to, so a step
 cannot lower the worst case by pushing a peak across a boundary; the log-sum-exp temperature
@@ -17,6 +22,11 @@ round and refined by local ascent (an exchange method for the semi-infinite min-
 iterate kept is the one with the lowest *hard* (nearest-nominal) worst case on a separate
 selection set (see ``PlacementSettings.probes``); the start counts, so a run never returns
 worse than its start on that set.
+
+Functions that used to take the stylus length ``L`` take the mechanism in its place; a bare
+number is still read as the stylus length, with the stylus's workspace coordinates. The
+stylus keeps its own formulas (sampling, metric, k-means in end-point coordinates), so its
+results are unchanged bit for bit.
 """
 
 from __future__ import annotations
@@ -31,8 +41,9 @@ import numpy as np
 import optax
 
 from ..design import _objectives as obj
-from ..mechanisms._base import safe_norm
-from ..mechanisms._workspace import WORKSPACE_AXES, Workspace, poses_from_coordinates, sample_workspace, workspace_coordinates
+from ..mechanisms._base import Mechanism
+from ..mechanisms._workspace import (WORKSPACE_AXES, _uniform_rows, poses_from_coordinates, sample_workspace,
+                                     workspace_coordinates)
 
 #: Per-pose values a placement can minimise the smooth worst case of.
 OBJECTIVES = ("sigma", "rho")
@@ -40,41 +51,131 @@ OBJECTIVES = ("sigma", "rho")
 ASSIGNMENTS = ("robust", "soft", "hard")
 
 
-def _scales(workspace: Workspace) -> tuple[np.ndarray, np.ndarray]:
-    lo, hi = workspace.lower, workspace.upper
+# ----------------------------------------------------------------------------- the workspace chart
+
+
+def _box(workspace) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper corners of a workspace box (``Workspace`` or ``Box``), float64."""
+    return np.asarray(workspace.lower, np.float64), np.asarray(workspace.upper, np.float64)
+
+
+def _scales(workspace) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = _box(workspace)
     half = 0.5 * (hi - lo)
     return 0.5 * (lo + hi), np.where(half > 0, half, 1.0)
 
 
-def nominals_from_params(u: jax.Array, workspace: Workspace, stylus_length) -> jax.Array:
-    """``(M, 5)`` normalised coordinates -> ``(M, 6)`` nominal poses (mm) with ``|p - q| = L``."""
-    mid, half = _scales(workspace)
-    return poses_from_coordinates(jnp.asarray(mid, u.dtype) + jnp.asarray(half, u.dtype) * u, stylus_length)
+def _is_length(mechanism) -> bool:
+    """A bare number in a mechanism's place: the stylus length of the older calling form."""
+    return not isinstance(mechanism, Mechanism)
 
 
-def params_from_nominals(nominals: jax.Array, workspace: Workspace) -> jax.Array:
-    """Inverse of :func:`nominals_from_params` (the stylus length is read off the poses)."""
+def workspace_width(mechanism) -> int:
+    """Number of map coordinates of ``mechanism`` (5 for a stylus length)."""
+    return len(WORKSPACE_AXES) if _is_length(mechanism) else len(mechanism.workspace_axes)
+
+
+def axis_names(mechanism) -> tuple:
+    """Names of the map coordinates (``Mechanism.workspace_axes``)."""
+    return WORKSPACE_AXES if _is_length(mechanism) else tuple(mechanism.workspace_axes)
+
+
+def check_workspace(workspace, mechanism):
+    """``workspace`` (default ``mechanism.default_workspace()``) after checking that it is a box
+    of the mechanism's map coordinates; ``ValueError`` naming the mismatch otherwise."""
+    if workspace is None:
+        if _is_length(mechanism):
+            raise ValueError("a workspace is needed when the mechanism is given by a stylus length")
+        return mechanism.default_workspace()
+    try:
+        lo, hi = _box(workspace)
+    except (AttributeError, TypeError, ValueError) as err:
+        raise ValueError(f"the workspace must be a box with lower and upper corners, got {workspace!r}") from err
+    k = workspace_width(mechanism)
+    if lo.shape != (k,) or hi.shape != (k,):
+        name = "stylus" if _is_length(mechanism) else mechanism.name
+        raise ValueError(f"the {name} workspace is a box of {k} map coordinates ({', '.join(axis_names(mechanism))}), "
+                         f"got one of {lo.size}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+        raise ValueError(f"the workspace box must be finite with lower <= upper, got {lo.tolist()}, {hi.tolist()}")
+    return workspace
+
+
+def poses_from_map(mechanism, coords) -> jax.Array:
+    """Map coordinates ``(..., k)`` -> poses ``(..., n)`` of ``mechanism``
+    (``Mechanism.poses_from_coordinates``; a number: the stylus of that length)."""
+    if _is_length(mechanism):
+        return poses_from_coordinates(coords, mechanism)
+    if obj.is_stylus(mechanism):
+        return poses_from_coordinates(coords, mechanism.stylus_length)
+    return mechanism.poses_from_coordinates(coords)
+
+
+def map_coordinates(mechanism, x) -> jax.Array:
+    """Poses ``(..., n)`` -> map coordinates ``(..., k)`` (``Mechanism.coordinates``; ``None`` or
+    a number: the stylus's workspace coordinates)."""
+    if mechanism is None or _is_length(mechanism) or obj.is_stylus(mechanism):
+        return workspace_coordinates(x)
+    return mechanism.coordinates(x)
+
+
+def nominals_from_params(u: jax.Array, workspace, mechanism) -> jax.Array:
+    """``(M, k)`` normalised coordinates -> ``(M, n)`` nominal poses of ``mechanism`` (for a
+    stylus, or a stylus length ``L``: poses with ``|p - q| = L``)."""
     mid, half = _scales(workspace)
-    c = workspace_coordinates(nominals)
+    return poses_from_map(mechanism, jnp.asarray(mid, u.dtype) + jnp.asarray(half, u.dtype) * u)
+
+
+def params_from_nominals(nominals: jax.Array, workspace, mechanism=None) -> jax.Array:
+    """Inverse of :func:`nominals_from_params` (without ``mechanism``: the stylus's workspace
+    coordinates, the stylus length read off the poses)."""
+    mid, half = _scales(workspace)
+    c = map_coordinates(mechanism, nominals)
     return (c - jnp.asarray(mid, c.dtype)) / jnp.asarray(half, c.dtype)
+
+
+def sample_box(key, workspace, n: int, mechanism, *, start: int = 0, dtype=None) -> jax.Array:
+    """``(n, dof)`` poses uniform in the workspace box of map coordinates. Pose ``i`` depends only
+    on ``(key, start + i)`` (as :func:`hapjax.sample_workspace`, which the stylus uses), so that
+    disjoint index ranges give disjoint sample sets."""
+    if _is_length(mechanism):
+        return sample_workspace(key, workspace, n, mechanism, start=start, dtype=dtype)
+    if obj.is_stylus(mechanism):
+        return sample_workspace(key, workspace, n, mechanism.stylus_length, start=start, dtype=dtype)
+    return _sample_box(key, workspace, n, mechanism, start=start, dtype=dtype)
+
+
+@functools.partial(jax.jit, static_argnames=("workspace", "n", "dtype"))
+def _sample_box(key, workspace, n: int, mechanism, *, start: int = 0, dtype=None) -> jax.Array:
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    lo, hi = _box(workspace)
+    idx = jnp.arange(n, dtype=jnp.uint32) + jnp.asarray(start).astype(jnp.uint32)
+    u = _uniform_rows(key, idx, lo.size, dtype)
+    return mechanism.poses_from_coordinates(jnp.asarray(lo, dtype) + u * jnp.asarray(hi - lo, dtype))
+
+
+def _in_dtype(mechanism, dtype):
+    return jnp.asarray(mechanism, dtype) if _is_length(mechanism) else mechanism.astype(dtype)
 
 
 # ----------------------------------------------------------------------------- baselines
 
 
-def centre_nominals(workspace: Workspace, stylus_length, dtype=jnp.float64) -> jax.Array:
-    """``(1, 6)``: the workspace centre (centre of the box, middle direction)."""
-    return nominals_from_params(jnp.zeros((1, 5), dtype), workspace, jnp.asarray(stylus_length, dtype))
+def centre_nominals(workspace, mechanism, dtype=jnp.float64) -> jax.Array:
+    """``(1, n)``: the workspace centre (centre of the box; for the stylus the middle direction)."""
+    k = _box(workspace)[0].size
+    return nominals_from_params(jnp.zeros((1, k), dtype), workspace, _in_dtype(mechanism, dtype))
 
 
-def grid_shapes(count: int) -> list[tuple[int, ...]]:
-    """Every way of writing ``count`` as a product of per-axis counts on the five workspace
-    axes (x, y, z, azimuth, elevation): for 8 these include the ten 2x2x2 grids on three of
-    the five axes (the quarter points), the twenty 4x2 and the five 8x1 ones."""
+def grid_shapes(count: int, axes: int = 5) -> list[tuple[int, ...]]:
+    """Every way of writing ``count`` as a product of per-axis counts on ``axes`` workspace
+    axes (default the stylus's five, x, y, z, azimuth, elevation): for 8 these include the ten
+    2x2x2 grids on three of the five axes (the quarter points), the twenty 4x2 and the five
+    8x1 ones."""
     shapes = []
 
     def rec(prefix, rest):
-        if len(prefix) == 5:
+        if len(prefix) == axes:
             if rest == 1:
                 shapes.append(tuple(prefix))
             return
@@ -86,17 +187,19 @@ def grid_shapes(count: int) -> list[tuple[int, ...]]:
     return shapes
 
 
-def grid_nominals(workspace: Workspace, shape, stylus_length, dtype=jnp.float64) -> jax.Array:
-    """``(prod(shape), 6)``: a cell-centred grid (2 points sit at the quarter points; an axis
-    with count 1 stays at the centre)."""
+def grid_nominals(workspace, shape, mechanism, dtype=jnp.float64) -> jax.Array:
+    """``(prod(shape), n)``: a cell-centred grid over the workspace box, one count per map
+    coordinate (2 points sit at the quarter points; an axis with count 1 stays at the centre)."""
+    if len(shape) != _box(workspace)[0].size:
+        raise ValueError(f"a grid needs one count per workspace axis ({_box(workspace)[0].size}), got {tuple(shape)}")
     axes = [(np.arange(k) + 0.5) / k * 2.0 - 1.0 for k in shape]
-    u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 5)
-    return nominals_from_params(jnp.asarray(u, dtype), workspace, jnp.asarray(stylus_length, dtype))
+    u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(shape))
+    return nominals_from_params(jnp.asarray(u, dtype), workspace, _in_dtype(mechanism, dtype))
 
 
-def grid_label(shape) -> str:
-    """``"grid 2x2x2 (x, y, azimuth)"``."""
-    used = [(k, a) for k, a in zip(shape, WORKSPACE_AXES) if k > 1]
+def grid_label(shape, names=WORKSPACE_AXES) -> str:
+    """``"grid 2x2x2 (x, y, azimuth)"`` (``names``: the map coordinates, default the stylus's)."""
+    used = [(k, a) for k, a in zip(shape, names) if k > 1]
     if not used:
         return "grid 1 (centre)"
     return f"grid {'x'.join(str(k) for k, _ in used)} ({', '.join(a for _, a in used)})"
@@ -114,18 +217,38 @@ def project_to_stylus(c: jax.Array, stylus_length) -> jax.Array:
     return jnp.concatenate([m - half, m + half], axis=-1)
 
 
-def kmeans_nominals(key, x: jax.Array, count: int, stylus_length, iters: int = 50) -> jax.Array:
-    """``(count, 6)``: k-means (Lloyd) of the poses ``x (n, 6)`` in end-point coordinates
-    ``R^6`` (Euclidean), seeded by k-means++ from ``key``, centroids projected back to
-    ``|p - q| = L``. Empty clusters keep their previous centroid."""
+def kmeans_nominals(key, x: jax.Array, count: int, mechanism, iters: int = 50, *, workspace=None) -> jax.Array:
+    """``(count, n)``: k-means (Lloyd) of the poses ``x (s, n)``, seeded by k-means++ from
+    ``key``; empty clusters keep their previous centroid.
+
+    For the stylus (or a stylus length ``L``): in end-point coordinates ``R^6`` (Euclidean),
+    centroids projected back to ``|p - q| = L``. For another mechanism: in the normalised map
+    coordinates of ``workspace`` (default ``mechanism.default_workspace()``; each axis scaled
+    by its half width), centroids mapped back by ``poses_from_coordinates``, so they are valid
+    poses inside the box (a mean of points of a box lies in it)."""
     n = x.shape[0]
     if count > n:
         raise ValueError(f"k-means needs at least as many samples ({n}) as clusters ({count})")
-    return _kmeans(key, x, count, iters, jnp.asarray(stylus_length, x.dtype))
+    if _is_length(mechanism) or obj.is_stylus(mechanism):
+        L = mechanism if _is_length(mechanism) else mechanism.stylus_length
+        return _kmeans(key, x, count, iters, jnp.asarray(L, x.dtype))
+    ws = check_workspace(workspace, mechanism)
+    u = _kmeans_plain(key, params_from_nominals(x, ws, mechanism), count, iters)
+    return nominals_from_params(jnp.clip(u, -1.0, 1.0), ws, mechanism.astype(x.dtype))
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
 def _kmeans(key, x, count, iters, stylus_length):
+    return project_to_stylus(_lloyd(key, x, count, iters), stylus_length)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _kmeans_plain(key, x, count, iters):
+    return _lloyd(key, x, count, iters)
+
+
+def _lloyd(key, x, count, iters):
+    """Centroids ``(count, d)`` of ``x (s, d)``: k-means++ seeding, then ``iters`` Lloyd steps."""
     n = x.shape[0]
 
     def seed(carry, k):
@@ -137,7 +260,7 @@ def _kmeans(key, x, count, iters, stylus_length):
 
     k0, k1 = jax.random.split(key)
     first = jax.random.randint(k0, (), 0, n)
-    cents = jnp.zeros((count, 6), x.dtype).at[0].set(x[first])
+    cents = jnp.zeros((count, x.shape[1]), x.dtype).at[0].set(x[first])
     d2 = jnp.sum((x - x[first]) ** 2, axis=-1)
     (cents, _, _), _ = jax.lax.scan(seed, (cents, d2, 1), jax.random.split(k1, count - 1))
 
@@ -148,8 +271,7 @@ def _kmeans(key, x, count, iters, stylus_length):
         mean = (onehot.T @ x) / jnp.where(size > 0, size, 1.0)[:, None]
         return jnp.where(size[:, None] > 0, mean, cents)
 
-    cents = jax.lax.fori_loop(0, iters, lloyd, cents)
-    return project_to_stylus(cents, stylus_length)
+    return jax.lax.fori_loop(0, iters, lloyd, cents)
 
 
 # ----------------------------------------------------------------------------- optimiser
@@ -205,14 +327,14 @@ class PlacementSettings:
 
 
 def _nearest_sigmas(geometry, nominals, x, k: int) -> tuple[jax.Array, jax.Array]:
-    """``(σ_j (n, k), r_j (n, k))``: ``σ(E(x; x0_j))`` and the Theorem distance (mm) of the
-    ``k`` nominals nearest each pose, nearest first."""
-    diff = x[:, None, :] - nominals[None]
-    r = jnp.maximum(safe_norm(diff[..., :3]), safe_norm(diff[..., 3:]))  # (n, M)
+    """``(σ_j (s, k), r_j (s, k))``: ``σ(E(x; x0_j))`` (error norm) and the Theorem distance
+    (mm, :func:`hapjax.design._objectives.metric`) of the ``k`` nominals nearest each pose,
+    nearest first."""
+    r = obj.metric(geometry, x[:, None, :], nominals[None])  # (s, M)
     neg, idx = jax.lax.top_k(-r, min(k, nominals.shape[0]))
     jinv = jnp.linalg.inv(geometry.jacobian(nominals))
-    e = jnp.eye(6, dtype=x.dtype) - jinv[idx] @ geometry.jacobian(x)[:, None]
-    return obj.top_singular_value(e), -neg
+    e = jnp.eye(x.shape[-1], dtype=x.dtype) - jinv[idx] @ geometry.jacobian(x)[:, None]
+    return obj.top_singular_value(obj.weigh(geometry, e)), -neg
 
 
 def soft_sigma_e(geometry, nominals, x, tau, k: int) -> jax.Array:
@@ -251,23 +373,29 @@ def per_pose_values(settings: PlacementSettings, geometry, nominals, x, key, tau
 
 
 def _error_directions(geometry, nominals, x, key, d, k):
-    """``(n, k + 1, 6)`` fixed initial errors of size ``d``: the worst linear direction (top
-    right singular vector of ``E``, held constant) and ``k`` random ones."""
-    e = jax.lax.stop_gradient(obj.jacobian_error_assigned(geometry, nominals, x))
+    """``(s, k + 1, n)`` fixed initial errors of size ``d`` in the error norm: the worst linear
+    direction (top right singular vector of ``W E W^{-1}``, held constant, mapped back by
+    ``W^{-1}``) and ``k`` random ones."""
+    e = jax.lax.stop_gradient(obj.error_matrix_assigned(geometry, nominals, x))
+    w = obj.weights(geometry, x.dtype)
     worst = obj.top_right_singular_vector(e) * d
-    z = jax.random.normal(key, (x.shape[0], k, 6), x.dtype)
-    rand = d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)
+    z = jax.random.normal(key, (x.shape[0], k, x.shape[-1]), x.dtype)
+    if w is None:
+        rand = d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)
+    else:
+        worst = worst / w
+        rand = d * z / jnp.linalg.norm(z * w, axis=-1, keepdims=True)
     return jnp.concatenate([worst[:, None], rand], axis=1)
 
 
-def make_step(settings: PlacementSettings, geometry, workspace: Workspace, optimizer) -> Callable:
+def make_step(settings: PlacementSettings, geometry, workspace, optimizer) -> Callable:
     """A jitted step ``(u, opt_state, x_train, key, temperature) -> (u, opt_state, loss, worst)``:
     ``loss`` is the smooth objective of the batch at the incoming ``u``, ``worst`` its hard max.
     ``trace_count()`` on the returned function tells how often it was traced (tests)."""
     traces = [0]
 
     def loss_fn(u, x, key, temperature, tau):
-        noms = nominals_from_params(u, workspace, geometry.stylus_length)
+        noms = nominals_from_params(u, workspace, geometry)
         v = per_pose_values(settings, geometry, noms, x, key, tau)
         hard = v if settings.assignment == "hard" else per_pose_values(settings, geometry, noms, x, key)
         return obj.smooth_max(v, settings.smooth, temperature), jnp.max(jax.lax.stop_gradient(hard))
@@ -296,8 +424,9 @@ def make_step(settings: PlacementSettings, geometry, workspace: Workspace, optim
 @dataclasses.dataclass(frozen=True)
 class TrainingSamples:
     """Where the samples an optimiser may look at come from; all are uniform over the workspace
-    from one key, in disjoint index ranges, so that a held-out set drawn from
-    ``[held_out_start, ...)`` never meets them.
+    box (:func:`sample_box`) from one key, in disjoint index ranges, so that a held-out set
+    drawn from ``[held_out_start, ...)`` never meets them. The set methods take the mechanism
+    (or, as before, a stylus length) after the workspace.
 
     Attributes:
         base: ``n_base`` samples, indices ``[0, n_base)``, always in the training batch.
@@ -329,20 +458,20 @@ class TrainingSamples:
         """First index free for a held-out set."""
         return self.total
 
-    def base_set(self, key, workspace, stylus_length):
-        return sample_workspace(key, workspace, self.n_base, stylus_length)
+    def base_set(self, key, workspace, mechanism):
+        return sample_box(key, workspace, self.n_base, mechanism)
 
-    def selection_set(self, key, workspace, stylus_length):
-        return sample_workspace(key, workspace, self.n_selection, stylus_length, start=self.n_base)
+    def selection_set(self, key, workspace, mechanism):
+        return sample_box(key, workspace, self.n_selection, mechanism, start=self.n_base)
 
-    def pool(self, key, workspace, stylus_length, r: int):
+    def pool(self, key, workspace, mechanism, r: int):
         start = self.n_base + self.n_selection + r * self.n_pool
-        return sample_workspace(key, workspace, self.n_pool, stylus_length, start=start)
+        return sample_box(key, workspace, self.n_pool, mechanism, start=start)
 
 
 @dataclasses.dataclass
 class PlacementRun:
-    """Result of one start: the best nominals ``(M, 6)`` (lowest hard worst case on the
+    """Result of one start: the best nominals ``(M, n)`` (lowest hard worst case on the
     selection set, checked at the end of every round), that worst case, and the history
     (per step: smooth loss, hard batch worst case, temperature, τ; per round: selection worst)."""
 
@@ -363,27 +492,26 @@ _hard_values = jax.jit(obj.sigma_e_assigned)
 
 
 def hard_values_fn(geometry) -> Callable:
-    """``(nominals (M, 6), x (n, 6)) -> σ(E) (n,)`` with the nearest-nominal rule, jitted once
+    """``(nominals (M, n), x (s, n)) -> σ(E) (s,)`` with the nearest-nominal rule, jitted once
     per shape for every geometry (the geometry is an argument, not a constant)."""
     return functools.partial(_hard_values, geometry)
 
 
 @functools.partial(jax.jit, static_argnames=("workspace", "steps", "size"))
 def _ascend(geometry, noms, x, workspace, steps, size):
-    L = geometry.stylus_length
-
     def total(u):
-        return jnp.sum(obj.sigma_e_assigned(geometry, noms, nominals_from_params(u, workspace, L)))
+        return jnp.sum(obj.sigma_e_assigned(geometry, noms, nominals_from_params(u, workspace, geometry)))
 
     def body(k, u):
         h = size * (1.0 - k.astype(u.dtype) / steps)
         return jnp.clip(u + h * jnp.sign(jax.grad(total)(u)), -1.0, 1.0)
 
-    return nominals_from_params(jax.lax.fori_loop(0, steps, body, params_from_nominals(x, workspace)), workspace, L)
+    u0 = params_from_nominals(x, workspace, geometry)
+    return nominals_from_params(jax.lax.fori_loop(0, steps, body, u0), workspace, geometry)
 
 
-def ascent_fn(geometry, workspace: Workspace, steps: int = 24, size: float = 0.05) -> Callable:
-    """``(nominals, x (n, 6)) -> x' (n, 6)``: each pose moved uphill in ``σ(E)`` (hard
+def ascent_fn(geometry, workspace, steps: int = 24, size: float = 0.05) -> Callable:
+    """``(nominals, x (s, n)) -> x' (s, n)``: each pose moved uphill in ``σ(E)`` (hard
     nearest-nominal rule, re-assigned every step) by projected sign-gradient steps in
     normalised workspace coordinates (``size`` shrinking linearly to 0), kept inside the box.
     It turns sampled bad poses into near-local maxima, so the worst case is not missed
@@ -405,10 +533,10 @@ def selection_score(hard, ascend, nominals, selection, probes: int, values=None)
 
 
 def run_placement(
-    key, geometry, workspace: Workspace, samples: TrainingSamples, start_nominals, settings: PlacementSettings,
+    key, geometry, workspace, samples: TrainingSamples, start_nominals, settings: PlacementSettings,
     *, step=None, progress=None,
 ) -> PlacementRun:
-    """Adam from ``start_nominals (M, 6)``; see the module doc.
+    """Adam from ``start_nominals (M, n)``; see the module doc.
 
     The steps are split into ``samples.rounds`` rounds. Each round trains on the base set
     plus a buffer of hard poses; at its end the buffer is refilled with the worst (hard
@@ -418,27 +546,27 @@ def run_placement(
     ``progress`` is an optional tqdm-like bar.
     """
     dtype = start_nominals.dtype
-    L = geometry.stylus_length
+    workspace = check_workspace(workspace, geometry)
     optimizer = optax.adam(settings.learning_rate)
     step = make_step(settings, geometry, workspace, optimizer) if step is None else step
     hard = step.hard_values
-    base = samples.base_set(key, workspace, L).astype(dtype)
-    selection = samples.selection_set(key, workspace, L).astype(dtype)
-    u = params_from_nominals(start_nominals, workspace)
+    base = samples.base_set(key, workspace, geometry).astype(dtype)
+    selection = samples.selection_set(key, workspace, geometry).astype(dtype)
+    u = params_from_nominals(start_nominals, workspace, geometry)
     opt_state = optimizer.init(u)
 
     ascend = step.ascend
 
     def mine(u, buffer, r):
-        noms = nominals_from_params(u, workspace, L)
-        cand = jnp.concatenate([buffer, samples.pool(key, workspace, L, r).astype(dtype)])
+        noms = nominals_from_params(u, workspace, geometry)
+        cand = jnp.concatenate([buffer, samples.pool(key, workspace, geometry, r).astype(dtype)])
         worst = cand[jax.lax.top_k(hard(noms, cand), samples.n_hard)[1]]
         return ascend(noms, worst)
 
     def score(u):
-        return selection_score(hard, ascend, nominals_from_params(u, workspace, L), selection, settings.probes)
+        return selection_score(hard, ascend, nominals_from_params(u, workspace, geometry), selection, settings.probes)
 
-    buffer = mine(u, jnp.zeros((0, 6), dtype), 0)
+    buffer = mine(u, jnp.zeros((0, geometry.n), dtype), 0)
     temps, taus = _schedules(settings)
     hist = {"loss": [], "worst": [], "temperature": [], "tau": [], "round_selection_worst": []}
     best_u, best = u, score(u)
@@ -463,4 +591,4 @@ def run_placement(
             best, best_u = w, u
         if r + 1 < samples.rounds:
             buffer = mine(u, buffer, r + 1)
-    return PlacementRun(nominals_from_params(best_u, workspace, L), best, hist)
+    return PlacementRun(nominals_from_params(best_u, workspace, geometry), best, hist)
