@@ -17,6 +17,50 @@ from hapjax.design import _placement as pl
 WS = hj.default_workspace()
 SMALL = pl.TrainingSamples(n_base=256, n_selection=512, n_pool=512, n_hard=64, rounds=2)
 
+# Stylus results of the design library recorded before it served the other mechanisms (the
+# generic code keeps the stylus's own formulas; these were equal bit for bit after the change).
+# Compared to 1e-12 relative so that a platform's last-bit rounding does not fail them.
+PINNED_PLACEMENT = {  # place_nominals(key(3), default, WS, 4, SMALL, steps=6, batch=128, probes=64, starts=2)
+    "chosen": "grid 2x2 (azimuth, elevation)",
+    "selection_worst": 1.1173941191010226,
+    "nominals": [[-67.64342088718591, 18.124999999999996, 418.76438076993276, 67.64342088718591, -18.124999999999996,
+                  381.23561923006724],
+                 [-67.64342088718591, 18.124999999999996, 381.23561923006724, 67.64342088718591, -18.124999999999996,
+                  418.76438076993276],
+                 [-67.64342088718591, -18.124999999999996, 418.76438076993276, 67.64342088718591, 18.124999999999996,
+                  381.23561923006724],
+                 [-67.64342088718591, -18.124999999999996, 381.23561923006724, 67.64342088718591, 18.124999999999996,
+                  418.76438076993276]],
+}
+PINNED_KMEANS = [  # kmeans_nominals(key(6), sample_workspace(key(5), WS, 512, 145), 8, L)
+    [-94.20816059030945, 15.239633884443144, 402.8935392616014, 49.55357509076728, 21.0955539056351, 384.91378524021286],
+    [-62.76853617469158, 27.061809972156436, 393.8136029118391, 72.08930527507813, 12.214244847207954, 444.97914218749986],
+    [-87.62540535286472, -20.88476397294134, 401.78853983811746, 52.39251438825066, -28.255322453557586, 364.8337428686524],
+    [-93.19469810715434, -19.465311428887173, 381.4431064318679, 45.26059111677537, -15.14939548760184, 424.2975782581047],
+    [-53.93336898965048, 17.59976148767518, 436.74719977059766, 87.62037554311328, 18.067692707968448, 405.3255758608421],
+    [-48.08680157402456, -28.416797901041473, 381.20647424234437, 89.69334274668913, 16.678804264537472, 378.374779292824],
+    [-52.44216786594433, 34.793649298105144, 369.6498917454173, 84.71218171495225, -10.946637835770694, 380.6730729537531],
+    [-48.23248610406813, -26.663219755050463, 425.7595525274314, 96.30538511251258, -20.86490196553769, 415.7503919736712],
+]
+PINNED_ASSIGNMENTS = {  # k = 4, tau = 20 on the `poses` fixture: (sum, max, values at 0, 17, 63)
+    "robust": (26.881039899402413, 0.8578193840044469, (0.38855671950797294, 0.6156250131545854, 0.43911064935820926)),
+    "soft": (40.140496231129134, 0.8069189681996946, (0.7342246265014494, 0.6165511548215908, 0.712795351281519)),
+    "hard": (23.059123100810574, 0.7834804284237402, (0.3885567195079727, 0.6156250131545854, 0.43911064935820926)),
+}
+PINNED_GEOMETRY = {  # the slow test's runs: base points, last objective, backtracked fraction
+    "plane": ([[-118.29333172606678, 371.2690297202544, 0.0], [-199.7762158514275, -346.49983497985255, 0.0],
+               [202.30954139663928, -351.0964764413076, 0.0], [393.60547873044743, -44.16629113181881, 0.0],
+               [252.85476526535692, 299.04837311910603, 0.0]], 0.9533981426974063, 1.0),
+    "ring": ([[-69.64988068529573, 377.9982430022876, 0.0], [-75.25761648282695, -376.92183374489747, 0.0],
+              [77.24479105108016, -376.5196141607597, 0.0], [375.6280448860563, -81.46992995806079, 0.0],
+              [226.5760515846768, 310.47877615159183, 0.0]], 0.9122010317023878, 1.0),
+    "free": ([[-69.97650228667594, 377.27484619058515, -15.345901365971727],
+              [-76.04881697233158, -376.64097362624517, -14.709458518552836],
+              [95.20618104993083, -402.062469612935, 18.183807580168548],
+              [385.34182727218916, -86.72677173375683, -18.12500148262241],
+              [234.55036124362985, 300.93056352773334, 17.708230157994407]], 0.9063911651632077, 1.0),
+}
+
 
 def _fd(f, x, v, h=1e-5):
     return (f(x + h * v) - f(x - h * v)) / (2 * h)
@@ -107,6 +151,8 @@ def test_baselines(geometry):
     x = hj.sample_workspace(jax.random.key(5), WS, 512, 145.0)
     km = pl.kmeans_nominals(jax.random.key(6), x, 8, geometry.stylus_length)
     assert km.shape == (8, 6)
+    np.testing.assert_allclose(km, PINNED_KMEANS, rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(pl.kmeans_nominals(jax.random.key(6), x, 8, geometry)), np.asarray(km))
     np.testing.assert_allclose(jnp.linalg.norm(km[:, :3] - km[:, 3:], axis=-1), 145.0, rtol=1e-12)
     # k-means lowers the within-cluster spread below that of 8 random samples.
     spread = lambda c: float(jnp.mean(jnp.min(jnp.sum((x[:, None] - c[None]) ** 2, -1), -1)))  # noqa: E731
@@ -143,6 +189,10 @@ def test_training_assignments_bracket_the_nearest_nominal_rule(geometry, poses, 
         s, _ = pl._nearest_sigmas(geometry, noms, poses, k)  # a weighted mean of these
         assert bool(jnp.all((soft >= s.min(-1) - 1e-12) & (soft <= s.max(-1) + 1e-12)))
         assert bool(jnp.all(robust <= s.max(-1) + 1e-12))
+        if k == 4 and tau == 20.0:
+            for name, v in (("robust", robust), ("soft", soft), ("hard", hard)):
+                total, top, at = PINNED_ASSIGNMENTS[name]
+                np.testing.assert_allclose([jnp.sum(v), jnp.max(v), v[0], v[17], v[63]], [total, top, *at], rtol=1e-12)
     # Both tend to the nearest-nominal value as tau -> 0.
     np.testing.assert_allclose(pl.robust_sigma_e(geometry, noms, poses, 1e-6, k), hard, rtol=1e-12)
     np.testing.assert_allclose(pl.soft_sigma_e(geometry, noms, poses, 1e-6, k), hard, rtol=1e-9)
@@ -175,6 +225,9 @@ def test_placement_is_never_worse_than_the_best_baseline_on_the_selection_set(ge
     p = de.place_nominals(jax.random.key(3), geometry, WS, 4, samples=SMALL, settings=settings, starts=2)
     best = min(p.selection_scores.values())
     assert p.selection_worst <= best
+    assert p.chosen == PINNED_PLACEMENT["chosen"]
+    np.testing.assert_allclose(p.selection_worst, PINNED_PLACEMENT["selection_worst"], rtol=1e-12)
+    np.testing.assert_allclose(p.nominals, PINNED_PLACEMENT["nominals"], rtol=1e-12)
     assert len(p.starts) == 2 and set(p.starts) <= set(p.baselines)
     if not p.chosen.startswith("optimised"):  # a baseline is returned as it is
         np.testing.assert_array_equal(np.asarray(p.nominals), np.asarray(p.baselines[p.chosen]))
@@ -208,6 +261,11 @@ def test_geometry_optimisation_is_feasible_and_improves(geometry, mode):
     g = res.geometry
     hj.validate_geometry(g)
     assert res.trace_count == 1
+    base, last, kept = PINNED_GEOMETRY[mode]
+    np.testing.assert_allclose(g.base_points, base, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose([res.history["loss"][-1], res.backtracked], [last, kept], rtol=1e-12)
+    assert res.start is geometry and res.start_moved == 0.0  # the figures are of the geometry as given
+    assert res.figures["before"]["worst_sigma_e"] > res.figures["after"]["worst_sigma_e"]
     b = np.asarray(g.base_points)
     assert np.all(np.linalg.norm(b[:, :2], axis=-1) <= c.radius_max)
     if mode != "free":
@@ -239,6 +297,14 @@ def test_geometry_rejects_an_infeasible_start(geometry):
                              go.GeometrySettings(steps=1, n_train=64, n_dense=64, dense_grid=2))
     with pytest.raises(ValueError, match="radius_max"):
         go.params_from_geometry(geometry, go.GeometryConstraints(radius_max=300.0), WS)
+    # A start the mode cannot represent is refused, not silently moved, unless project_start.
+    lifted = hj.Geometry(geometry.base_points.at[0, 2].set(5.0), geometry.stylus_length, geometry.nominal)
+    go.check_start(lifted, go.GeometryConstraints(mode="free"), WS)
+    with pytest.raises(ValueError, match="project_start"):
+        go.check_start(lifted, go.GeometryConstraints(mode="plane"), WS)
+    go.check_start(lifted, go.GeometryConstraints(mode="plane", project_start=True), WS)
+    with pytest.raises(ValueError, match="map coordinates"):
+        go.check_start(geometry, None, hj.Box((0.0,) * 3, (1.0,) * 3))
 
 
 def _cli(argv):

@@ -184,8 +184,8 @@ def place_nominals(
     max_grid_factor: int | None = None, progress=None,
 ) -> Placement:
     """Place ``count`` nominals of ``geometry`` (any mechanism) over ``workspace`` (a box of its
-    map coordinates; ``None``: ``geometry.default_workspace()``): score the baselines on the selection set
-    (:func:`hapjax.design._placement.selection_score`), start the optimiser from the ``starts``
+    map coordinates; ``None``: ``geometry.default_workspace()``): score the baselines on the
+    selection set (:func:`hapjax.design._placement.selection_score`), start the optimiser from the ``starts``
     baselines with the lowest upper tail there (mean of the top 1 % of ``σ(E)``), and return
     the lowest-scoring of every run's best iterate *and every baseline*, so the result is
     never worse than the best baseline on the selection set (a tie keeps the baseline).
