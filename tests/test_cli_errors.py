@@ -414,8 +414,14 @@ def test_help_shows_every_default_from_the_settings(capsys):
     assert (n.steps, n.learning_rate, n.batch, n.probes, n.n_selection) == (
         ps.steps, ps.learning_rate, ps.batch, ps.probes, tr.n_selection)
     g, gs, gc = parser.parse_args(["optimize", "geometry"]), go.GeometrySettings(), go.GeometryConstraints()
-    assert (g.steps, g.learning_rate, g.n_dense, g.radius_max, tuple(g.rod_range)) == (
-        gs.steps, gs.learning_rate, gs.n_dense, gc.radius_max, gc.rod_range)
+    assert (g.steps, g.learning_rate, g.n_dense) == (gs.steps, gs.learning_rate, gs.n_dense)
+    from hapjax.cli import _optimize
+
+    # The constraint options default to "unset"; each mechanism's constraints class supplies the values.
+    assert _optimize.constraints_from_args(g, hj.default_geometry()) == gc
+    assert _optimize.constraints_from_args(g, hj.default_geometry("delta")) == go.DesignConstraints()
+    text = " ".join(sub["optimize"]._subparsers._group_actions[0].choices["geometry"].format_help().split())
+    assert f"(default: {gc.radius_max:g})" in text and f"(default: {gc.rod_range[0]:g} {gc.rod_range[1]:g})" in text
 
 
 def test_samples_rounding_is_said(capsys, tmp_path):

@@ -232,6 +232,55 @@ def load_nominals(path, geometry):
     return arr
 
 
+def axis_range(text: str) -> tuple:
+    """``AXIS=LO,HI`` (``--bounds``): a map coordinate's name and its range."""
+    name, sep, rest = text.partition("=")
+    if not sep or not name.strip():
+        raise argparse.ArgumentTypeError(f"expected AXIS=LO,HI (for instance z=-220,-180), got {text!r}")
+    lo, hi = numbers(2)(rest)
+    if not lo <= hi:
+        raise argparse.ArgumentTypeError(f"expected LO <= HI in {text!r}")
+    return name.strip(), (lo, hi)
+
+
+def add_workspace_bounds(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bounds", type=axis_range, action="append", default=None, metavar="AXIS=LO,HI",
+                   help="replace one map coordinate's range in the mechanism's default workspace box about its "
+                        "nominal pose (repeatable; stylus axes x,y,z mm and azimuth,elevation degrees; "
+                        "gough_stewart x,y,z mm and rx,ry,rz degrees; delta x,y,z mm)")
+
+
+def workspace_from_bounds(geometry, bounds, option: str = "--bounds"):
+    """``geometry.default_workspace()`` (the box about its nominal pose) with the ranges of the
+    named map coordinates replaced; ``ValueError`` naming an unknown or repeated axis."""
+    import numpy as np
+
+    base = geometry.default_workspace()
+    if not bounds:
+        return base
+    names = tuple(geometry.workspace_axes)
+    lo, hi = np.array(base.lower, np.float64), np.array(base.upper, np.float64)
+    seen = set()
+    for name, (a, b) in bounds:
+        if name not in names:
+            raise ValueError(f"{option} {name}=...: the {geometry.name} map coordinates are {', '.join(names)}")
+        if name in seen:
+            raise ValueError(f"{option} gives {name} twice")
+        seen.add(name)
+        i = names.index(name)
+        lo[i], hi[i] = a, b
+    if not np.all(np.abs(np.concatenate([lo, hi])) <= 1e6):
+        raise ValueError(f"{option}: every range must lie within 1e6 of zero")
+    if geometry.name == "stylus":
+        from ..mechanisms._workspace import Workspace
+
+        return Workspace(centre=tuple(0.5 * (lo[:3] + hi[:3])), half_widths=tuple(0.5 * (hi[:3] - lo[:3])),
+                         azimuth_deg=(lo[3], hi[3]), elevation_deg=(lo[4], hi[4]))
+    from ..mechanisms._base import Box
+
+    return Box(tuple(lo), tuple(hi))
+
+
 # ---------------------------------------------------------------------------- outputs
 
 

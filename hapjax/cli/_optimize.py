@@ -1,4 +1,4 @@
-"""``hapjax optimize nominals|geometry``: design optimisation from the command line."""
+"""``hapjax optimize nominals|geometry``: design optimisation from the command line, for any mechanism."""
 
 from __future__ import annotations
 
@@ -7,15 +7,18 @@ import inspect
 import os
 import time
 
-from ._common import (add_output_arguments, check_output, check_range, claim_output, count, field_default,
-                      load_geometry, print_dry_run, real, settings_fingerprint)
+from ._common import (add_output_arguments, add_workspace_bounds, check_output, check_range, claim_output, count,
+                      field_default, load_geometry, print_dry_run, real, workspace_from_bounds, settings_fingerprint)
 
-HELP = "optimise nominal-point placement or the actuator geometry"
+HELP = "optimise nominal-pose placement or the mechanism's geometry"
 DESCRIPTION = (
     "nominals: place M nominal poses (nearest-nominal rule in the Theorem's metric) to minimise a "
     "smooth worst case of sigma(E) (or of the measured rate), and compare with baselines on a "
-    "held-out sample set. geometry: optimise the five base points (optionally the nominal pose) "
-    "under rod-length, separation, radius and conditioning constraints. Units: mm, degrees."
+    "held-out sample set. geometry: optimise the mechanism's design parameters (the stylus's base "
+    "points under rod-length, separation, radius and conditioning constraints; any other "
+    "mechanism's fields within a box about the given values, under conditioning, separation and "
+    "actuator-range constraints), optionally the nominal pose too. The workspace defaults to the "
+    "mechanism's own box about its nominal pose (--bounds replaces an axis). Units: mm, degrees."
 )
 
 
@@ -29,6 +32,12 @@ OUTPUTS = {
     "nominals": ("nominals.json", "result.json", "history.json", "history.png", "comparison.png"),
     "geometry": ("geometry.json", "geometry-start.json", "result.json", "history.json", "history.png", "comparison.png"),
 }
+#: The stylus's constraint options (:class:`GeometryConstraints`) and those of every other
+#: mechanism (:class:`DesignConstraints`): option dest -> constraint field.
+STYLUS_OPTIONS = {"mode": "mode", "radius_max": "radius_max", "z_range": "z_range", "rod_range": "rod_range",
+                  "min_sigma_j": "min_sigma_j"}
+GENERIC_OPTIONS = {"parameters": "parameters", "relative_range": "relative_range", "max_condition": "max_condition",
+                   "actuator_range": "actuator_range"}
 
 
 def _default(fn, name):
@@ -38,7 +47,9 @@ def _default(fn, name):
 def _common(p: argparse.ArgumentParser, out: str, settings_cls) -> None:
     from ..design import _design as de
 
-    p.add_argument("--geometry", metavar="FILE", help="geometry JSON (default: the built-in reconstruction)")
+    p.add_argument("--geometry", metavar="FILE", help="geometry JSON of any mechanism (default: the stylus's "
+                                                      "reconstructed geometry)")
+    add_workspace_bounds(p)
     p.add_argument("--steps", type=count, default=field_default(settings_cls, "steps"), help="optimiser steps")
     p.add_argument("--seed", type=count, default=0, help="PRNG seed; results are deterministic for it")
     add_output_arguments(p, out)
@@ -52,6 +63,13 @@ def _common(p: argparse.ArgumentParser, out: str, settings_cls) -> None:
                    help="held-out samples per training sample (>= 5)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip the figures")
+
+
+def _names(text: str) -> tuple:
+    names = tuple(s.strip() for s in text.split(","))
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"expected comma-separated field names, got {text!r}")
+    return names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -87,25 +105,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="also find the smallest M whose held-out worst measured rate is <= the target (slow)")
     n.add_argument("--count-max", type=count, default=_default(de.smallest_count, "count_max"),
                    help="largest M of --search-count")
-    g = sub.add_parser("geometry", help="optimise the base points", description="Optimise the base points under constraints.",
-                       formatter_class=formatter)
+    g = sub.add_parser("geometry", help="optimise the design parameters",
+                       description="Optimise the mechanism's design parameters under constraints.", formatter_class=formatter)
     _common(g, os.path.join("hapjax-out", "optimize-geometry"), go.GeometrySettings)
     gs = lambda name: field_default(go.GeometrySettings, name)  # noqa: E731
     gc = lambda name: field_default(go.GeometryConstraints, name)  # noqa: E731
+    dc = lambda name: field_default(go.DesignConstraints, name)  # noqa: E731
     g.add_argument("--objective", choices=("sigma", "rho", "rstar", "conditioning"), default=gs("objective"),
-                   help="smooth worst sigma(E), measured rate, -r*, or -min sigma_min(J)")
-    g.add_argument("--mode", choices=("plane", "ring", "free"), default=gc("mode"),
-                   help="base points: anywhere in z=0, on a common ring, or free 3D within --z-range")
-    g.add_argument("--radius-max", type=real, default=gc("radius_max"), help="base points within this of the ring centre, mm")
-    g.add_argument("--z-range", type=real, nargs=2, default=gc("z_range"), metavar=("LO", "HI"), help="free mode heights, mm")
-    g.add_argument("--min-separation", type=real, default=gc("min_separation"), help="least distance between base points, mm")
-    g.add_argument("--rod-range", type=real, nargs=2, default=gc("rod_range"), metavar=("LO", "HI"), help="rod lengths, mm")
-    g.add_argument("--margin", type=real, default=gc("margin"), help="rod-range margin kept while optimising, mm (half at the end)")
-    g.add_argument("--min-sigma-j", type=real, default=gc("min_sigma_j"),
-                   help="least smallest singular value of J over the workspace")
+                   help="smooth worst sigma(E), measured rate, -r* (stylus), or -min sigma_min(J)")
     g.add_argument("--optimize-nominal", action="store_true", help="optimise the nominal pose too (kept in the workspace)")
+    g.add_argument("--project-start", action="store_true",
+                   help="start from the projection of a geometry the constraints cannot represent (reported), "
+                        "instead of refusing it")
+    g.add_argument("--min-separation", type=real, default=None, metavar="MM",
+                   help=f"least distance between two attachment points, mm (default: stylus {gc('min_separation'):g}; "
+                        "others half the given geometry's)")
+    g.add_argument("--margin", type=real, default=None,
+                   help=f"kept inside the limits while optimising, half at the end (default: stylus "
+                        f"{gc('margin'):g} mm of rod range; others {dc('margin'):g} of each normalised limit)")
     g.add_argument("--n-train", type=count, default=gs("n_train"), help="training samples")
     g.add_argument("--n-dense", type=count, default=gs("n_dense"), help="random samples of the dense constraint check")
+    st = g.add_argument_group("stylus constraints")
+    st.add_argument("--mode", choices=("plane", "ring", "free"), default=None,
+                    help=f"base points: anywhere in z=0, on a common ring, or free 3D within --z-range "
+                         f"(default: {gc('mode')})")
+    st.add_argument("--radius-max", type=real, default=None, metavar="MM",
+                    help=f"base points within this of the ring centre, mm (default: {gc('radius_max'):g})")
+    st.add_argument("--z-range", type=real, nargs=2, default=None, metavar=("LO", "HI"),
+                    help=f"free mode heights, mm (default: {gc('z_range')[0]:g} {gc('z_range')[1]:g})")
+    st.add_argument("--rod-range", type=real, nargs=2, default=None, metavar=("LO", "HI"),
+                    help=f"rod lengths, mm (default: {gc('rod_range')[0]:g} {gc('rod_range')[1]:g})")
+    st.add_argument("--min-sigma-j", type=real, default=None,
+                    help=f"least smallest singular value of J over the workspace (default: {gc('min_sigma_j'):g})")
+    ge = g.add_argument_group("constraints of the other mechanisms")
+    ge.add_argument("--parameters", type=_names, default=None, metavar="A,B",
+                    help="design parameters to move (default: all the mechanism's, e.g. gough_stewart: "
+                         "base_points,platform_points; delta: base_radius,effector_radius,upper_arm,forearm)")
+    ge.add_argument("--relative-range", type=real, default=None,
+                    help=f"each moving entry within the given value +- this times its field's size "
+                         f"(default: {dc('relative_range'):g})")
+    ge.add_argument("--max-condition", type=real, default=None,
+                    help=f"largest cond J over the workspace (default: {go.CONDITION_FACTOR:g} x the given geometry's)")
+    ge.add_argument("--actuator-range", type=real, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="allowed actuator coordinates over the workspace, in the mechanism's actuator units "
+                         "(default: none)")
 
 
 def _bar(total, disable):
@@ -121,10 +164,38 @@ def _fmt(e: dict) -> str:
             f"rho<=rho* {100 * e['fraction_rho_le_target']:.1f}%")
 
 
+def _option(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def constraints_from_args(args, geometry):
+    """The geometry constraints the options describe: :class:`GeometryConstraints` for the
+    stylus, :class:`DesignConstraints` otherwise; ``ValueError`` for an option of the other kind."""
+    from ..design import _geometry_opt as go
+
+    stylus = geometry.name == "stylus"
+    own, other = (STYLUS_OPTIONS, GENERIC_OPTIONS) if stylus else (GENERIC_OPTIONS, STYLUS_OPTIONS)
+    wrong = [d for d in other if getattr(args, d, None) is not None]
+    if wrong:
+        kind = "the stylus's" if not stylus else "the other mechanisms'"
+        raise ValueError(f"{_option(wrong[0])} is one of {kind} constraint options; the {geometry.name} mechanism "
+                         f"takes {', '.join(_option(d) for d in own)}, --min-separation and --margin")
+    for name in ("radius_max", "min_separation", "margin", "min_sigma_j", "z_range", "rod_range", "relative_range",
+                 "max_condition", "actuator_range"):
+        vals = getattr(args, name, None)
+        if vals is not None and not all(abs(v) <= 1e6 for v in (vals if isinstance(vals, (list, tuple)) else [vals])):
+            raise ValueError(f"{_option(name)} must be within 1e6, got {vals}")
+    given = {field: getattr(args, dest) for dest, field in own.items() if getattr(args, dest) is not None}
+    for dest in ("min_separation", "margin"):
+        if getattr(args, dest) is not None:
+            given[dest] = getattr(args, dest)
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()}
+    cls = go.GeometryConstraints if stylus else go.DesignConstraints
+    return cls(optimize_nominal=args.optimize_nominal, project_start=args.project_start, **given)
+
+
 def _plan(args) -> dict:
     """Every input and setting of the run, checked (nothing computed)."""
-    import hapjax as hj
-
     from ..design import _geometry_opt as go
     from ..design import _objectives as obj
     from ..design import _placement as pl
@@ -133,9 +204,7 @@ def _plan(args) -> dict:
     check_range("--steps", args.steps, 0, MAX_STEPS)
     check_range("--seed", args.seed, 0, 2**63 - 1)
     geometry = load_geometry(args.geometry)
-    if geometry.name != "stylus":
-        raise ValueError(f"hapjax optimize works on the stylus; --geometry {args.geometry} is a {geometry.name}")
-    workspace = hj.default_workspace()
+    workspace = workspace_from_bounds(geometry, args.bounds)
     cls = pl.PlacementSettings if args.target == "nominals" else go.GeometrySettings
     if args.smooth == "lse":
         default_t = field_default(cls, "smooth").parameter
@@ -148,7 +217,7 @@ def _plan(args) -> dict:
         check_range("--starts", args.starts, 1, 64)
         check_range("--count-max", args.count_max, 1, MAX_COUNT)
         for name in ("n_base", "n_selection", "n_pool", "n_hard", "batch", "probes"):
-            check_range("--" + name.replace("_", "-"), getattr(args, name), 0 if name == "probes" else 1, MAX_SAMPLES)
+            check_range(_option(name), getattr(args, name), 0 if name == "probes" else 1, MAX_SAMPLES)
         check_range("--rounds", args.rounds, 1, 1000)
         plan["samples"] = pl.TrainingSamples(args.n_base, args.n_selection, args.n_pool, args.n_hard, args.rounds)
         check_range("--held-out-factor x the training samples", args.held_out_factor * plan["samples"].total, 1,
@@ -158,19 +227,13 @@ def _plan(args) -> dict:
                                                 learning_rate=args.learning_rate)
     else:
         for name in ("n_train", "n_dense"):
-            check_range("--" + name.replace("_", "-"), getattr(args, name), 1, MAX_SAMPLES)
-        for name in ("radius_max", "min_separation", "margin", "min_sigma_j", "z_range", "rod_range"):
-            vals = getattr(args, name)
-            if not all(abs(v) <= 1e6 for v in (vals if isinstance(vals, (list, tuple)) else [vals])):
-                raise ValueError(f"--{name.replace('_', '-')} must be within 1e6, got {vals}")
-        plan["constraints"] = go.GeometryConstraints(
-            mode=args.mode, radius_max=args.radius_max, z_range=tuple(args.z_range), min_separation=args.min_separation,
-            rod_range=tuple(args.rod_range), margin=args.margin, min_sigma_j=args.min_sigma_j,
-            optimize_nominal=args.optimize_nominal)
+            check_range(_option(name), getattr(args, name), 1, MAX_SAMPLES)
+        plan["constraints"] = constraints_from_args(args, geometry)
         plan["settings"] = go.GeometrySettings(objective=args.objective, smooth=smooth, steps=args.steps,
                                                n_train=args.n_train, n_dense=args.n_dense,
                                                learning_rate=args.learning_rate)
-        go.params_from_geometry(geometry, plan["constraints"], workspace)  # the start must satisfy the constraints
+        # The start must be a valid, representable geometry for these constraints and objective.
+        go.check_start(geometry, plan["constraints"], workspace, plan["settings"])
     return plan
 
 
@@ -185,26 +248,33 @@ def _fingerprint(args, plan) -> str:
 def run(args) -> int:
     import jax
 
-    import hapjax as hj
-
     plan = _plan(args)
     command, outputs, fp = f"optimize {args.target}", OUTPUTS[args.target], _fingerprint(args, plan)
     if getattr(args, "dry_run", False):
         check_output(args, command, outputs, fp)
-        return print_dry_run(command, [f"{args.steps} steps; writes {', '.join(outputs)} in {args.out}"])
+        return print_dry_run(command, [f"{plan['geometry'].name}, {args.steps} steps; writes {', '.join(outputs)} "
+                                       f"in {args.out}"])
     t0 = time.perf_counter()
     with claim_output(args, command, outputs, fp) as folder:
         folder.mark(fingerprint=fp, complete=False)
         if args.target == "nominals":
-            code = _run_nominals(args, folder, jax, hj, plan)
+            code = _run_nominals(args, folder, jax, plan)
         else:
-            code = _run_geometry(args, folder, jax, hj, plan)
+            code = _run_geometry(args, folder, jax, plan)
         folder.mark(complete=True)
     print(f"done in {time.perf_counter() - t0:.1f} s; outputs in {args.out}")
     return code
 
 
-def _run_nominals(args, folder, jax, hj, plan) -> int:
+def _workspace_json(geometry, workspace) -> dict:
+    import numpy as np
+
+    return {"axes": list(geometry.workspace_axes), "units": list(geometry.workspace_units),
+            "lower": np.asarray(workspace.lower, np.float64).tolist(),
+            "upper": np.asarray(workspace.upper, np.float64).tolist()}
+
+
+def _run_nominals(args, folder, jax, plan) -> int:
     import numpy as np
 
     from ..design import _design as de
@@ -215,21 +285,21 @@ def _run_nominals(args, folder, jax, hj, plan) -> int:
     geometry, workspace, smooth = plan["geometry"], plan["workspace"], plan["smooth"]
     samples, settings = plan["samples"], plan["settings"]
     key = jax.random.key(args.seed)
-    L = geometry.stylus_length
+    print(f"{geometry.name}: workspace {_workspace_json(geometry, workspace)}")
     placement = de.place_nominals(key, geometry, workspace, args.count, samples=samples, settings=settings,
                                   starts=args.starts, progress=lambda n: _bar(n, args.no_progress))
-    held = de.held_out_set(key, workspace, samples, L, args.held_out_factor)
+    held = de.held_out_set(key, workspace, samples, geometry, args.held_out_factor)
     ekey = jax.random.fold_in(key, 1 << 21)
     print(f"held-out: {held.shape[0]} poses, disjoint from the {samples.total} the optimiser saw")
     print(f"chosen on the selection set: {placement.chosen} (worst sigma(E) {placement.selection_worst:.4f})")
     results = {"optimised": de.evaluate_nominals(geometry, placement.nominals, held, ekey)}
     print(f"  optimised ({args.count}): {_fmt(results['optimised'])}")
-    results["centre (M=1)"] = de.evaluate_nominals(geometry, pl.centre_nominals(workspace, L), held, ekey)
+    results["centre (M=1)"] = de.evaluate_nominals(geometry, pl.centre_nominals(workspace, geometry), held, ekey)
     print(f"  centre (M=1): {_fmt(results['centre (M=1)'])}")
     grids = [k for k in placement.baselines if k.startswith("grid")]
     ranked = sorted(grids, key=placement.selection_scores.get)
-    # At M = 8 every 2x2x2 grid (three of the five axes at their quarter points), then the
-    # three grids that scored best on the selection set and the optimiser's starts.
+    # At M = 8 every 2x2x2 grid (three of the axes at their quarter points), then the three
+    # grids that scored best on the selection set and the optimiser's starts.
     chosen = [k for k in grids if k.startswith("grid 2x2x2 ")] + ranked[:3] + [k for k in placement.starts if k in grids]
     for label in list(dict.fromkeys(chosen)) + (["k-means"] if "k-means" in placement.baselines else []):
         results[label] = de.evaluate_nominals(geometry, placement.baselines[label], held, ekey)
@@ -243,10 +313,12 @@ def _run_nominals(args, folder, jax, hj, plan) -> int:
         print(f"best baseline at M={args.count}: {best}; held-out worst sigma(E) gain {gain:.1f} %")
     r_star, k_refresh = de.r_star_and_k(geometry)
     out = {
+        "mechanism": geometry.name,
+        "workspace": _workspace_json(geometry, workspace),
         "count": args.count,
         "objective": args.objective,
         "seed": args.seed,
-        "assignment_rule": "nearest nominal in max(|p - p0_j|, |q - q0_j|)",
+        "assignment_rule": "nearest nominal in the Theorem's metric (Mechanism.distance)",
         "settings": {"steps": args.steps, "smooth": [smooth.kind, smooth.parameter], "assignment": args.assignment,
                      "learning_rate": settings.learning_rate, "starts": args.starts,
                      "probes": args.probes, "n_selection": args.n_selection},
@@ -281,7 +353,7 @@ def _run_nominals(args, folder, jax, hj, plan) -> int:
     return 0
 
 
-def _run_geometry(args, folder, jax, hj, plan) -> int:
+def _run_geometry(args, folder, jax, plan) -> int:
     from ..design import _design as de
     from ..design import _geometry_opt as go
     from ..mechanisms._io import geometry_to_dict
@@ -290,32 +362,43 @@ def _run_geometry(args, folder, jax, hj, plan) -> int:
     t0 = time.perf_counter()
     geometry, workspace, c, s = plan["geometry"], plan["workspace"], plan["constraints"], plan["settings"]
     key = jax.random.key(args.seed)
+    print(f"{geometry.name}: workspace {_workspace_json(geometry, workspace)}")
     bar = _bar(args.steps, args.no_progress)
     res = go.optimize_geometry(key, geometry, workspace, c, s, progress=bar)
     bar.close()
-    n_seen = s.n_train + s.n_dense
-    held = hj.sample_workspace(key, workspace, args.held_out_factor * n_seen, geometry.stylus_length, start=n_seen)
+    if res.start_moved:
+        print(f"note: the optimiser started from the projection of the given geometry, which moved it by up to "
+              f"{res.start_moved:.6g} (--project-start); the 'before' figures are of the geometry as given")
+    held = go.held_out_poses(key, workspace, geometry, s, args.held_out_factor)
     ekey = jax.random.fold_in(key, 1 << 21)
     before = de.evaluate_nominals(res.start, res.start.nominal[None], held, ekey)
     after = de.evaluate_nominals(res.geometry, res.geometry.nominal[None], held, ekey)
-    print(f"held-out: {held.shape[0]} poses, disjoint from the {n_seen} the optimiser saw")
+    print(f"held-out: {held.shape[0]} poses, disjoint from the {s.n_train + s.n_dense} the optimiser saw")
     print(f"  before: {_fmt(before)}")
     print(f"  after:  {_fmt(after)}")
     print(f"  active constraints: {', '.join(res.active) or 'none'}")
     b, a = before["sigma_e"]["worst"], after["sigma_e"]["worst"]
     rb, kb = de.r_star_and_k(res.start)
     ra, ka = de.r_star_and_k(res.geometry)
+    print(f"  refresh rule (rho* {de.RHO_TARGET}, d {de.ERROR_MM} mm, vT {de.STEP_MM} mm): r* {rb:.3f} -> {ra:.3f} mm, "
+          f"K {kb} -> {ka}")
     path = folder.write_json("geometry.json", geometry_to_dict(res.geometry))
     start_path = folder.write_json("geometry-start.json", geometry_to_dict(res.start))
     out = {
+        "mechanism": geometry.name,
+        "workspace": _workspace_json(geometry, workspace),
         "objective": args.objective,
         "seed": args.seed,
         "constraints": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(c).items()},
+        "resolved_limits": res.limits,
+        "start_moved": res.start_moved,
         "held_out_samples": int(held.shape[0]),
         "before": before,
         "after": after,
         "gain_worst_sigma_e_percent": 100.0 * (b - a) / b,
-        "paper_rule": {"before": {"r_star_mm": rb, "K_intervals": kb}, "after": {"r_star_mm": ra, "K_intervals": ka}},
+        "dense_check_figures": res.figures,
+        "paper_rule": {"before": {"r_star_mm": rb, "K_intervals": kb}, "after": {"r_star_mm": ra, "K_intervals": ka},
+                       "rho_target": de.RHO_TARGET, "d_mm": de.ERROR_MM, "vT_mm": de.STEP_MM},
         "slacks_dense": res.slacks,
         "slacks_dense_start": res.start_slacks,
         "active_constraints": res.active,
@@ -328,7 +411,7 @@ def _run_geometry(args, folder, jax, hj, plan) -> int:
     folder.write_json("history.json", _to_json(res.history))
     if not args.no_plot:
         with folder.stage("history.png") as tmp:
-            plot.plot_history({"geometry": res.history}, tmp, "geometry optimisation")
+            plot.plot_history({"geometry": res.history}, tmp, f"{geometry.name} geometry optimisation")
         with folder.stage("comparison.png") as tmp:
             plot.plot_comparison({"before": before, "after": after}, tmp,
                                  f"held-out figures, single nominal ({held.shape[0]} poses)")

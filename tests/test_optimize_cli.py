@@ -1,0 +1,149 @@
+"""``hapjax optimize`` on every mechanism: the workspace follows the geometry (``--bounds``
+replaces an axis), each mechanism takes its own constraint options and refuses the others',
+and (slow) both targets run end to end and write outputs that load back."""
+
+import json
+
+import numpy as np
+import pytest
+
+import hapjax as hj
+from hapjax import cli
+from hapjax.cli import _optimize
+from hapjax.design import _geometry_opt as go
+
+NAMES = ("stylus", "gough_stewart", "delta")
+
+
+def run(argv, capsys):
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def refused(argv, capsys, *words):
+    code, out, err = run(argv, capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err, (code, out, err)
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    return lines[0]
+
+
+def _plan(argv):
+    return _optimize._plan(cli.build_parser().parse_args(["optimize", *[str(a) for a in argv]]))
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("geoms")
+    out = {}
+    for name in NAMES:
+        out[name] = d / f"{name}.json"
+        hj.save_geometry(hj.default_geometry(name), out[name])
+    return out
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("target", ["nominals", "geometry"])
+def test_dry_run_on_every_mechanism(name, target, files, tmp_path, capsys):
+    code, out, err = run(["optimize", target, "--geometry", files[name], "--dry-run", "--out", tmp_path / "o"], capsys)
+    assert code == 0, err
+    assert name in out and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_default_workspace_is_the_geometrys_and_bounds_replace_one_axis(name, files):
+    m = hj.default_geometry(name)
+    ws = _plan(["nominals", "--geometry", files[name]])["workspace"]
+    np.testing.assert_allclose(ws.lower, m.default_workspace().lower)
+    np.testing.assert_allclose(ws.upper, m.default_workspace().upper)
+    axis = m.workspace_axes[2]
+    c = float(np.asarray(m.coordinates(m.nominal))[2])
+    ws = _plan(["nominals", "--geometry", files[name], "--bounds", f"{axis}={c - 5:g},{c + 7:g}"])["workspace"]
+    lo, hi, lo0, hi0 = (np.asarray(a, np.float64) for a in (ws.lower, ws.upper, m.default_workspace().lower,
+                                                           m.default_workspace().upper))
+    assert lo[2] == pytest.approx(c - 5) and hi[2] == pytest.approx(c + 7)
+    keep = np.arange(lo.size) != 2
+    np.testing.assert_allclose(lo[keep], lo0[keep])
+    np.testing.assert_allclose(hi[keep], hi0[keep])
+
+
+def test_a_moved_stylus_nominal_moves_the_workspace(tmp_path):
+    g = hj.default_geometry()
+    moved = hj.Geometry(g.base_points, g.stylus_length, g.nominal + np.array([5.0, -8.0, -20.0] * 2))
+    f = tmp_path / "moved.json"
+    hj.save_geometry(moved, f)
+    ws = _plan(["geometry", "--geometry", f])["workspace"]
+    np.testing.assert_allclose(ws.centre, np.asarray(hj.default_workspace().centre) + [5.0, -8.0, -20.0])
+
+
+def test_bounds_errors(files, tmp_path, capsys):
+    out = ["--out", tmp_path / "o"]
+    refused(["optimize", "nominals", "--geometry", files["delta"], "--bounds", "azimuth=0,1", *out], capsys,
+            "azimuth", "x, y, z")
+    refused(["optimize", "nominals", "--geometry", files["delta"], "--bounds", "z=-200,-180", "--bounds",
+             "z=-210,-190", *out], capsys, "twice")
+    refused(["optimize", "nominals", "--bounds", "z=400", *out], capsys, "--bounds")
+    refused(["optimize", "nominals", "--bounds", "z=410,390", *out], capsys, "LO <= HI")
+    refused(["optimize", "nominals", "--bounds", "elevation=-95,0", *out], capsys, "elevation")
+
+
+def test_constraint_options_belong_to_their_mechanism(files, tmp_path, capsys):
+    out = ["--out", tmp_path / "o", "--dry-run"]
+    for name in ("gough_stewart", "delta"):
+        refused(["optimize", "geometry", "--geometry", files[name], "--mode", "ring", *out], capsys, "--mode",
+                "stylus", "--parameters")
+        refused(["optimize", "geometry", "--geometry", files[name], "--rod-range", "300", "700", *out], capsys,
+                "--rod-range")
+    refused(["optimize", "geometry", "--max-condition", "10", *out], capsys, "--max-condition", "--mode")
+    refused(["optimize", "geometry", "--geometry", files["delta"], "--parameters", "base_points", *out], capsys,
+            "base_points", "upper_arm")
+    refused(["optimize", "geometry", "--geometry", files["delta"], "--objective", "rstar", *out], capsys, "rstar",
+            "Lemma")
+    c = _plan(["geometry", "--geometry", files["delta"], "--parameters", "upper_arm,forearm", "--relative-range",
+               "0.1", "--min-separation", "5", "--actuator-range", "-1", "1.5"])["constraints"]
+    assert c == go.DesignConstraints(parameters=("upper_arm", "forearm"), relative_range=0.1, min_separation=5.0,
+                                     actuator_range=(-1.0, 1.5))
+    assert _plan(["geometry"])["constraints"] == go.GeometryConstraints()
+    assert _plan(["geometry", "--geometry", files["gough_stewart"]])["constraints"] == go.DesignConstraints()
+
+
+def test_a_start_the_mode_cannot_hold_is_refused_unless_projected(tmp_path, capsys):
+    g = hj.default_geometry()
+    lifted = hj.Geometry(g.base_points.at[0, 2].set(5.0), g.stylus_length, g.nominal)
+    f = tmp_path / "lifted.json"
+    hj.save_geometry(lifted, f)
+    refused(["optimize", "geometry", "--geometry", f, "--dry-run", "--out", tmp_path / "o"], capsys, "project_start")
+    code, _, err = run(["optimize", "geometry", "--geometry", f, "--project-start", "--dry-run", "--out",
+                        tmp_path / "o"], capsys)
+    assert code == 0, err
+
+
+SMALL_N = ["--steps", "4", "--n-base", "64", "--n-selection", "128", "--n-pool", "128", "--n-hard", "16", "--rounds",
+           "1", "--starts", "1", "--probes", "0", "--no-progress", "--no-plot"]
+SMALL_G = ["--steps", "3", "--n-train", "64", "--n-dense", "256", "--no-progress", "--no-plot"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["gough_stewart", "delta"])
+def test_both_targets_run_and_their_outputs_load_back(name, files, tmp_path, capsys):
+    m = hj.default_geometry(name)
+    code, out, err = run(["optimize", "nominals", "--geometry", files[name], "--count", "2", "--out", tmp_path / "n",
+                          *SMALL_N], capsys)
+    assert code == 0, err
+    noms = hj.load_nominals(tmp_path / "n" / "nominals.json", m)
+    assert noms.shape == (2, m.n)
+    result = json.loads((tmp_path / "n" / "result.json").read_text())
+    assert result["mechanism"] == name and result["held_out_samples"] >= 5 * result["training_samples"]
+    code, out, err = run(["optimize", "geometry", "--geometry", files[name], "--out", tmp_path / "g", *SMALL_G],
+                         capsys)
+    assert code == 0, err
+    g = hj.load_geometry(tmp_path / "g" / "geometry.json")
+    assert type(g) is type(m)
+    result = json.loads((tmp_path / "g" / "result.json").read_text())
+    assert all(v >= 0 for v in result["slacks_dense"].values())
+    assert result["resolved_limits"]["parameters"] == list(m.design_parameters)
+    start = hj.load_geometry(tmp_path / "g" / "geometry-start.json")
+    for a, b in zip(*(hj.geometry_to_dict(x).values() for x in (start, m))):
+        assert a == b  # the start is the geometry as given
