@@ -18,8 +18,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import hapjax as hj  # noqa: E402
-from hapjax.design import _design as de  # noqa: E402
-from hapjax.design import _placement as pl  # noqa: E402
 
 
 def main(small: bool = False, counts=(1, 4, 8)) -> list[dict]:
@@ -31,7 +29,7 @@ def main(small: bool = False, counts=(1, 4, 8)) -> list[dict]:
         geo = hj.GeometrySettings(steps=4, n_train=128, n_dense=512)
     else:
         samples, place, geo = hj.TrainingSamples(), hj.PlacementSettings(), hj.GeometrySettings()
-    held = de.held_out_set(key, ws, samples, g.stylus_length)
+    held = hj.held_out_set(key, ws, samples, g)
     rows = []
 
     def row(study, label, geometry, nominals):
@@ -42,7 +40,7 @@ def main(small: bool = False, counts=(1, 4, 8)) -> list[dict]:
 
     for m in counts:
         p = hj.place_nominals(key, g, ws, m, samples=samples, settings=place, starts=1)
-        base = {"centre": pl.centre_nominals(ws, g.stylus_length)} if m == 1 else {}
+        base = {"centre": hj.centre_nominals(ws, g)} if m == 1 else {}
         best = min(p.selection_scores, key=p.selection_scores.get)  # chosen on training data only
         base[f"best baseline: {best}"] = p.baselines[best]
         for label, noms in base.items():

@@ -56,7 +56,7 @@ from .theory._tracking import StepResponse as StepResponse
 from .theory._tracking import TrackSettings as TrackSettings
 from .theory._tracking import TrackingRun as TrackingRun
 from .theory._tracking import random_trajectories as random_trajectories
-from .theory._tracking import simulate as simulate_tracking
+from .theory._tracking import simulate_tracking as simulate_tracking
 from .theory._tracking import step_response as step_response
 from .theory._tracking import track as track
 
@@ -65,19 +65,23 @@ from .maps._maps import MapSpec as MapSpec
 from .maps._maps import run_map as run_map
 from .maps._run import MapResult as MapResult
 from .maps._run import run_map_to as run_map_to
-from .maps._maps import sample_metrics as map_sample_metrics
+from .maps._maps import map_sample_metrics as map_sample_metrics
 
 # --- design ---
 from .design._design import Placement as Placement
 from .design._design import evaluate_nominals as evaluate_nominals
+from .design._design import held_out_set as held_out_set
 from .design._design import place_nominals as place_nominals
 from .design._design import smallest_count as smallest_count
+from .design._geometry_opt import DesignConstraints as DesignConstraints
 from .design._geometry_opt import GeometryConstraints as GeometryConstraints
 from .design._geometry_opt import GeometryResult as GeometryResult
 from .design._geometry_opt import GeometrySettings as GeometrySettings
+from .design._geometry_opt import held_out_poses as held_out_poses
 from .design._geometry_opt import optimize_geometry as optimize_geometry
 from .design._objectives import Smooth as Smooth
 from .design._placement import PlacementSettings as PlacementSettings
+from .design._placement import centre_nominals as centre_nominals
 from .design._placement import TrainingSamples as TrainingSamples
 
 __version__ = "0.1.0"

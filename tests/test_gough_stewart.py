@@ -812,3 +812,29 @@ def test_random_search_finds_all_40_assembly_modes(dietmaier):
     idx, converged = _match_modes(dietmaier, x, res)
     assert np.all(idx[converged] >= 0)
     assert set(idx[converged].tolist()) == set(range(40))
+
+
+def test_maps_count_convergence_to_another_assembly_mode(dietmaier):
+    """On a box about the Dietmaier nominal some estimates settle on another pose with the
+    same leg lengths: the map counts them as OTHER_POSE (never OK), and each is one."""
+    import hapjax as hj
+    from hapjax.maps import _maps
+
+    c0 = np.asarray(dietmaier.coordinates(dietmaier.nominal))
+    half = np.array([0.2] * 3 + [10.0] * 3)
+    spec = hj.MapSpec(workspace=hj.Box(tuple(c0 - half), tuple(c0 + half)), samples=2000, d=0.01, iters=100,
+                      axes=("x",), bins=2)
+    s = _maps.map_sample_metrics(spec, dietmaier, n_poses=500)
+    status = np.asarray(s["status"])
+    other = status == hj.Status.OTHER_POSE
+    assert other.sum() >= 3, np.bincount(status, minlength=6)
+    x_true, x_init = np.asarray(s["x_true"]).T, np.asarray(s["x_true"] + s["e0"]).T
+    q = dietmaier.lengths(x_true)
+    # The library's solver from the same starts, with the same fixed Jacobian, settles there too.
+    sol = hj.fk_fixed_jacobian(dietmaier, q, x_init, nominal=dietmaier.nominal, iters=100)
+    res = np.max(np.abs(np.asarray(dietmaier.lengths(sol.x)) - np.asarray(q)), axis=-1)
+    apart = np.asarray(dietmaier.distance(sol.x, x_true))
+    assert np.all(res[other] <= spec.tol) and np.all(apart[other] > spec.other_pose)
+    ok = status == hj.Status.OK
+    assert ok.sum() > 100 and np.all(apart[ok] < 1e-6)
+    assert not np.any(other & ok)

@@ -12,6 +12,11 @@ import hapjax as hj
 from hapjax.maps._maps import MapSpec, run_map
 
 
+#: The outcomes the pinned maps knew; ``Status.OTHER_POSE`` came later and must stay empty
+#: on these stylus maps (errors of 1 mm converge to the true pose or not at all).
+PINNED_STATUSES = 5
+
+
 def _digest(stats) -> str:
     h = hashlib.sha256()
     for k in sorted(stats):
@@ -20,6 +25,10 @@ def _digest(stats) -> str:
         if k == "edges":
             for e in v:
                 h.update(np.asarray(e, np.float64).tobytes())
+        elif k == "status_counts":
+            counts = np.asarray(v)
+            assert counts.shape[-1] == len(hj.Status) and not counts[..., PINNED_STATUSES:].any()
+            h.update(np.ascontiguousarray(counts[..., :PINNED_STATUSES]).tobytes())
         else:
             h.update(np.ascontiguousarray(np.asarray(v)).tobytes())
     return h.hexdigest()

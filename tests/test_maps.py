@@ -63,7 +63,7 @@ def small():
     spec = _maps.MapSpec(samples=3000, errors_per_pose=2, worst_direction=True, iters=3, axes=("x", "azimuth"),
                          bins=4, seed=3)
     stats = _maps.run_map(spec, g, noms, chunk_size=700, block_samples_=300)
-    per = _maps.sample_metrics(spec, g, noms, n_poses=spec.n_poses)
+    per = _maps.map_sample_metrics(spec, g, noms, n_poses=spec.n_poses)
     return g, noms, spec, stats, per
 
 
@@ -129,7 +129,7 @@ def test_aggregates_equal_numpy(small):
         np.testing.assert_allclose(stats[name], ref, rtol=1e-12, err_msg=name)
     mean = np.bincount(cell, s["rho_max"], minlength=cells) / count
     np.testing.assert_allclose(stats["rho_mean"], mean, atol=2.0**-23)
-    status = np.zeros((cells, 5), np.int64)
+    status = np.zeros((cells, len(Status)), np.int64)
     np.add.at(status, (cell, s["status"]), 1)
     np.testing.assert_array_equal(stats["status_counts"], status)
     np.testing.assert_allclose(stats["divergent_fraction"], status[:, Status.DIVERGED] / count)
@@ -203,7 +203,7 @@ def test_grid_poses_are_the_workspace_grid():
     ws = hj.Workspace(half_widths=(10.0, 0.0, 5.0), azimuth_deg=(-10.0, 10.0), elevation_deg=(0.0, 20.0))
     spec = _maps.MapSpec(workspace=ws, poses="grid", samples=2 * 81, errors_per_pose=2, axes=("x",), bins=3)
     assert spec.grid_shape() == (3, 1, 3, 3, 3) and spec.n_poses == 81
-    s = _maps.sample_metrics(spec, g, n_poses=81)
+    s = _maps.map_sample_metrics(spec, g, n_poses=81)
     ref = np.asarray(hj.grid_workspace(ws, spec.grid_shape(), 145.0))
     np.testing.assert_allclose(s["x_true"].T[::2], ref, atol=1e-10)
 
@@ -286,13 +286,17 @@ def test_lean_contraction_matches_contraction_soa(dtype):
     e = hj.random_directions(jax.random.key(1), (2000,), 1.0, dtype=jnp.dtype(dtype)).T
     jinv = jnp.linalg.inv(g.jacobian(g.nominal))
     one, tol = jnp.asarray(1.0, dtype), jnp.asarray(1e-6, dtype)
-    a = jax.jit(lambda x, xi: _maps.contract(g.lengths_soa, x, xi, jinv, one, 12, tol))(x, x + e)
+    a, res = jax.jit(lambda x, xi: _maps.contract(g.lengths_soa, x, xi, jinv, one, 12, tol))(x, x + e)
     b = jax.jit(lambda x, xi: _contraction.contraction_soa(g.lengths_soa, x, xi, jinv, one, 12, tol=tol))(x, x + e)
     rtol = 1e-12 if dtype == "float64" else 1e-5
     for name in ("counted", "iters_to_tol", "diverged"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     for name in ("rho_max", "rho_geo", "e0", "e_final"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=rtol, err_msg=name)
+    # The residual is that of the final estimate.
+    x12 = hj.fk_fixed_jacobian(g, g.lengths(x.T), (x + e).T, iters=12).x
+    np.testing.assert_allclose(res, jnp.max(jnp.abs(g.lengths(x12) - g.lengths(x.T)), axis=-1),
+                               rtol=1e-6 if dtype == "float64" else 1e-2, atol=1e-12 if dtype == "float64" else 1e-4)
 
 
 def test_float32_map_has_no_nan():

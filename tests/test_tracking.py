@@ -43,23 +43,23 @@ def test_rule_K_keeps_every_step_within_rho_target(trajectories):
     rho_target = 0.5
     r_star = float(bounds.r_star(g, rho_target, D))
     K = int(bounds.refresh_intervals(r_star, MOTION.v, MOTION.T))
-    run = _tracking.simulate(g, trajectories, jax.random.key(0), policy="refresh", iters=4, refresh=K)
+    run = _tracking.simulate_tracking(g, trajectories, jax.random.key(0), policy="refresh", iters=4, refresh=K)
     assert run.finite.all()
     assert np.all(run.counted > 0)
     # The Theorem's premises: initial error <= d, true pose within r* (+ the estimate's error) of J's pose.
     assert run.error_start.max() <= D
     assert run.nominal_distance.max() <= r_star + run.error.max()
     assert run.ratio_max.max() <= rho_target
-    fixed = _tracking.simulate(g, trajectories, jax.random.key(0), policy="fixed", iters=4)
-    newton = _tracking.simulate(g, trajectories, jax.random.key(0), policy="newton", iters=4)
+    fixed = _tracking.simulate_tracking(g, trajectories, jax.random.key(0), policy="fixed", iters=4)
+    newton = _tracking.simulate_tracking(g, trajectories, jax.random.key(0), policy="newton", iters=4)
     assert newton.error.max() <= run.error.max() <= fixed.error.max()
 
 
 def test_noise_and_quantisation_limit_the_error(trajectories):
     g = hj.default_geometry()
-    clean = _tracking.simulate(g, trajectories, jax.random.key(0), policy="newton", iters=4)
-    noisy = _tracking.simulate(g, trajectories, jax.random.key(0), policy="newton", iters=4, noise=1e-3)
-    quant = _tracking.simulate(g, trajectories, jax.random.key(0), policy="newton", iters=4, quantisation=1e-2)
+    clean = _tracking.simulate_tracking(g, trajectories, jax.random.key(0), policy="newton", iters=4)
+    noisy = _tracking.simulate_tracking(g, trajectories, jax.random.key(0), policy="newton", iters=4, noise=1e-3)
+    quant = _tracking.simulate_tracking(g, trajectories, jax.random.key(0), policy="newton", iters=4, quantisation=1e-2)
     assert clean.error.max() < 1e-9 < noisy.error.max()
     sj = float(bounds.sigma_jinv(g))
     assert quant.error.max() <= 1.01 * sj * math.sqrt(6) * 0.5e-2  # |J^-1 Δl| with |Δl_i| <= q/2
@@ -86,11 +86,11 @@ def test_step_response_lag_matches_rate():
 def test_bad_arguments(trajectories):
     g = hj.default_geometry()
     with pytest.raises(ValueError, match="policy"):
-        _tracking.simulate(g, trajectories, jax.random.key(0), policy="chord")
+        _tracking.simulate_tracking(g, trajectories, jax.random.key(0), policy="chord")
     with pytest.raises(ValueError, match="refresh"):
-        _tracking.simulate(g, trajectories, jax.random.key(0), policy="refresh")
+        _tracking.simulate_tracking(g, trajectories, jax.random.key(0), policy="refresh")
     with pytest.raises(ValueError, match="noise"):
-        _tracking.simulate(g, trajectories, jax.random.key(0), noise=-1.0)
+        _tracking.simulate_tracking(g, trajectories, jax.random.key(0), noise=-1.0)
     with pytest.raises(ValueError, match="positive"):
         _tracking.MotionSettings(v=0.0)
 

@@ -106,7 +106,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--d", type=real, default=spec.d, metavar="MM", help="initial error size, mm")
     p.add_argument("--iters", type=count, default=spec.iters, metavar="N", help="estimator iterations per sample")
     p.add_argument("--alpha", type=real, default=spec.alpha, help="step size α")
-    p.add_argument("--tol", type=real, default=spec.tol, metavar="MM", help="error tolerance for OK and iterations-to-tol, mm")
+    p.add_argument("--tol", type=real, default=spec.tol, metavar="MM",
+                   help="error tolerance for OK and iterations-to-tol, mm; also the actuator residual of a settled estimate")
+    p.add_argument("--other-pose", type=real, default=spec.other_pose, metavar="MM",
+                   help="final error above which a settled estimate counts as OTHER_POSE (converged to another "
+                        "assembly mode), mm")
     p.add_argument("--axes", default=None,
                    help="1-3 map axes from the mechanism's coordinates (stylus: x,y,z,azimuth,elevation); "
                         "default: the mechanism's (stylus: azimuth,elevation; others: their first two)")
@@ -154,7 +158,7 @@ def _inputs(args):
     spec = _maps.MapSpec(
         workspace=ws, kind=kind, r=args.r, poses=args.poses,
         samples=args.samples, errors_per_pose=args.errors_per_pose, worst_direction=args.worst_direction,
-        d=args.d, iters=args.iters, alpha=args.alpha, tol=args.tol,
+        d=args.d, iters=args.iters, alpha=args.alpha, tol=args.tol, other_pose=args.other_pose,
         axes=None if args.axes is None else tuple(a.strip() for a in args.axes.split(",")), bins=args.bins, seed=args.seed, dtype=args.dtype,
     )
     return g, nominals, spec, is_default
@@ -219,6 +223,7 @@ def run(args) -> int:
         return 0
     print(f"hapjax map: {s['samples']:,} samples over {s['cells']} cells in {s['wall_s']:.1f} s "
           f"({_g(s['samples_per_s'], '.3g')} samples/s); rho_max {_g(s['rho_max'])}, median <= "
-          f"{_g(s['rho_median'])}, p99 <= {_g(s['rho_p99'])}, divergent {_g(s['divergent_fraction'], '.3%')}; "
-          f"wrote {args.out}")
+          f"{_g(s['rho_median'])}, p99 <= {_g(s['rho_p99'])}, divergent {_g(s['divergent_fraction'], '.3%')}"
+          + (f", converged to another pose {s['status_counts']['OTHER_POSE']:,}" if s["status_counts"]["OTHER_POSE"] else "")
+          + f"; wrote {args.out}")
     return 0

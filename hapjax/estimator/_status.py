@@ -23,6 +23,10 @@ class Status(enum.IntEnum):
                              the true pose grew over the iterations)
     3     NONFINITE_INPUT    a length, initial estimate or nominal of this sample is NaN/inf
     4     INFEASIBLE         no pose has these lengths (a trilateration has no real root)
+    5     OTHER_POSE         maps only: converged to another pose with the same actuator
+                             coordinates (another assembly mode): the final estimate's
+                             actuator residual is ``<= tol`` but its error against the true
+                             pose exceeds ``MapSpec.other_pose``; never a success
     ====  =================  ==========================================================
     """
 
@@ -31,6 +35,7 @@ class Status(enum.IntEnum):
     DIVERGED = 2
     NONFINITE_INPUT = 3
     INFEASIBLE = 4
+    OTHER_POSE = 5
 
 
 STATUS_DTYPE = jnp.int8

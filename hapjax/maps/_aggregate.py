@@ -141,7 +141,7 @@ def statistics(agg: dict, nominals: int) -> dict[str, np.ndarray]:
     Returns arrays over cells: ``count``, ``rho_max``, ``rho_min``, ``rho_mean``,
     ``rho_median`` and ``rho_p99`` (upper edges of the quantile's bin, so upper bounds;
     ``*_lo`` the lower edges), ``rho_geo_mean``, ``rho_geo_max``, ``divergent_fraction``,
-    ``status_counts`` (cells, 5), ``rho_analytic_max`` (``inf`` where some sample has no
+    ``status_counts`` (cells, 6), ``rho_analytic_max`` (``inf`` where some sample has no
     guarantee formula, i.e. ``r >= min rod length``), ``guaranteed_fraction`` (share with
     ``ρ_analytic < 1``), ``violations`` (of those, samples with ``ρ̂ > ρ_analytic``),
     ``r_max``, ``r_min``, ``e_final_max``, ``iters_to_tol_mean``,

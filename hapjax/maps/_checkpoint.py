@@ -31,7 +31,7 @@ from .. import _files
 
 CHECKPOINT = "checkpoint.npz"
 #: Format version of sealed files (checkpoints and ``map.npz``).
-FORMAT = 2
+FORMAT = 3
 META_KEY, CHECKSUM_KEY = "hapjax_meta", "hapjax_checksum"
 AGGREGATES = ("hist", "isum", "fmax")
 

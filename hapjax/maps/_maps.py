@@ -71,7 +71,11 @@ class MapSpec:
         d: mm, size of the initial errors.
         iters: ``N`` estimator iterations.
         alpha: step size ``α``.
-        tol: mm, error for the iterations-to-tolerance count and ``Status.OK``.
+        tol: mm, error for the iterations-to-tolerance count and ``Status.OK``; also the
+            actuator residual (actuator units) below which an estimate counts as settled.
+        other_pose: mm (error norm), final error above which a settled estimate (actuator
+            residual ``<= tol``) is ``Status.OTHER_POSE``: it converged to another pose with
+            the same actuator coordinates (docs/maps.md#statuses).
         axes: 1-3 of the mechanism's ``workspace_axes`` (stylus: ``x, y, z, azimuth,
             elevation``): the axes of the cell grid; ``None`` (the default): the mechanism's
             ``default_map_axes`` (stylus: azimuth, elevation; otherwise its first two).
@@ -91,6 +95,7 @@ class MapSpec:
     iters: int = 8
     alpha: float = 1.0
     tol: float = 1e-6
+    other_pose: float = 1e-3
     axes: tuple | None = None
     bins: int = 24
     seed: int = 0
@@ -119,7 +124,7 @@ class MapSpec:
             raise ValueError(f"bins must be in 1..1024, got {self.bins}")
         if not 0 <= self.seed < 2**32:
             raise ValueError(f"seed must be in 0..2^32-1, got {self.seed}")
-        for name in ("r", "d", "alpha", "tol"):
+        for name in ("r", "d", "alpha", "tol", "other_pose"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
@@ -238,12 +243,16 @@ def _box_poses(spec: MapSpec, g: Mechanism, key_data, pose, dtype) -> jax.Array:
 # --------------------------------------------------------------- measured contraction
 
 
-def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol, weights=None) -> _contraction.Contraction:
+def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol,
+             weights=None) -> tuple[_contraction.Contraction, jax.Array]:
     """The metrics of :func:`hapjax.estimator._contraction.contraction_soa` (docs/theory.md#measured-contraction), same
     definitions and round-off floor, for one block ``(m, n)`` without re-blocking, at the
     cost of the raw estimator: the geometric mean accumulates the product of the counted
     ratios (rescaled by ``2^500`` when it gets small, counted in an integer) and takes one
-    logarithm at the end, instead of a logarithm per step."""
+    logarithm at the end, instead of a logarithm per step.
+
+    Returns ``(contraction, residual)``: ``residual (n,)`` is ``max_i |q_i - q_i(x̂_N)|``, the
+    actuator residual of the final estimate (actuator units), computed after the loop."""
     dtype = xt.dtype
     lm = jnp.stack(lengths_soa(xt))
     floor = _contraction.roundoff_floor(xt)
@@ -268,11 +277,15 @@ def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol, weight
     zeros = jnp.zeros(n, dtype)
     first0 = jnp.where(e0 <= tol, 0, iters + 1).astype(jnp.int32)
     init = (xi, e0, zeros, jnp.ones(n, dtype), jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32), first0)
-    _, e_n, rmax, prod, rescales, count, first = jax.lax.fori_loop(0, iters, body, init)
+    out = jax.lax.fori_loop(0, iters, body, init)
+    # The residual recomputes the true pose's actuator coordinates behind a barrier instead of
+    # reusing ``lm``: a second use of ``lm`` changes how XLA fuses (and rounds) the loop.
+    (x_n, e_n, rmax, prod, rescales, count, first), xt_ = jax.lax.optimization_barrier((out, xt))
+    res = _kernel.soa_residual(lengths_soa, jnp.stack(lengths_soa(xt_)), x_n)
     log_prod = jnp.log(prod) - rescales.astype(dtype) * jnp.asarray(np.log(big), dtype)
     geo = jnp.where(count > 0, jnp.exp(log_prod / jnp.maximum(count, 1).astype(dtype)), 0.0)
     diverged = ~jnp.isfinite(e_n) | (e_n > e0)
-    return _contraction.Contraction(rmax, geo, count, e0, e_n, first, diverged)
+    return _contraction.Contraction(rmax, geo, count, e0, e_n, first, diverged), res
 
 
 # ---------------------------------------------------------------------- per-sample block
@@ -392,13 +405,16 @@ def block_samples(prob: _Problem, key_data, pose) -> dict[str, jax.Array]:
         e0 = jnp.where(last, wd[:, :, None], e0.reshape(n, -1, k)).reshape(n, -1)
     jinv = jinv_pose if jinv_pose.ndim == 2 else jnp.repeat(jinv_pose, k, axis=2)
     xi = xs + e0
-    c = contract(g.lengths_soa, xs, xi, jinv, jnp.asarray(spec.alpha, dtype), spec.iters, jnp.asarray(spec.tol, dtype),
-                 weights)
+    c, residual = contract(g.lengths_soa, xs, xi, jinv, jnp.asarray(spec.alpha, dtype), spec.iters,
+                           jnp.asarray(spec.tol, dtype), weights)
     finite_in = jnp.all(jnp.isfinite(xs), axis=0) & jnp.all(jnp.isfinite(xi), axis=0)
+    # Settled (final actuator residual within tol) far from the true pose: another assembly mode.
+    other = (residual <= jnp.asarray(spec.tol, dtype)) & (c.e_final > jnp.asarray(spec.other_pose, dtype))
     status = jnp.where(
         ~finite_in,
         Status.NONFINITE_INPUT,
-        jnp.where(c.diverged, Status.DIVERGED, jnp.where(c.iters_to_tol <= spec.iters, Status.OK, Status.NOT_CONVERGED)),
+        jnp.where(other, Status.OTHER_POSE, jnp.where(
+            c.diverged, Status.DIVERGED, jnp.where(c.iters_to_tol <= spec.iters, Status.OK, Status.NOT_CONVERGED))),
     ).astype(jnp.int32)
     rep = lambda a: jnp.repeat(a, k)  # noqa: E731  (pose -> its k samples)
     return {
@@ -458,7 +474,7 @@ def block_contributions(prob: _Problem, s: dict):
     return cell, agg_.hist_bin(s["rho_max"]), jnp.stack(cols, axis=1), jnp.stack(fcols, axis=1)
 
 
-def sample_metrics(spec: MapSpec, geometry: Mechanism, nominals=None, *, start: int = 0, n_poses: int = 1000) -> dict:
+def map_sample_metrics(spec: MapSpec, geometry: Mechanism, nominals=None, *, start: int = 0, n_poses: int = 1000) -> dict:
     """Per-sample metrics (NumPy) of poses ``start .. start + n_poses - 1``, as the map
     computes them (see :func:`block_samples`), with their ``cell`` and histogram ``bin``."""
     prob = make_problem(spec, geometry, nominals)

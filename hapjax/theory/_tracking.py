@@ -181,7 +181,7 @@ POLICIES = ("fixed", "refresh", "newton")
 
 @dataclasses.dataclass(frozen=True)
 class TrackingRun:
-    """Per-interval results of :func:`simulate`, each ``(steps, n)`` (interval ``j`` = true pose ``x_{j+1}``).
+    """Per-interval results of :func:`simulate_tracking`, each ``(steps, n)`` (interval ``j`` = true pose ``x_{j+1}``).
 
     Attributes:
         error: ``|x̂ - x|`` at the end of the interval, in the error norm (mm for the stylus).
@@ -269,7 +269,7 @@ def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
     return out
 
 
-def simulate(geometry, trajectories, key, *, policy: str = "fixed", iters: int = 4, refresh: Optional[int] = None,
+def simulate_tracking(geometry, trajectories, key, *, policy: str = "fixed", iters: int = 4, refresh: Optional[int] = None,
              noise: float = 0.0, quantisation: float = 0.0) -> TrackingRun:
     """Run the estimator along ``trajectories (steps + 1, n, dim)`` and record every interval.
 
@@ -343,7 +343,7 @@ def step_response(geometry, x_before, x_after, *, T: float, iters: int, interval
     if policy not in ("fixed", "newton"):
         raise ValueError(f"step_response supports the policies 'fixed' and 'newton', got {policy!r}")
     traj = jnp.stack([x_before] + [x_after] * (intervals * iters))[:, None, :]
-    run = simulate(geometry, traj, jax.random.key(0), policy=policy, iters=1)
+    run = simulate_tracking(geometry, traj, jax.random.key(0), policy=policy, iters=1)
     errors = np.concatenate([[float(_bounds.error_norm(geometry, x_after - x_before))], run.error[:, 0]])
     times = np.arange(errors.size) * T / iters
     floor = float(roundoff_floor(x_after[:, None])[0])
@@ -500,7 +500,7 @@ def track(geometry, settings: TrackSettings = TrackSettings()) -> dict:
         rules.append((f"refresh K_cert={K_cert} (certified)", "refresh", max(K_cert, 1), r_cert))
     rules.append(("full Newton", "newton", None, None))
     for name, policy, refresh, r_rule in rules:
-        run = simulate(geometry, traj, k_noise, policy=policy, iters=s.iters, refresh=refresh,
+        run = simulate_tracking(geometry, traj, k_noise, policy=policy, iters=s.iters, refresh=refresh,
                        noise=s.noise, quantisation=s.quantisation)
         policies[name] = {"policy": policy, "K": refresh, "r_rule_mm": r_rule, **_summary(run, s.rho_target)}
 
