@@ -278,10 +278,10 @@ def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol,
     first0 = jnp.where(e0 <= tol, 0, iters + 1).astype(jnp.int32)
     init = (xi, e0, zeros, jnp.ones(n, dtype), jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32), first0)
     out = jax.lax.fori_loop(0, iters, body, init)
-    # The residual recomputes the true pose's actuator coordinates behind a barrier instead of
-    # reusing ``lm``: a second use of ``lm`` changes how XLA fuses (and rounds) the loop.
-    (x_n, e_n, rmax, prod, rescales, count, first), xt_ = jax.lax.optimization_barrier((out, xt))
-    res = _kernel.soa_residual(lengths_soa, jnp.stack(lengths_soa(xt_)), x_n)
+    # ``lm`` reaches the residual through a barrier: a plain second use of it changes how XLA
+    # fuses (and rounds) the loop. One inverse kinematics more per sample, about 10 % of a map.
+    (x_n, e_n, rmax, prod, rescales, count, first), lm_ = jax.lax.optimization_barrier((out, lm))
+    res = _kernel.soa_residual(lengths_soa, lm_, x_n)
     log_prod = jnp.log(prod) - rescales.astype(dtype) * jnp.asarray(np.log(big), dtype)
     geo = jnp.where(count > 0, jnp.exp(log_prod / jnp.maximum(count, 1).astype(dtype)), 0.0)
     diverged = ~jnp.isfinite(e_n) | (e_n > e0)
