@@ -838,3 +838,10 @@ def test_maps_count_convergence_to_another_assembly_mode(dietmaier):
     ok = status == hj.Status.OK
     assert ok.sum() > 100 and np.all(apart[ok] < 1e-6)
     assert not np.any(other & ok)
+
+
+def test_default_workspace_scales_with_a_small_platform(dietmaier):
+    box = dietmaier.default_workspace()
+    size = np.max(np.linalg.norm(np.asarray(dietmaier.platform_points), axis=-1))
+    np.testing.assert_allclose(0.5 * (box.hi - box.lo), [size / 5] * 3 + [10.0] * 3, rtol=1e-12)
+    np.testing.assert_allclose(0.5 * (box.hi + box.lo), np.asarray(dietmaier.coordinates(dietmaier.nominal)), atol=1e-9)

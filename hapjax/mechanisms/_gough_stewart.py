@@ -35,9 +35,11 @@ from ._base import Box, Mechanism, register
 MAX_NOMINAL_CONDITION = 1e6
 #: Largest coordinate (mm) that validation accepts.
 MAX_COORDINATE_MM = 1e6
-#: Half-widths of :meth:`GoughStewart.default_workspace`: translation (mm), rotation-vector
-#: components (degrees).
+#: Half-widths of :meth:`GoughStewart.default_workspace`: translation (mm) at most
+#: ``DEFAULT_HALF_WIDTH_MM`` and at most the platform's size ``max |a_i|`` divided by
+#: ``DEFAULT_HALF_WIDTH_DIVISOR``; rotation-vector components (degrees).
 DEFAULT_HALF_WIDTH_MM = 30.0
+DEFAULT_HALF_WIDTH_DIVISOR = 5.0
 DEFAULT_HALF_WIDTH_DEG = 10.0
 
 #: The default design (:func:`default_gough_stewart`).
@@ -392,12 +394,17 @@ class GoughStewart(Mechanism):
         return jnp.concatenate([c[..., :3], jnp.deg2rad(c[..., 3:])], axis=-1)
 
     def default_workspace(self) -> Box:
-        """The box centred on the nominal's map coordinates with half-widths ±30 mm on each
-        translation axis and ±10° on each rotation-vector component (about the nominal
-        ``ω0``, in degrees; with ``ω0 = 0`` rotations up to ``10√3 ≈ 17.3°``)."""
+        """The box centred on the nominal's map coordinates with half-widths of 30 mm, or a
+        fifth of the platform's size ``max |a_i|`` where that is smaller, on each translation
+        axis (±30 mm for the default's 150 mm platform; ±0.32 mm for the Dietmaier
+        instance's 1.59) and ±10° on each
+        rotation-vector component (about the nominal ``ω0``, in degrees; with ``ω0 = 0``
+        rotations up to ``10√3 ≈ 17.3°``)."""
         x0 = np.asarray(self.nominal, np.float64)
         c0 = np.concatenate([x0[:3], np.rad2deg(x0[3:])])  # :meth:`coordinates`, in NumPy
-        half = np.array([DEFAULT_HALF_WIDTH_MM] * 3 + [DEFAULT_HALF_WIDTH_DEG] * 3)
+        size = float(np.max(np.linalg.norm(np.asarray(self.platform_points, np.float64), axis=-1)))
+        half_t = min(DEFAULT_HALF_WIDTH_MM, size / DEFAULT_HALF_WIDTH_DIVISOR)
+        half = np.array([half_t] * 3 + [DEFAULT_HALF_WIDTH_DEG] * 3)
         return Box(tuple(c0 - half), tuple(c0 + half))
 
     # --- validation and JSON ------------------------------------------------------------------
