@@ -89,6 +89,7 @@ DEFAULT_OUT = os.path.join(HERE, "results", "estimator_throughput.json")
 #: Where the C references' executables are kept between runs (ignored by git).
 BUILD_DIR = os.path.join(HERE, "_build")
 C_SOURCE = os.path.join(HERE, "c_reference", "fixed_jacobian.c")
+C_HARNESS = os.path.join(HERE, "c_reference", "harness.h")
 C_SOURCES = {
     "stylus": C_SOURCE,
     "gough_stewart": os.path.join(HERE, "c_reference", "gough_stewart.c"),
@@ -267,8 +268,10 @@ class CBuilds:
     def _cached_path(self, key):
         if self.cache_dir is None:
             return None
-        with open(C_SOURCES[key[0]], "rb") as f:
-            source = f.read()
+        source = b""
+        for path in (C_SOURCES[key[0]], C_HARNESS):  # the reference and the harness it includes
+            with open(path, "rb") as f:
+                source += f.read()
         h = hashlib.sha256()
         for part in (self.version, " ".join(self._command(key, "")[1:]), cpu_flags()):
             h.update(part.encode() + b"\0")

@@ -25,6 +25,7 @@
 #ifndef ITERS
 #define ITERS 8
 #endif
+#include "harness.h"
 #define SQRT(a) _Generic((a), float: sqrtf, default: sqrt)(a)
 #define FABS(a) _Generic((a), float: fabsf, default: fabs)(a)
 #define FMAX(a, b) ((a) > (b) ? (a) : (b))
@@ -94,46 +95,29 @@ static void solve(int64_t n, const REAL *restrict c, const REAL *restrict J, REA
     }
 }
 
-static void *read_exact(FILE *f, size_t count, size_t size) {
-    void *p = malloc(count * size + 64);
-    if (!p || fread(p, size, count, f) != count) {
-        fprintf(stderr, "short read\n");
-        exit(1);
-    }
-    return p;
+typedef struct {
+    int64_t n;
+    const REAL *c, *J, *lm, *x0;
+    REAL alpha, *x, *res;
+} run_t;
+
+static void run(void *ctx) {
+    run_t *a = ctx;
+    solve(a->n, a->c, a->J, a->alpha, a->lm, a->x0, a->x, a->res);
 }
 
 int main(int argc, char **argv) {
-    if (argc != 4) {
-        fprintf(stderr, "usage: %s INPUT OUTPUT REPEATS\n", argv[0]);
-        return 2;
-    }
-    FILE *f = fopen(argv[1], "rb");
-    if (!f) { perror(argv[1]); return 1; }
     int64_t n;
-    if (fread(&n, sizeof n, 1, f) != 1) { fprintf(stderr, "short read\n"); return 1; }
+    FILE *f = open_input(argc, argv, &n);
     REAL *c = read_exact(f, 15, sizeof(REAL));
     REAL *J = read_exact(f, 36, sizeof(REAL));
     REAL *alpha = read_exact(f, 1, sizeof(REAL));
     REAL *lm = read_exact(f, 6 * (size_t)n, sizeof(REAL));
     REAL *x0 = read_exact(f, 6 * (size_t)n, sizeof(REAL));
     fclose(f);
-    REAL *x = malloc(6 * (size_t)n * sizeof(REAL));
-    REAL *res = malloc((size_t)n * sizeof(REAL));
-    int repeats = atoi(argv[3]);
-    solve(n, c, J, *alpha, lm, x0, x, res); /* warm-up: page faults, thread start */
-    printf("{\"n\": %lld, \"iters\": %d, \"threads\": %d, \"seconds\": [", (long long)n, ITERS,
-           omp_get_max_threads());
-    for (int rep = 0; rep < repeats; rep++) {
-        double t = omp_get_wtime();
-        solve(n, c, J, *alpha, lm, x0, x, res);
-        printf("%s%.9g", rep ? ", " : "", omp_get_wtime() - t);
-    }
-    printf("]}\n");
-    FILE *o = fopen(argv[2], "wb");
-    if (!o) { perror(argv[2]); return 1; }
-    fwrite(x, sizeof(REAL), 6 * (size_t)n, o);
-    fwrite(res, sizeof(REAL), (size_t)n, o);
-    fclose(o);
-    return 0;
+    run_t a = {n, c, J, lm, x0, *alpha, malloc(6 * (size_t)n * sizeof(REAL)), malloc((size_t)n * sizeof(REAL))};
+    printf("{\"n\": %lld, \"iters\": %d, \"threads\": %d, ", (long long)n, ITERS, omp_get_max_threads());
+    time_solves(argv[3], run, &a);
+    printf("}\n");
+    return write_output(argv[2], a.x, 6 * (size_t)n, a.res, (size_t)n);
 }

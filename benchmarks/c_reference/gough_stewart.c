@@ -45,6 +45,7 @@
 #ifndef ITERS
 #define ITERS 8
 #endif
+#include "harness.h"
 #ifndef BLOCK
 #define BLOCK 256
 #endif
@@ -196,15 +197,6 @@ static int64_t solve(int64_t n, const consts_t *restrict K, const REAL *restrict
     return fixed;
 }
 
-static void *read_exact(FILE *f, size_t count, size_t size) {
-    void *p = malloc(count * size + 64);
-    if (!p || fread(p, size, count, f) != count) {
-        fprintf(stderr, "short read\n");
-        exit(1);
-    }
-    return p;
-}
-
 static void read_into(FILE *f, REAL *dst, size_t count) {
     if (fread(dst, sizeof(REAL), count, f) != count) {
         fprintf(stderr, "short read\n");
@@ -212,15 +204,21 @@ static void read_into(FILE *f, REAL *dst, size_t count) {
     }
 }
 
+typedef struct {
+    int64_t n, closed_form;
+    const consts_t *K;
+    const REAL *lm, *x0;
+    REAL *x, *res;
+} run_t;
+
+static void run(void *ctx) {
+    run_t *a = ctx;
+    a->closed_form = solve(a->n, a->K, a->lm, a->x0, a->x, a->res);
+}
+
 int main(int argc, char **argv) {
-    if (argc != 4) {
-        fprintf(stderr, "usage: %s INPUT OUTPUT REPEATS\n", argv[0]);
-        return 2;
-    }
-    FILE *f = fopen(argv[1], "rb");
-    if (!f) { perror(argv[1]); return 1; }
     int64_t n;
-    if (fread(&n, sizeof n, 1, f) != 1) { fprintf(stderr, "short read\n"); return 1; }
+    FILE *f = open_input(argc, argv, &n);
     static consts_t K;
     read_into(f, K.b, 18);
     read_into(f, K.a, 18);
@@ -231,22 +229,9 @@ int main(int argc, char **argv) {
     REAL *lm = read_exact(f, 6 * (size_t)n, sizeof(REAL));
     REAL *x0 = read_exact(f, 6 * (size_t)n, sizeof(REAL));
     fclose(f);
-    REAL *x = malloc(6 * (size_t)n * sizeof(REAL));
-    REAL *res = malloc((size_t)n * sizeof(REAL));
-    int repeats = atoi(argv[3]);
-    int64_t fixed = solve(n, &K, lm, x0, x, res); /* warm-up: page faults, thread start */
-    printf("{\"n\": %lld, \"iters\": %d, \"threads\": %d, \"seconds\": [", (long long)n, ITERS,
-           omp_get_max_threads());
-    for (int rep = 0; rep < repeats; rep++) {
-        double t = omp_get_wtime();
-        fixed = solve(n, &K, lm, x0, x, res);
-        printf("%s%.9g", rep ? ", " : "", omp_get_wtime() - t);
-    }
-    printf("], \"closed_form_samples\": %lld}\n", (long long)fixed);
-    FILE *o = fopen(argv[2], "wb");
-    if (!o) { perror(argv[2]); return 1; }
-    fwrite(x, sizeof(REAL), 6 * (size_t)n, o);
-    fwrite(res, sizeof(REAL), (size_t)n, o);
-    fclose(o);
-    return 0;
+    run_t a = {n, 0, &K, lm, x0, malloc(6 * (size_t)n * sizeof(REAL)), malloc((size_t)n * sizeof(REAL))};
+    printf("{\"n\": %lld, \"iters\": %d, \"threads\": %d, ", (long long)n, ITERS, omp_get_max_threads());
+    time_solves(argv[3], run, &a);
+    printf(", \"closed_form_samples\": %lld}\n", (long long)a.closed_form);
+    return write_output(argv[2], a.x, 6 * (size_t)n, a.res, (size_t)n);
 }
