@@ -21,6 +21,7 @@ Presets: :func:`default_gough_stewart` (a symmetric design of haptic size) and
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import ClassVar
 
@@ -188,6 +189,13 @@ def numpy_jacobian(base_points, platform_points, x) -> np.ndarray:
     k = _np_skew(w)
     jl = np.eye(3) + b[..., None, None] * k + c[..., None, None] * (k @ k)
     return np.concatenate([u, np.cross(p, u) @ jl], axis=-1)
+
+
+@functools.lru_cache(maxsize=64)
+def _spread(points: bytes) -> float:
+    """:func:`rotation_spread` of float64 platform points given as bytes, cached: the bounds
+    ask for it at every radius and centre of one platform."""
+    return rotation_spread(np.frombuffer(points, np.float64).reshape(-1, 3))
 
 
 def rotation_spread(points, *, rtol: float = 1e-3, max_level: int = 16) -> float:
@@ -519,7 +527,8 @@ class GoughStewart(Mechanism):
         same ball as :meth:`jacobian_lipschitz`, ``W = diag(error_weights)``: the same
         derivation with the rotation columns divided by their weight ``w``,
         ``H_W = sqrt(Σ_i [1/ℓ_i² + (|a_i|/w)² (2/ρ + 1/ℓ_i)²]) + (μ/w) κ(Θ) κ(2 φ_max) / ρ``."""
-        return self._lipschitz(x0, radius, float(np.asarray(self.error_weights, np.float64)[3]))
+        a = np.asarray(self.platform_points, np.float64)
+        return self._lipschitz(x0, radius, float(np.max(np.sqrt(np.sum(a * a, axis=-1)))))  # error_weights[3]
 
     def _ball(self, x0, radius, *, need_legs: bool = True) -> dict:
         """Concrete data of the metric ball about ``x0``: joints, nominal legs, ``ρ``,
@@ -540,7 +549,7 @@ class GoughStewart(Mechanism):
         legs0 = np.linalg.norm(d0, axis=-1)
         if need_legs and r >= legs0.min():
             raise ValueError(f"radius {r:g} mm must be below the shortest leg at x0, {legs0.min():.6g} mm")
-        rho = rotation_spread(a)
+        rho = _spread(np.ascontiguousarray(a).tobytes())
         if not r < rho * math.sin(math.pi / 4):
             raise ValueError(f"radius {r:g} mm must be below ρ sin(π/4) = {rho * math.sin(math.pi / 4):.6g} mm "
                              "(rotations within 90° of x0's)")
@@ -580,6 +589,14 @@ class GoughStewart(Mechanism):
         w = float(np.asarray(self.error_weights, np.float64)[3])
         return math.sqrt(1.0 + (self._a_max() / w) ** 2)
 
+    def workspace_cell_radius(self, centre, half_widths) -> jax.Array:
+        """A bound of ``distance(x0, c)`` over the box of map coordinates (``half_widths (..., 6)``:
+        mm and deg): the chart box with the rotation half-widths in rad, bounded by
+        :meth:`cell_metric_radius`. Jit-able."""
+        a = jnp.asarray(half_widths)
+        a = jnp.concatenate([a[..., :3], jnp.deg2rad(a[..., 3:])], axis=-1)
+        return self.cell_metric_radius(self.poses_from_coordinates(centre), a)
+
     def cell_metric_radius(self, centre, half_widths) -> jax.Array:
         """``|a_t| + a_max |a_ω|``, ``(...)`` mm: a bound of ``distance(x, centre)`` over the
         chart box ``|x_k - centre_k| <= a_k`` (``half_widths (..., 6)``), from
@@ -614,7 +631,7 @@ class GoughStewart(Mechanism):
         except ValueError:
             if not (math.isfinite(r) and r >= 0) or not np.linalg.norm(x0[3:]) < math.pi:
                 raise
-            rho = rotation_spread(a)
+            rho = _spread(np.ascontiguousarray(a).tobytes())
             half_t = r + 2.0 * c * (min(1.0, r / rho) if rho > 0 else 1.0)
             lo_w, hi_w = np.full(3, -math.pi), np.full(3, math.pi)
         return (np.concatenate([x0[:3] - half_t, lo_w]), np.concatenate([x0[:3] + half_t, hi_w]))

@@ -281,13 +281,15 @@ def jacobian_lipschitz(mechanism, radius, nominal=None, *, weighted: bool = Fals
     ``jacobian_lipschitz_weighted(x0, radius)`` where it has one, else ``H / min(w)``; ``H``
     without weights."""
     radius = _radius("radius", radius)
-    x0 = np.asarray(_nominal(mechanism, nominal), np.float64)
-    w = error_weights(mechanism)
+    x0 = np.asarray(mechanism.nominal if nominal is None else nominal, np.float64)
     name = "jacobian_lipschitz"
-    if weighted and w is not None:
-        if getattr(mechanism, "jacobian_lipschitz_weighted", None) is None:
-            return jacobian_lipschitz(mechanism, radius, nominal) / float(w.min())
-        name = "jacobian_lipschitz_weighted"
+    if weighted:  # a mechanism's own weighted bound first (no weights to read: it is called often)
+        if getattr(mechanism, "jacobian_lipschitz_weighted", None) is not None:
+            name = "jacobian_lipschitz_weighted"
+        else:
+            w = error_weights(mechanism)
+            if w is not None:
+                return jacobian_lipschitz(mechanism, radius, nominal) / float(w.min())
     try:
         H = float(getattr(mechanism, name)(x0, radius))
     except NotImplementedError as err:
