@@ -8,7 +8,10 @@ mechanism's Lipschitz data (host-side floats): ``jacobian_lipschitz``, ``metric_
 ``delta_lipschitz`` (a Lemma 1 for any mechanism), ``second_order_constant`` and
 ``epsilon_lipschitz`` (the second-order term), ``epsilon_bound``, ``r_star_lipschitz``.
 Numerical (host loops, seconds): ``delta_sampled`` (lower estimate), ``delta_certified``
-(rigorous upper bound), ``rho_certified``, ``r_star_certified``.
+(rigorous upper bound), ``rho_certified``, ``r_star_certified``. The workspace-wide refresh
+rule (``docs/workspace.md``): ``RefreshRule``, ``workspace_refresh`` (a ``K`` certified for
+every nominal of a workspace, ``WorkspaceRefresh``), ``k_certified`` (``K`` and ``K_cert`` at
+one nominal) and ``tracking_check``.
 
 The stylus's Lemma constants (``docs/theory.md#stylus-lemmas``; jit-able, differentiable;
 ``ValueError`` for a mechanism without them, see ``has_lemma_constants``): ``gamma``,
@@ -54,3 +57,8 @@ from .theory._numerical_bounds import project_to_ball as project_to_ball
 from .theory._numerical_bounds import r_star_certified as r_star_certified
 from .theory._numerical_bounds import retract_to_ball as retract_to_ball
 from .theory._numerical_bounds import rho_certified as rho_certified
+from .theory._workspace_rule import RefreshRule as RefreshRule
+from .theory._workspace_rule import WorkspaceRefresh as WorkspaceRefresh
+from .theory._workspace_rule import k_certified as k_certified
+from .theory._workspace_rule import tracking_check as tracking_check
+from .theory._workspace_rule import workspace_refresh as workspace_refresh

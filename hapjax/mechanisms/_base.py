@@ -238,6 +238,20 @@ class Mechanism:
         pad = 0.01 * (hi - lo)
         return lo - pad, hi + pad
 
+    def workspace_cell_radius(self, centre, half_widths) -> jax.Array:
+        """``(...)`` mm: a bound of ``distance(x0, c)`` for every pose ``x0`` whose map
+        coordinates lie in the box ``|u_k - centre_k| <= a_k`` (``half_widths (..., k)``) about
+        the pose ``c`` at ``centre``: what the workspace-wide refresh rule needs of a cell.
+        By default, for a mechanism whose map coordinates are its chart, the chart box's
+        :func:`hapjax.bounds.cell_metric_radius`; a mechanism with other map coordinates
+        overrides it."""
+        if type(self).coordinates is not Mechanism.coordinates:
+            raise NotImplementedError(f"the {self.name} mechanism's map coordinates are not its chart: it must supply "
+                                      "workspace_cell_radius(centre, half_widths) for the workspace-wide rule")
+        from ..theory._numerical_bounds import cell_metric_radius
+
+        return cell_metric_radius(self, jnp.asarray(centre), jnp.asarray(half_widths))
+
     def nominal_jacobians(self, nominals) -> np.ndarray:
         """``J`` of concrete poses ``(..., n)`` as float64 NumPy, for checks before tracing
         (evaluated eagerly, even inside a trace)."""

@@ -399,6 +399,16 @@ class Geometry(Mechanism):
         x0, r = np.asarray(x0, np.float64), float(radius)
         return x0 - r, x0 + r
 
+    def workspace_cell_radius(self, centre, half_widths) -> jax.Array:
+        """``|a_m| + (L/2) |a_w|``, ``(...)`` mm: a bound of ``distance(x0, c)`` over the box of
+        map coordinates ``|u_k - centre_k| <= a_k`` (``half_widths (..., 5)``: centre mm,
+        azimuth and elevation deg), ``a_m`` the centre's and ``a_w`` the angles' half-widths
+        in rad. ``w(φ, θ)`` has orthogonal partial derivatives of norms ``cos θ`` and 1, so
+        ``|Δw| <= |a_w|`` on the (convex) box, and ``|Δp|, |Δq| <= |Δm| + (L/2) |Δw|``. Jit-able."""
+        a = jnp.asarray(half_widths)
+        return jnp.linalg.norm(a[..., :3], axis=-1) + 0.5 * self.stylus_length * jnp.linalg.norm(
+            jnp.deg2rad(a[..., 3:]), axis=-1)
+
     def cell_metric_radius(self, centre, half_widths) -> jax.Array:
         """``max(|a_p|, |a_q|)``, ``(...)`` mm: the largest ``distance(x, centre)`` over the chart
         box ``|x_k - centre_k| <= a_k`` (``half_widths (..., 6)``), exactly."""

@@ -263,7 +263,10 @@ def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
             dist = theorem_distance(x, x_ref) if stylus else geometry.distance(x, x_ref)
         return (x_hat, jinv, x_ref), (e, e_start, rmax, count, jump, dist, finite)
 
-    init = (traj[0], jnp.broadcast_to(jinv0, (n, dim, dim)), jnp.broadcast_to(geometry.nominal, (n, dim)))
+    if policy == "refresh":  # the Jacobian is first taken where each trajectory starts
+        init = (traj[0], jnp.linalg.inv(geometry.jacobian(traj[0])), traj[0])
+    else:
+        init = (traj[0], jnp.broadcast_to(jinv0, (n, dim, dim)), jnp.broadcast_to(geometry.nominal, (n, dim)))
     steps = traj.shape[0] - 1
     _, out = jax.lax.scan(interval, init, (jnp.arange(1, steps + 1, dtype=jnp.int32), traj[1:]))
     return out
@@ -280,8 +283,8 @@ def simulate_tracking(geometry, trajectories, key, *, policy: str = "fixed", ite
     (``docs/theory.md#estimator``, ``α = 1``) with
 
     - ``policy="fixed"``: ``J = J(x_0)``, the geometry's nominal, throughout;
-    - ``policy="refresh"``: ``J = J(x̂)`` re-taken from the current estimate at the start of
-      every ``refresh``-th interval (the design rule's ``K``);
+    - ``policy="refresh"``: ``J = J(x̂)`` taken at each trajectory's start and re-taken from
+      the current estimate at the start of every ``refresh``-th interval (the design rule's ``K``);
     - ``policy="newton"``: ``J = J(x̂_k)`` at every iteration.
 
     Returns:
