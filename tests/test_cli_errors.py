@@ -76,7 +76,7 @@ def interrupted(tmp_path_factory):
 def no_compute(monkeypatch):
     """Any computation fails the test: every refusal must come first."""
     from hapjax.design import _design, _geometry_opt
-    from hapjax.theory import _reproduce, _tracking
+    from hapjax.theory import _reproduce, _tracking, _workspace_rule
 
     def failing(orig):
         @functools.wraps(orig)  # keeps the signature the command line reads its defaults from
@@ -86,12 +86,13 @@ def no_compute(monkeypatch):
         return fail
 
     for mod, name in ((_tracking, "track"), (_reproduce, "reproduce"), (_design, "place_nominals"),
-                      (_geometry_opt, "optimize_geometry"), (_maps, "prepare")):
+                      (_geometry_opt, "optimize_geometry"), (_maps, "prepare"), (_workspace_rule, "certify")):
         monkeypatch.setattr(mod, name, failing(getattr(mod, name)))
     monkeypatch.setattr(_run, "_PREPARED", {})
 
 
-COMMANDS = [["map", "--samples", "64"], ["reproduce"], ["track"], ["optimize", "nominals"], ["optimize", "geometry"]]
+COMMANDS = [["map", "--samples", "64"], ["reproduce"], ["track"], ["optimize", "nominals"], ["optimize", "geometry"],
+            ["certify", "--budget", "64", "--cert-grid", "1"]]
 
 
 # ------------------------------------------------------------------------------ inputs

@@ -1,4 +1,4 @@
-"""The ``hapjax`` command line: ``demo``, ``reproduce``, ``track``, ``map``, ``optimize``.
+"""The ``hapjax`` command line: ``demo``, ``reproduce``, ``track``, ``map``, ``optimize``, ``certify``.
 
 Each subcommand lives in its own module exposing ``HELP``, ``add_arguments(parser)`` and
 ``run(args) -> int``; this front end only wires them up. It enables float64 before any
@@ -27,6 +27,7 @@ SUBCOMMANDS = {
     "track": "hapjax.cli._track",
     "map": "hapjax.cli._map",
     "optimize": "hapjax.cli._optimize",
+    "certify": "hapjax.cli._certify",
 }
 
 
