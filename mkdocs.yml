@@ -9,6 +9,7 @@ nav:
   - Home: index.md
   - Theory: theory.md
   - Certified bounds: certified.md
+  - Workspace-wide refresh: workspace.md
   - Mechanisms:
       - The protocol: mechanisms.md
       - Stylus (5-DOF): stylus.md
