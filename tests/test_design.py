@@ -332,11 +332,13 @@ def test_cli_outputs_load_back(tmp_path):
     assert "k-means" in result["held_out"] and "optimised" in result["held_out"]
     out_g = tmp_path / "g"
     assert _cli(["geometry", "--steps", "4", "--n-train", "128", "--n-dense", "512", "--out", str(out_g),
-                     "--no-progress", "--no-plot"]) == 0
+                 "--workspace-budget", "512", "--no-progress", "--no-plot"]) == 0
     g = hj.load_geometry(out_g / "geometry.json")
     np.testing.assert_allclose(float(g.stylus_length), 145.0)
     result = json.loads((out_g / "result.json").read_text())
     assert {"before", "after", "active_constraints", "slacks_dense"} <= set(result)
+    rule = result["workspace_rule"]
+    assert rule["budget"] == 512 and all(rule[k]["K_workspace"] <= rule[k]["K_upper"] for k in ("before", "after"))
     assert all(v >= 0 for v in result["slacks_dense"].values())
     # The constraints, checked here on a fresh sample and the box lattice, not by the optimiser.
     c = go.GeometryConstraints()
@@ -347,3 +349,29 @@ def test_cli_outputs_load_back(tmp_path):
     rods = np.asarray(g.lengths(x))[:, 1:]
     assert rods.min() >= c.rod_range[0] and rods.max() <= c.rod_range[1]
     assert np.linalg.svd(np.asarray(g.jacobian(x)), compute_uv=False)[:, -1].min() >= c.min_sigma_j
+
+
+def test_k_workspace_objective_keeps_dexterity_and_raises_the_smallest_r_star(geometry):
+    from hapjax.theory import _workspace_rule as wr
+
+    s = go.GeometrySettings(objective="k-workspace", steps=10, n_train=128, n_dense=1024, dense_grid=3)
+    key = jax.random.key(0)
+    res = go.optimize_geometry(key, geometry, WS, go.GeometryConstraints(), s)
+    # The dexterity limit is the given geometry's own worst cond J on the dense set, and holds after.
+    limit = res.limits["max_condition"]
+    assert limit == pytest.approx(res.figures["before"]["worst_cond_j"], rel=1e-6)
+    assert res.figures["after"]["worst_cond_j"] <= limit and res.slacks["condition"] >= 0
+    x_train = hj.sample_workspace(key, WS, s.n_train, 145.0)
+    e0 = jnp.zeros((s.n_train, 1, 6), jnp.float64)
+    before = float(go.objective_value(s, res.start, x_train, e0))
+    after = float(go.objective_value(s, res.geometry, x_train, e0))
+    assert after < before  # -smooth min of r* over the training nominals
+    # The objective is a smooth minimum of r* over the training nominals: between their
+    # minimum and their mean (the certificate, not the surrogate, is what is reported).
+    r = np.asarray(hj.bounds.r_star(res.geometry, 0.5, 1.0, nominal=x_train))
+    assert r.min() - 1e-9 <= -after <= r.mean() + 1e-9
+    kb = wr.workspace_refresh(res.start, WS, budget=16384).k_workspace
+    ka = wr.workspace_refresh(res.geometry, WS, budget=16384).k_workspace
+    assert ka >= kb
+    with pytest.raises(ValueError, match="k-workspace objective needs the Lemma constants"):
+        go.check_start(hj.default_geometry("delta"), None, None, s)

@@ -111,8 +111,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     gs = lambda name: field_default(go.GeometrySettings, name)  # noqa: E731
     gc = lambda name: field_default(go.GeometryConstraints, name)  # noqa: E731
     dc = lambda name: field_default(go.DesignConstraints, name)  # noqa: E731
-    g.add_argument("--objective", choices=("sigma", "rho", "rstar", "conditioning"), default=gs("objective"),
-                   help="smooth worst sigma(E), measured rate, -r* (stylus), or -min sigma_min(J)")
+    g.add_argument("--objective", choices=("sigma", "rho", "rstar", "conditioning", "k-workspace"),
+                   default=gs("objective"),
+                   help="smooth worst sigma(E), measured rate, -r* at the nominal (stylus), -min sigma_min(J), or "
+                        "-r* smallest over the workspace's nominals (stylus; the worst cond J over the workspace "
+                        "kept no worse than the given geometry's), which raises the certified workspace-wide K")
     g.add_argument("--optimize-nominal", action="store_true", help="optimise the nominal pose too (kept in the workspace)")
     g.add_argument("--project-start", action="store_true",
                    help="start from the projection of a geometry the constraints cannot represent (reported), "
@@ -124,6 +127,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"kept inside the limits while optimising, half at the end (default: stylus "
                         f"{gc('margin'):g} mm of rod range; others {dc('margin'):g} of each normalised limit)")
     g.add_argument("--n-train", type=count, default=gs("n_train"), help="training samples")
+    g.add_argument("--workspace-budget", type=int, default=None, metavar="N",
+                   help="cell evaluations of the certified workspace-wide refresh rule reported before and after "
+                        "(stylus; default 131072, 0 skips it)")
     g.add_argument("--n-dense", type=count, default=gs("n_dense"), help="random samples of the dense constraint check")
     st = g.add_argument_group("stylus constraints")
     st.add_argument("--mode", choices=("plane", "ring", "free"), default=None,
@@ -228,6 +234,8 @@ def _plan(args) -> dict:
     else:
         for name in ("n_train", "n_dense"):
             check_range(_option(name), getattr(args, name), 1, MAX_SAMPLES)
+        if args.workspace_budget is not None:
+            check_range("--workspace-budget", args.workspace_budget, 0, 1 << 24)
         plan["constraints"] = constraints_from_args(args, geometry)
         plan["settings"] = go.GeometrySettings(objective=args.objective, smooth=smooth, steps=args.steps,
                                                n_train=args.n_train, n_dense=args.n_dense,
@@ -382,6 +390,12 @@ def _run_geometry(args, folder, jax, plan) -> int:
     ra, ka = de.r_star_and_k(res.geometry)
     print(f"  refresh rule (rho* {de.RHO_TARGET}, d {de.ERROR_MM} mm, vT {de.STEP_MM} mm): r* {rb:.3f} -> {ra:.3f} mm, "
           f"K {kb} -> {ka}")
+    rule = _workspace_rules(res, workspace, args.workspace_budget)
+    if rule:
+        b_, a_ = rule["before"], rule["after"]
+        print(f"  certified over the workspace: K_ws {b_['K_workspace']} -> {a_['K_workspace']} (smallest pointwise "
+              f"{b_['K_upper']} -> {a_['K_upper']}); worst cond J {res.figures['before']['worst_cond_j']:.3f} -> "
+              f"{res.figures['after']['worst_cond_j']:.3f}")
     path = folder.write_json("geometry.json", geometry_to_dict(res.geometry))
     start_path = folder.write_json("geometry-start.json", geometry_to_dict(res.start))
     out = {
@@ -399,6 +413,7 @@ def _run_geometry(args, folder, jax, plan) -> int:
         "dense_check_figures": res.figures,
         "paper_rule": {"before": {"r_star_mm": rb, "K_intervals": kb}, "after": {"r_star_mm": ra, "K_intervals": ka},
                        "rho_target": de.RHO_TARGET, "d_mm": de.ERROR_MM, "vT_mm": de.STEP_MM},
+        "workspace_rule": rule,
         "slacks_dense": res.slacks,
         "slacks_dense_start": res.start_slacks,
         "active_constraints": res.active,
@@ -417,6 +432,27 @@ def _run_geometry(args, folder, jax, plan) -> int:
                                  f"held-out figures, single nominal ({held.shape[0]} poses)")
     print(f"before/after maps: {out['maps']}")
     return 0
+
+
+def _workspace_rules(res, workspace, budget=None) -> dict | None:
+    """The certified workspace-wide refresh rule (``hj.bounds.workspace_refresh``, ``budget``
+    cell evaluations, default the route's) of the given and the optimised geometry, for a
+    mechanism with Lemma constants (about 10 s each at the default); ``None`` otherwise or for
+    a budget of 0."""
+    from ..theory import _bounds
+    from ..theory import _workspace_rule as wr
+
+    budget = wr.DEFAULT_BUDGET["lemma"] if budget is None else budget
+    if not _bounds.has_lemma_constants(res.geometry) or budget == 0:
+        return None
+    out = {}
+    for label, m in (("before", res.start), ("after", res.geometry)):
+        w = wr.workspace_refresh(m, workspace, budget=budget)
+        out[label] = {"K_workspace": w.k_workspace, "r_star_workspace_mm": w.r_star_mm, "K_upper": w.k_upper,
+                      "exact": w.exact, "tightest_nominal_pose": w.tightest_pose.tolist(), "cells": w.cells}
+    out["rule"] = wr.RefreshRule().as_dict()
+    out["budget"] = budget
+    return out
 
 
 def _to_json(obj):

@@ -66,7 +66,7 @@ from ..mechanisms._workspace import Workspace, sample_workspace
 from ..theory import _bounds
 
 MODES = ("plane", "ring", "free")
-OBJECTIVES = ("sigma", "rho", "rstar", "conditioning")
+OBJECTIVES = ("sigma", "rho", "rstar", "conditioning", "k-workspace")
 _SCALES = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125)
 #: Default ``DesignConstraints.max_condition``: this factor times the start's worst ``cond J``
 #: over the dense set.
@@ -94,6 +94,9 @@ class GeometryConstraints:
         project_start: start from the projection of a start the mode cannot represent (base
             points off ``z = 0`` in ``"plane"`` mode, off one ring in ``"ring"`` mode), instead
             of refusing it; the result reports how far it moved (``start_moved``).
+        max_condition: the worst ``cond J`` over the workspace may not exceed this (a
+            dexterity constraint); ``None``: no such constraint, except that the
+            ``"k-workspace"`` objective takes the start's own worst value on the dense set.
     """
 
     mode: str = "plane"
@@ -106,8 +109,11 @@ class GeometryConstraints:
     min_sigma_j: float = 0.05
     optimize_nominal: bool = False
     project_start: bool = False
+    max_condition: float | None = None
 
     def __post_init__(self):
+        if self.max_condition is not None and not (math.isfinite(self.max_condition) and self.max_condition >= 1):
+            raise ValueError(f"max_condition must be a condition number >= 1, got {self.max_condition!r}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         lo, hi = self.rod_range
@@ -180,22 +186,26 @@ def constraint_slacks(geometry: Geometry, c: GeometryConstraints, x: jax.Array, 
     sep = jnp.sqrt(jnp.sum(diff[iu] ** 2, axis=-1))  # pairs only: never the zero diagonal
     rods = geometry.lengths(x)[:, 1:]
     lo, hi = c.rod_range
-    return {
+    out = {
         "separation": jnp.min(sep) - c.min_separation,
         "rod_min": jnp.min(rods) - (lo + margin),
         "rod_max": (hi - margin) - jnp.max(rods),
         "sigma_min_j": jnp.min(obj.sigma_min_jacobian(geometry, x)) - c.min_sigma_j,
     }
+    if c.max_condition is not None:
+        out["condition"] = c.max_condition - jnp.max(_condition_of(geometry.jacobian(x)))
+    return out
 
 
 #: Per constraint: (band, scale). The penalty ``((band - slack) / scale)_+^2`` starts inside
 #: the feasible set, so an optimiser pressing on a constraint feels it and slides along it
 #: instead of stalling at the feasibility-preserving step.
-_PENALTY = {"separation": (2.0, 10.0), "rod_min": (2.0, 10.0), "rod_max": (2.0, 10.0), "sigma_min_j": (0.002, 0.01)}
+_PENALTY = {"separation": (2.0, 10.0), "rod_min": (2.0, 10.0), "rod_max": (2.0, 10.0), "sigma_min_j": (0.002, 0.01),
+            "condition": (0.2, 1.0)}
 
 
 def _penalty(slacks: dict) -> jax.Array:
-    return sum(jnp.maximum((band - slacks[k]) / s, 0.0) ** 2 for k, (band, s) in _PENALTY.items())
+    return sum(jnp.maximum((band - slacks[k]) / s, 0.0) ** 2 for k, (band, s) in _PENALTY.items() if k in slacks)
 
 
 def _feasible(slacks: dict) -> jax.Array:
@@ -480,6 +490,8 @@ def objective_value(settings: GeometrySettings, geometry, x: jax.Array, e0: jax.
         return obj.rho_objective(geometry, noms, x, e0, settings.smooth)
     if settings.objective == "rstar":
         return obj.rstar_objective(geometry, noms, settings.rho_target, settings.d)
+    if settings.objective == "k-workspace":  # every training pose as a nominal: the workspace's smallest r*
+        return obj.rstar_objective(geometry, x, settings.rho_target, settings.d)
     return obj.conditioning_objective(geometry, noms, x)
 
 
@@ -660,9 +672,9 @@ def check_start(start, constraints=None, workspace=None, settings: GeometrySetti
     check_mechanism(start, "the start geometry")
     constraints = _default_constraints(start) if constraints is None else constraints
     workspace = pl.check_workspace(workspace, start)
-    if settings is not None and settings.objective == "rstar" and not _bounds.has_lemma_constants(start):
-        raise ValueError(f"the rstar objective needs the Lemma constants, which the {start.name} mechanism lacks; "
-                         "use sigma, rho or conditioning")
+    if settings is not None and settings.objective in ("rstar", "k-workspace") and not _bounds.has_lemma_constants(start):
+        raise ValueError(f"the {settings.objective} objective needs the Lemma constants, which the {start.name} "
+                         "mechanism lacks; use sigma, rho or conditioning")
     if isinstance(constraints, GeometryConstraints):
         if not obj.is_stylus(start):
             raise ValueError(f"GeometryConstraints describe the stylus's base points; use DesignConstraints for the "
@@ -723,6 +735,10 @@ def _optimize_stylus(key, start, workspace, constraints, settings, progress) -> 
     x_dense = jnp.concatenate(
         [check_set(workspace, L, settings.dense_grid), sample_workspace(key, workspace, settings.n_dense, L, start=settings.n_train)]
     )
+    if settings.objective == "k-workspace" and constraints.max_condition is None:
+        # Dexterity: the worst cond J over the workspace no worse than the start's (dense set).
+        worst = float(jnp.max(_condition(start.astype(x_dense.dtype), x_dense)))
+        constraints = dataclasses.replace(constraints, max_condition=worst * (1 + 1e-9))
     dense = jax.jit(lambda g: constraint_slacks(g, constraints, x_dense, 0.5 * constraints.margin))
     start_slacks = {k: float(v) for k, v in dense(start).items()}
     bad = [k for k, v in start_slacks.items() if v < 0]
@@ -746,7 +762,9 @@ def _optimize_stylus(key, start, workspace, constraints, settings, progress) -> 
     slacks = {k: float(v) for k, v in dense(out).items()}
     active = _active(out, slacks, constraints)
     figures = {"before": geometry_figures(start, x_dense), "after": geometry_figures(out, x_dense)}
-    return GeometryResult(out, start, slacks, start_slacks, active, hist, t, step.trace_count(), start_g, moved, figures)
+    limits = {"max_condition": constraints.max_condition} if constraints.max_condition is not None else {}
+    return GeometryResult(out, start, slacks, start_slacks, active, hist, t, step.trace_count(), start_g, moved, figures,
+                          limits)
 
 
 def _valid(m) -> bool:
