@@ -1,8 +1,9 @@
 """The workspace-wide refresh rule (docs/workspace.md): certified K_ws against the pointwise
-upper estimate for each mechanism and workspace at a given budget, and the tracking check on
-the stylus's default workspace over three seeds.
+upper estimate for each mechanism and workspace at a given budget, the tracking check on the
+stylus's default workspace over three seeds, and the stylus geometry optimised for the rule
+(``objective="k-workspace"``, three seeds): K_ws and the worst cond J before and after.
 
-    python benchmarks/workspace_rule.py [--out benchmarks/results/workspace_rule.json]
+    python benchmarks/workspace_rule.py [--skip-geometry] [--out benchmarks/results/workspace_rule.json]
 """
 
 from __future__ import annotations
@@ -28,8 +29,10 @@ SEEDS = (0, 1, 2)
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "workspace_rule.json"))
+    parser.add_argument("--skip-geometry", action="store_true", help="skip the geometry optimisation (minutes)")
     args = parser.parse_args()
     import jax
+    import numpy as np
 
     jax.config.update("jax_enable_x64", True)
     import hapjax as hj
@@ -63,11 +66,32 @@ def main() -> None:
             row = {"K": k, "seed": seed, **r}
             print(json.dumps(row), flush=True)
             track.append(row)
+    geometry = []
+    if not args.skip_geometry:
+        from hapjax.design import _design as de
+        from hapjax.design import _geometry_opt as go
+
+        for seed in SEEDS:
+            t = time.perf_counter()
+            res = go.optimize_geometry(jax.random.key(seed), g, None, go.GeometryConstraints(),
+                                       go.GeometrySettings(objective="k-workspace"))
+            seconds = time.perf_counter() - t
+            wb, wa = wr.workspace_refresh(res.start), wr.workspace_refresh(res.geometry)
+            row = {"seed": seed, "seconds": seconds, "max_condition": res.limits["max_condition"],
+                   "worst_cond_j": [res.figures["before"]["worst_cond_j"], res.figures["after"]["worst_cond_j"]],
+                   "worst_sigma_e_dense": [res.figures["before"]["worst_sigma_e"], res.figures["after"]["worst_sigma_e"]],
+                   "dense_samples": res.figures["after"]["samples"],
+                   "K_at_nominal": [de.r_star_and_k(res.start)[1], de.r_star_and_k(res.geometry)[1]],
+                   "K_workspace": [wb.k_workspace, wa.k_workspace], "K_upper": [wb.k_upper, wa.k_upper],
+                   "active_constraints": res.active, "base_points_mm": np.asarray(res.geometry.base_points).tolist()}
+            print(json.dumps(row), flush=True)
+            geometry.append(row)
     out = {"machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
                        "load_average_start": load, "load_average_end": os.getloadavg()},
            "jax": jax.__version__, "cases": cases,
            "tracking": {"motion": {"amplitude_mm": 20.0, "angle_rad": 0.3, "v_mm_s": motion.v, "T_s": motion.T},
-                        "starts": 16, "per_start": 4, "duration_s": 0.5, "start_fraction": 0.5, "runs": track}}
+                        "starts": 16, "per_start": 4, "duration_s": 0.5, "start_fraction": 0.5, "runs": track},
+           "geometry_k_workspace": geometry}
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(out, f, indent=1)

@@ -322,7 +322,8 @@ def workspace_refresh(mechanism, workspace=None, rule: RefreshRule = RefreshRule
         workspace: a box of map coordinates (``Workspace`` for the stylus, ``Box`` otherwise).
         rule: ``v``, ``T``, ``ρ*``, ``d``.
         route: ``"lemma"`` (stylus only, its Lemma constants; the default there) or
-            ``"lipschitz"`` (every mechanism's generic constants; the default otherwise).
+            ``"lipschitz"`` (every mechanism's generic constants, the stylus's included; the
+            default otherwise).
         budget: most cell evaluations (default :data:`DEFAULT_BUDGET` of the route).
         initial: cells per map axis to start from.
 
@@ -339,8 +340,6 @@ def workspace_refresh(mechanism, workspace=None, rule: RefreshRule = RefreshRule
     if route == "lemma" and not lemma:
         raise ValueError(f"route='lemma' needs the paper's Lemma constants, which the {_bounds.mechanism_name(mechanism)} "
                          "mechanism does not have; use route='lipschitz'")
-    if route == "lipschitz" and lemma:
-        raise ValueError("the stylus's workspace rule uses its Lemma constants (route='lemma')")
     budget = DEFAULT_BUDGET[route] if budget is None else budget
     if not isinstance(budget, int) or isinstance(budget, bool) or budget < 1:
         raise ValueError(f"budget must be a positive integer, got {budget!r}")
