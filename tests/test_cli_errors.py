@@ -361,6 +361,10 @@ def test_negative_values_as_written(tmp_path, capsys):
     (["map", "--bins", "1e308"], ["bins"]),
     (["map", "--samples", "1e308"], ["4e9 samples"]),
     (["map", "--half-widths", "1e308,1,1"], ["1e6 mm"]),
+    (["map", "--bounds", "azimuth=-20,20", "--centre", "0,0,400"], ["--bounds", "not both"]),
+    (["map", "--bounds", "w=0,1"], ["--bounds w", "azimuth"]),
+    (["map", "--bounds", "z=1,2", "--workspace", "ball"], ["--bounds", "ball"]),
+    (["certify", "--budget", "1e12"], ["--budget"]),
     (["optimize", "nominals", "--count", "1e9"], ["--count"]),
     (["optimize", "nominals", "--n-selection", "1e12"], ["--n-selection"]),
     (["optimize", "geometry", "--radius-max", "300"], ["radius_max"]),
@@ -480,3 +484,18 @@ def test_common_types():
         with pytest.raises(argparse.ArgumentTypeError):
             _common.count(bad)
     assert _common.numbers(None)("1,-2") == (1.0, -2.0)
+
+
+def test_map_bounds_replace_one_range_of_any_mechanisms_box(tmp_path):
+    from hapjax.cli import _map
+
+    path = tmp_path / "delta.json"
+    hj.save_geometry(hj.default_geometry("delta"), path)
+    args = cli.build_parser().parse_args(["map", "--geometry", str(path), "--bounds", "z=-220,-180"])
+    kind, ws = _map._workspace(args, hj.load_geometry(path))
+    base = hj.default_geometry("delta").default_workspace()
+    assert kind == "box" and ws.lower == (base.lower[0], base.lower[1], -220.0)
+    assert ws.upper == (base.upper[0], base.upper[1], -180.0)
+    args = cli.build_parser().parse_args(["map", "--bounds", "azimuth=-20,20"])
+    _, ws = _map._workspace(args, hj.default_geometry())
+    assert ws.azimuth_deg == (-20.0, 20.0) and ws.elevation_deg == hj.default_workspace().elevation_deg

@@ -14,7 +14,8 @@ import functools
 import os
 import sys
 
-from ._common import add_output_arguments, count, fmt_numbers, numbers, print_dry_run, real
+from ._common import (add_output_arguments, add_workspace_bounds, count, fmt_numbers, numbers, print_dry_run, real,
+                      workspace_from_bounds)
 
 HELP = "workspace-wide convergence map of the fixed-Jacobian estimator"
 DESCRIPTION = (
@@ -60,6 +61,7 @@ def _add_workspace_arguments(p: argparse.ArgumentParser, spec) -> None:
     p.add_argument("--elevation", type=numbers(2), metavar="LO,HI",
                    help=f"stylus elevation range, degrees (default: the nominal's ±30, "
                         f"{fmt_numbers(ws.elevation_deg)} {about})")
+    add_workspace_bounds(p)
     p.add_argument("--poses", choices=("random", "grid"), default=spec.poses,
                    help="uniform random poses or a regular grid (box only)")
 
@@ -72,6 +74,13 @@ def _workspace(args, geometry):
            "elevation_deg": args.elevation}
     kind = "ball" if args.workspace == "ball" else "box"
     given = {k: v for k, v in box.items() if v is not None}
+    if args.bounds:
+        if kind == "ball":
+            raise ValueError("--bounds replaces a range of the box; it does not apply to --workspace ball")
+        if given:
+            raise ValueError("give the box either by --bounds or by --centre/--half-widths/--azimuth/--elevation, "
+                             "not both")
+        return kind, workspace_from_bounds(geometry, args.bounds)
     if not given:
         return kind, None
     if kind == "ball":
