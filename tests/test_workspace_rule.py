@@ -198,3 +198,16 @@ def test_certify_refuses_bad_arguments_in_one_line(tmp_path, capsys, argv, words
     code = cli.main(["certify", "--geometry", str(path), *argv, "--out", str(tmp_path / "o"), "--dry-run"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and all(w in err[0] for w in words), err
+
+
+def test_certify_says_plainly_when_nothing_is_certified(tmp_path, capsys):
+    path = tmp_path / "gs.json"
+    hj.save_geometry(hj.default_geometry("gough_stewart"), path)
+    out = tmp_path / "out"
+    # Two cells per axis of the default box are tens of mm in metric radius: nothing holds everywhere.
+    code = cli.main(["certify", "--geometry", str(path), "--budget", "64", "--cert-grid", "1", "--cert-budget", "64",
+                     "--out", str(out)])
+    text = capsys.readouterr().out
+    res = json.loads((out / "certify.json").read_text())
+    assert code == 0 and res["K_workspace"] == 0 and res["K_upper"] > 0
+    assert "no interval is certified at every nominal" in text and "--bounds" in text

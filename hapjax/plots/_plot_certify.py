@@ -45,7 +45,7 @@ def plot_k_workspace(result: dict, path: str | os.PathLike):
         ax.set_xlabel(_label(axes[0], units[0]))
         ax.set_ylabel(_label(axes[1], units[1]))
         ax.set_title(title, fontsize=9)
-        ax.legend(fontsize=7, loc="upper right")
+        ax.legend(fontsize=7, loc="lower left", framealpha=0.8)
     fig.colorbar(im, ax=panels, label="K, smallest over the other coordinates")
     fig.suptitle(f"{res['mechanism']}: Jacobian-refresh interval over the workspace ({res['route']} constants)",
                  fontsize=10)

@@ -551,7 +551,11 @@ def format_certify(res: dict) -> str:
         f"rho* = {rule['rho_target']:g}, d = {rule['d_mm']:g} mm, N = {rule['iters']}",
         f"certified workspace-wide K = {res['K_workspace']} (r* >= {res['r_star_workspace_mm']:.4g} mm at every nominal, "
         f"{consts}; {res['cells']} cells, {res['evaluations']} evaluated)",
-        f"  binds at the nominal ({coords})",
+        f"  binds at the nominal ({coords})" if res["K_workspace"] > 0 else
+        f"  no interval is certified at every nominal with this budget: the cells' metric radii are still "
+        f"{res['h_mm']['min']:.3g}-{res['h_mm']['max']:.3g} mm (certify a smaller box with --bounds, or raise "
+        f"--budget); the weakest "
+        f"cell is at ({coords})",
         f"  smallest pointwise K at a cell centre or corner: {res['K_upper']} "
         + ("(the certificate is exact)" if res["exact"] else "(the workspace minimum lies between the two)"),
         f"at the geometry's nominal: K = {res['K_at_nominal']} (r* = {res['r_star_at_nominal_mm']:.4g} mm), "
