@@ -79,6 +79,7 @@ from .design._geometry_opt import GeometryResult as GeometryResult
 from .design._geometry_opt import GeometrySettings as GeometrySettings
 from .design._geometry_opt import held_out_poses as held_out_poses
 from .design._geometry_opt import optimize_geometry as optimize_geometry
+from .design._geometry_opt import pareto_front as pareto_front
 from .design._objectives import Smooth as Smooth
 from .design._placement import PlacementSettings as PlacementSettings
 from .design._placement import centre_nominals as centre_nominals

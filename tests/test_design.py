@@ -375,3 +375,19 @@ def test_k_workspace_objective_keeps_dexterity_and_raises_the_smallest_r_star(ge
     assert ka >= kb
     with pytest.raises(ValueError, match="k-workspace objective needs the Lemma constants"):
         go.check_start(hj.default_geometry("delta"), None, None, s)
+
+
+def test_pareto_front_points_meet_their_limits_and_none_on_the_front_is_dominated(geometry):
+    s = go.GeometrySettings(objective="k-workspace", steps=2, n_train=32, n_dense=128, dense_grid=2)
+    out = hj.pareto_front(jax.random.key(0), geometry, WS, settings=s, levels=2, budget=512)
+    pts = out["points"]
+    assert [p["label"] for p in pts[:2]] == ["given", "largest min sigma_min(J)"] and len(pts) == 4 == len(out["geometries"])
+    assert pts[1]["worst_cond_j"] <= pts[0]["worst_cond_j"]
+    for p in pts[2:]:
+        assert p["worst_cond_j"] <= p["max_condition"] * (1 + 1e-6)
+    front = [p for p in pts if p["pareto"]]
+    assert front
+    for p in front:
+        assert not any(q["K_workspace"] >= p["K_workspace"] and q["worst_cond_j"] < p["worst_cond_j"] for q in pts)
+    with pytest.raises(ValueError, match="Lemma constants"):
+        hj.pareto_front(jax.random.key(0), hj.default_geometry("delta"))

@@ -828,3 +828,61 @@ def _active(g: Geometry, slacks: dict, c: GeometryConstraints) -> list:
         if np.any(z <= c.z_range[0] + 1.0) or np.any(z >= c.z_range[1] - 1.0):
             out.append("z_range")
     return out
+
+
+def pareto_front(key, start, workspace=None, limits=None, constraints: GeometryConstraints | None = None,
+                 settings: GeometrySettings = GeometrySettings(objective="k-workspace"), *, budget: int | None = None,
+                 levels: int = 4, progress=None) -> dict:
+    """Certified workspace-wide ``K`` against the worst ``cond J`` over the workspace, for the
+    stylus (``docs/design.md#pareto``).
+
+    First the geometry farthest from singularity that the constraints allow (objective
+    ``"conditioning"``: the largest smallest singular value of ``J`` over the workspace, from
+    ``start``). Then, for each dexterity limit (``limits``; default ``levels`` values evenly
+    from that geometry's worst ``cond J`` to the start's), the ``"k-workspace"`` optimum under
+    ``max_condition = limit``, started from that geometry, which meets every such limit. Each
+    point (the start, that geometry and one per limit) carries its worst ``cond J`` on the dense set, its certified ``K_ws``
+    (:func:`hapjax.bounds.workspace_refresh`, ``budget``) and ``K`` at its nominal; points no
+    other point beats in both are marked ``"pareto": True``.
+
+    Returns ``{"points": [...], "geometries": [...]}`` (the geometries in the points' order).
+    """
+    from ..design import _design as de
+    from ..theory import _workspace_rule as wr
+
+    if not _bounds.has_lemma_constants(start):
+        raise ValueError(f"the Pareto front of the workspace rule needs the Lemma constants, which the {start.name} "
+                         "mechanism lacks")
+    constraints = GeometryConstraints() if constraints is None else constraints
+    if settings.objective != "k-workspace":
+        raise ValueError(f"the Pareto front optimises the k-workspace objective, got {settings.objective!r}")
+    workspace = pl.check_workspace(workspace, start)
+    dex = optimize_geometry(key, start, workspace, dataclasses.replace(constraints, max_condition=None),
+                            dataclasses.replace(settings, objective="conditioning"), progress=progress)
+    c_start, c_dex = dex.figures["before"]["worst_cond_j"], dex.figures["after"]["worst_cond_j"]
+    if limits is None:
+        limits = np.linspace(c_dex, c_start, levels).tolist() if c_start > c_dex else [c_start]
+    limits = [float(v) for v in limits]
+    if any(not v >= c_dex * (1 - 1e-9) for v in limits):
+        raise ValueError(f"every limit must be at least the worst cond J of the geometry farthest from singularity, "
+                         f"{c_dex:.6g}")
+
+    def point(label, m, cond, limit=None):
+        w = wr.workspace_refresh(m, workspace, budget=budget)
+        return {"label": label, "max_condition": limit, "worst_cond_j": cond, "K_workspace": w.k_workspace,
+                "K_upper": w.k_upper, "exact": w.exact, "K_at_nominal": de.r_star_and_k(m)[1]}
+
+    points = [point("given", start, c_start), point("largest min sigma_min(J)", dex.geometry, c_dex)]
+    geometries = [start, dex.geometry]
+    for limit in limits:
+        res = optimize_geometry(key, dex.geometry, workspace,
+                                dataclasses.replace(constraints, max_condition=limit * (1 + 1e-9)), settings,
+                                progress=progress)
+        points.append(point(f"k-workspace, cond J <= {limit:.4g}", res.geometry, res.figures["after"]["worst_cond_j"],
+                            limit))
+        geometries.append(res.geometry)
+    for p in points:
+        p["pareto"] = not any(q["K_workspace"] >= p["K_workspace"] and q["worst_cond_j"] <= p["worst_cond_j"]
+                              and (q["K_workspace"] > p["K_workspace"] or q["worst_cond_j"] < p["worst_cond_j"])
+                              for q in points)
+    return {"points": points, "geometries": geometries}

@@ -65,3 +65,27 @@ def plot_comparison(results: dict, path: str | os.PathLike, title: str, rho_targ
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_pareto(points: list, path: str | os.PathLike, title: str = "certified K_ws against cond J"):
+    """``points``: :func:`hapjax.pareto_front`'s -> certified workspace-wide ``K`` against the
+    worst ``cond J`` over the workspace, the Pareto points joined."""
+    plt = _pyplot()
+    if plt is None:
+        return None
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    for p in points:
+        ax.plot(p["worst_cond_j"], p["K_workspace"], "o" if p["pareto"] else "x", ms=7,
+                color="C0" if p["pareto"] else "C3")
+        ax.annotate(p["label"], (p["worst_cond_j"], p["K_workspace"]), fontsize=7, xytext=(4, 4),
+                    textcoords="offset points")
+    front = sorted((p for p in points if p["pareto"]), key=lambda p: p["worst_cond_j"])
+    ax.plot([p["worst_cond_j"] for p in front], [p["K_workspace"] for p in front], "-", color="C0", lw=1)
+    ax.set_xlabel("worst cond J over the workspace (dense check set)")
+    ax.set_ylabel("certified workspace-wide K (intervals)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
