@@ -74,11 +74,22 @@ def plot_pareto(points: list, path: str | os.PathLike, title: str = "certified K
     if plt is None:
         return None
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
-    for p in points:
-        ax.plot(p["worst_cond_j"], p["K_workspace"], "o" if p["pareto"] else "x", ms=7,
-                color="C0" if p["pareto"] else "C3")
-        ax.annotate(p["label"], (p["worst_cond_j"], p["K_workspace"]), fontsize=7, xytext=(4, 4),
-                    textcoords="offset points")
+    groups = []  # points that coincide on the plot (same K, cond J within 2 %) share one label
+    for p in sorted(points, key=lambda p: (-p["K_workspace"], p["worst_cond_j"])):
+        g = groups[-1] if groups else None
+        if g and g[0]["K_workspace"] == p["K_workspace"] and p["worst_cond_j"] <= 1.02 * g[0]["worst_cond_j"]:
+            g.append(p)
+        else:
+            groups.append([p])
+    for i, ps in enumerate(groups):
+        cond, k = ps[0]["worst_cond_j"], ps[0]["K_workspace"]
+        on = any(p["pareto"] for p in ps)
+        ax.plot([p["worst_cond_j"] for p in ps], [k] * len(ps), "o" if on else "x", ms=7, color="C0" if on else "C3")
+        limits = [p["max_condition"] for p in ps if p["max_condition"] is not None]
+        text = ", ".join(p["label"] for p in ps if p["max_condition"] is None)
+        if limits:
+            text = (text + "; " if text else "") + "k-workspace, cond J limit " + ", ".join(f"{v:.3g}" for v in limits)
+        ax.annotate(text, (cond, k), fontsize=7, xytext=(8, 6 if i % 2 == 0 else -10), textcoords="offset points")
     front = sorted((p for p in points if p["pareto"]), key=lambda p: p["worst_cond_j"])
     ax.plot([p["worst_cond_j"] for p in front], [p["K_workspace"] for p in front], "-", color="C0", lw=1)
     ax.set_xlabel("worst cond J over the workspace (dense check set)")
