@@ -183,6 +183,9 @@ def test_certify_command_writes_its_json(tmp_path, capsys):
     assert res["r_star_workspace_mm"] >= res["K_workspace"] * res["rule"]["step_mm"]
     assert len(res["tightest_nominal_pose"]) == 3 and res["K_cert_at_nominal"] >= res["K_at_nominal"]
     assert f"certified workspace-wide K = {res['K_workspace']}" in text
+    if res["K_workspace"] > 0:
+        assert res["inversions_per_s"] == pytest.approx(1.0 / (res["K_workspace"] * res["rule"]["T_s"]))
+    assert res["jinv_bytes_float32"] == 4 * 3 * 3
 
 
 @pytest.mark.parametrize("argv,words", [
@@ -209,5 +212,5 @@ def test_certify_says_plainly_when_nothing_is_certified(tmp_path, capsys):
                      "--out", str(out)])
     text = capsys.readouterr().out
     res = json.loads((out / "certify.json").read_text())
-    assert code == 0 and res["K_workspace"] == 0 and res["K_upper"] > 0
+    assert code == 0 and res["K_workspace"] == 0 and res["K_upper"] > 0 and res["inversions_per_s"] is None
     assert "no interval is certified at every nominal" in text and "--bounds" in text

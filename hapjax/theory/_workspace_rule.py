@@ -509,6 +509,9 @@ def certify(mechanism, workspace=None, rule: RefreshRule = RefreshRule(), *, bud
         "route": ws.route,
         "K_workspace": ws.k_workspace,
         "r_star_workspace_mm": ws.r_star_mm,
+        # What the schedule costs a real-time loop: one Jacobian factorisation every K_ws intervals.
+        "inversions_per_s": 1.0 / (ws.k_workspace * rule.T) if ws.k_workspace > 0 else None,
+        "jinv_bytes_float32": 4 * mechanism.n * mechanism.n,
         "tightest_nominal_pose": ws.tightest_pose.tolist(),
         "tightest_nominal_coordinates": ws.tightest_coordinates.tolist(),
         "K_upper": ws.k_upper,
@@ -551,6 +554,8 @@ def format_certify(res: dict) -> str:
         f"rho* = {rule['rho_target']:g}, d = {rule['d_mm']:g} mm, N = {rule['iters']}",
         f"certified workspace-wide K = {res['K_workspace']} (r* >= {res['r_star_workspace_mm']:.4g} mm at every nominal, "
         f"{consts}; {res['cells']} cells, {res['evaluations']} evaluated)",
+        *([f"  refreshing every {res['K_workspace']} intervals costs {res['inversions_per_s']:.0f} Jacobian inversions/s "
+           f"and one {res['jinv_bytes_float32']}-byte float32 J0^-1"] if res["inversions_per_s"] else []),
         f"  binds at the nominal ({coords})" if res["K_workspace"] > 0 else
         f"  no interval is certified at every nominal with this budget: the cells' metric radii are still "
         f"{res['h_mm']['min']:.3g}-{res['h_mm']['max']:.3g} mm (certify a smaller box with --bounds, or raise "
