@@ -37,6 +37,7 @@ def main() -> None:
     jax.config.update("jax_enable_x64", True)
     import hapjax as hj
     from hapjax.cli._common import workspace_from_bounds
+    from hapjax.design import _design as de
     from hapjax.theory import _tracking
     from hapjax.theory import _workspace_rule as wr
 
@@ -49,7 +50,7 @@ def main() -> None:
         t = time.perf_counter()
         ws = wr.workspace_refresh(m, ws_box, budget=budget)
         seconds = time.perf_counter() - t
-        k_nom, _ = wr.k_certified(m, m.nominal, budget=1)
+        k_nom = de.r_star_and_k(m)[1]
         row = {"mechanism": name, "workspace": [list(map(float, ws_box.lower)), list(map(float, ws_box.upper))],
                "budget": budget, "evaluations": ws.evaluations, "cells": ws.cells, "seconds": seconds,
                "K_at_nominal": k_nom, "K_workspace": ws.k_workspace, "K_upper": ws.k_upper, "exact": ws.exact,
@@ -68,7 +69,6 @@ def main() -> None:
             track.append(row)
     geometry = []
     if not args.skip_geometry:
-        from hapjax.design import _design as de
         from hapjax.design import _geometry_opt as go
 
         for seed in SEEDS:

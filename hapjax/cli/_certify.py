@@ -96,7 +96,6 @@ def run(args) -> int:
         with elapsed("hapjax certify"):
             result = wr.certify(geometry, workspace, rule, budget=args.budget, cert_grid=args.cert_grid,
                                 cert_budget=args.cert_budget, axes=axes, pixels=PIXELS)
-        result["geometry"] = geometry_to_dict(geometry)
         path = folder.write_json("certify.json", result["json"])
         print(wr.format_certify(result["json"]))
         print(f"\nwrote {path}")

@@ -457,12 +457,18 @@ def _generic_cells(mechanism, nominal, centres, half):
     metric radius ``h``, the centre's distance from the nominal, and the chart axis whose
     halving shrinks ``h`` most."""
     sig = _bounds.sigma_e(mechanism, centres, nominal)
-    h = cell_metric_radius(mechanism, centres, half)
-    n = half.shape[-1]
-    halved = jnp.stack([cell_metric_radius(mechanism, centres, half.at[:, j].multiply(0.5)) for j in range(n)], -1)
-    # Ties (a radius that ignores some axes) go to the widest axis relative to the cell.
+    h, axis = halving_axis(lambda c, a: cell_metric_radius(mechanism, c, a), centres, half)
+    return sig, h, mechanism.distance(centres, nominal), axis
+
+
+def halving_axis(radius, centres, half):
+    """``(h, axis)`` of boxes with centres and half-widths ``(k, n)``: their radius
+    ``h = radius(centres, half)`` and the axis whose halving shrinks it most. Ties (a radius
+    that ignores some axes) go to the widest axis relative to the box. Jit-able."""
+    h = radius(centres, half)
+    halved = jnp.stack([radius(centres, half.at[:, j].multiply(0.5)) for j in range(half.shape[-1])], -1)
     tie = 1e-12 * h[:, None] * half / jnp.max(half, axis=-1, keepdims=True)
-    return sig, h, mechanism.distance(centres, nominal), jnp.argmin(halved - tie, axis=-1)
+    return h, jnp.argmin(halved - tie, axis=-1)
 
 
 def _evaluate_generic(mechanism, nominal, centres, half):

@@ -189,16 +189,9 @@ def _stylus_cells(geometry, coords, half, rho_target, d):
 
 
 def _evaluate_lemma(geometry, rule, coords, half):
-    n = coords.shape[0]
-    size = CHUNK if n > 256 else 256  # two batch shapes, two compilations
-    pad = (-n) % size
-    coords = np.concatenate([coords, np.repeat(coords[-1:], pad, 0)])
-    half = np.concatenate([half, np.repeat(half[-1:], pad, 0)])
     args = (jnp.asarray(rule.rho_target, jnp.float64), jnp.asarray(rule.d, jnp.float64))
-    outs = [_stylus_cells(geometry, jnp.asarray(coords[i:i + size]), jnp.asarray(half[i:i + size]), *args)
-            for i in range(0, coords.shape[0], size)]
-    r_cell, r_point, h = (np.concatenate([np.asarray(o[k], np.float64) for o in outs])[:n] for k in range(3))
-    return r_cell, r_point, h
+    return _padded(lambda g, c, a: _stylus_cells(g, c, a, *args), geometry, coords, half,
+                   CHUNK if len(coords) > 256 else 256)  # two batch shapes, two compilations
 
 
 # --- the generic route: Lipschitz constants over a cell (host side) ------------------------
@@ -289,17 +282,15 @@ def _radius_between(rate, lo, hi, target, tol=1e-6):
 
 
 @jax.jit
-def _halved_radii(mechanism, coords, half):
-    k = half.shape[1]
-    return (jnp.stack([mechanism.workspace_cell_radius(coords, half.at[:, j].multiply(0.5)) for j in range(k)], -1),)
+def _halving_axes(mechanism, coords, half):
+    return (nb.halving_axis(mechanism.workspace_cell_radius, coords, half)[1],)
 
 
 def _split_axis(mechanism, coords, half):
-    """Per cell, the map axis whose halving shrinks the metric radius most (ties: the widest
-    axis relative to the cell)."""
-    (radii,) = _padded(_halved_radii, mechanism, coords, half, CHUNK if len(coords) > 256 else 256)
-    tie = 1e-12 * radii.max(axis=-1, keepdims=True) * half / np.maximum(half.max(axis=-1, keepdims=True), 1e-300)
-    return np.argmin(radii - tie, axis=-1)
+    """Per cell, the map axis whose halving shrinks the metric radius most
+    (:func:`hapjax.theory._numerical_bounds.halving_axis`)."""
+    (axis,) = _padded(_halving_axes, mechanism, coords, half, CHUNK if len(coords) > 256 else 256)
+    return axis.astype(np.int64)
 
 
 def workspace_refresh(mechanism, workspace=None, rule: RefreshRule = RefreshRule(), *, route: str | None = None,
@@ -423,8 +414,10 @@ def k_certified(mechanism, nominal, rule: RefreshRule = RefreshRule(), *, budget
     from ..design import _design
 
     x0 = np.asarray(nominal, np.float64)
-    r, k = _design.r_star_and_k(mechanism, nominal=x0, rho_target=rule.rho_target, d=rule.d, step_mm=rule.step)
-    k = known if known is not None else (k or 0)
+    if known is None:
+        known = _design.r_star_and_k(mechanism, nominal=x0, rho_target=rule.rho_target, d=rule.d,
+                                     step_mm=rule.step)[1] or 0
+    k = known
 
     def ok(kk):
         if kk == 0:
@@ -469,6 +462,7 @@ def certify(mechanism, workspace=None, rule: RefreshRule = RefreshRule(), *, bud
     coordinates at the nominal's, clipped into the workspace) and the certified ``K`` projected
     onto those axes (:func:`projected_minimum`, ``pixels``² pixels). Returns
     ``{"json": {...}, "refresh": WorkspaceRefresh, ...arrays for the figures}``."""
+    from ..design import _design
     from ..design import _placement as pl
 
     t0 = time.perf_counter()
@@ -480,16 +474,17 @@ def certify(mechanism, workspace=None, rule: RefreshRule = RefreshRule(), *, bud
     t_ws = time.perf_counter() - t0
     lo, hi = (np.asarray(a, np.float64) for a in pl._box(workspace))
     x0 = np.asarray(mechanism.nominal, np.float64)
-    u0 = np.asarray(mechanism.astype(jnp.float64).coordinates(jnp.asarray(x0)), np.float64)
+    m64 = mechanism.astype(jnp.float64)
+    u0 = np.asarray(m64.coordinates(jnp.asarray(x0)), np.float64)
     inside = bool(np.all(u0 >= lo - 1e-9) and np.all(u0 <= hi + 1e-9))
-    k_nom, k_cert_nom = k_certified(mechanism, x0, rule, budget=cert_budget)
-    r_nom = _r_star_at(mechanism, x0, rule)
+    r_nom, k_nom = _design.r_star_and_k(mechanism, nominal=x0, rho_target=rule.rho_target, d=rule.d,
+                                        step_mm=rule.step)
+    k_nom, k_cert_nom = k_certified(mechanism, x0, rule, budget=cert_budget, known=k_nom or 0)
     # K_cert on a grid of nominals (cell centres of a cert_grid² grid over the two axes).
     gi = lo[i] + (np.arange(cert_grid) + 0.5) / cert_grid * (hi[i] - lo[i])
     gj = lo[j] + (np.arange(cert_grid) + 0.5) / cert_grid * (hi[j] - lo[j])
     base = np.clip(u0, lo, hi)
     grid_k, grid_kc = np.zeros((cert_grid, cert_grid), np.int64), np.zeros((cert_grid, cert_grid), np.int64)
-    m64 = mechanism.astype(jnp.float64)
     for a, va in enumerate(gi):
         for b, vb in enumerate(gj):
             u = base.copy()
@@ -522,7 +517,7 @@ def certify(mechanism, workspace=None, rule: RefreshRule = RefreshRule(), *, bud
         "budget": budget if budget is not None else DEFAULT_BUDGET[ws.route],
         "h_mm": {"min": float(ws.h_mm.min()), "max": float(ws.h_mm.max())},
         "K_at_nominal": k_nom,
-        "r_star_at_nominal_mm": r_nom,
+        "r_star_at_nominal_mm": float(r_nom),
         "K_cert_at_nominal": k_cert_nom,
         "cert_budget": cert_budget,
         "K_cert_grid": {"axes": list(axes), "coordinates": [gi.tolist(), gj.tolist()],
@@ -534,13 +529,6 @@ def certify(mechanism, workspace=None, rule: RefreshRule = RefreshRule(), *, bud
     }
     return {"json": out, "refresh": ws, "grid": (gi, gj, grid_kc), "projected": (ei, ej, proj, proj_points), "axes": axes,
             "units": (units[i], units[j])}
-
-
-def _r_star_at(mechanism, x0, rule) -> float:
-    from ..design import _design
-
-    r, _ = _design.r_star_and_k(mechanism, nominal=x0, rho_target=rule.rho_target, d=rule.d, step_mm=rule.step)
-    return float(r)
 
 
 def format_certify(res: dict) -> str:
