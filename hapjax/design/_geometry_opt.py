@@ -841,9 +841,10 @@ def pareto_front(key, start, workspace=None, limits=None, constraints: GeometryC
     ``start``). Then, for each dexterity limit (``limits``; default ``levels`` values evenly
     from that geometry's worst ``cond J`` to the start's), the ``"k-workspace"`` optimum under
     ``max_condition = limit``, started from that geometry, which meets every such limit. Each
-    point (the start, that geometry and one per limit) carries its worst ``cond J`` on the dense set, its certified ``K_ws``
-    (:func:`hapjax.bounds.workspace_refresh`, ``budget``) and ``K`` at its nominal; points no
-    other point beats in both are marked ``"pareto": True``.
+    point (the start, that geometry and one per limit) carries its worst ``cond J`` on the
+    dense set, its certified ``K_ws`` (:func:`hapjax.bounds.workspace_refresh`, ``budget``)
+    and ``K`` at its nominal; points no other point beats in both are marked
+    ``"pareto": True``.
 
     Returns ``{"points": [...], "geometries": [...]}`` (the geometries in the points' order).
     """
