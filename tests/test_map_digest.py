@@ -1,6 +1,8 @@
 """The stylus's maps are pinned bit for bit: digests of small maps taken on this code base
 before the mechanism protocol existed. A change that alters any per-sample arithmetic,
-random draw or aggregate of the stylus fails here."""
+random draw or aggregate of the stylus fails here. XLA compiles different CPU code for
+different instruction sets, so each map has one digest per CPU type it was recorded on
+(two so far); a code change moves every one of them."""
 
 import hashlib
 
@@ -36,11 +38,14 @@ def _digest(stats) -> str:
 
 CASES = {
     "box_az_el": (dict(samples=20000, axes=("azimuth", "elevation"), bins=6), 4096,
-                  "2932cc4536bd74693ca6e8cb1358854cc98c7edda55a4ab6416c3207bd9b6729"),
+                  ("2932cc4536bd74693ca6e8cb1358854cc98c7edda55a4ab6416c3207bd9b6729",
+                   "2fbf0e272f91a87e36ae220122064fd0ba79fa82172ea4ffe8a83776af63debd")),
     "ball_worst": (dict(kind="ball", r=6.0, samples=8000, worst_direction=True, axes=("x", "y"), bins=5), 2**20,
-                   "56027bb827966abe4f55c6d48a3d0380b1c9db6822dcf992fac5c801c90e5e70"),
+                   ("56027bb827966abe4f55c6d48a3d0380b1c9db6822dcf992fac5c801c90e5e70",
+                    "d9617e862e993da61135233da5727dc9b83fe084d5d6e352aa35633ead8bb899")),
     "grid_f32": (dict(poses="grid", samples=4000, dtype="float32", axes=("z",), bins=4), 2**20,
-                 "7b2efe20a09a0fe813c4feac04833e7efd739caf8b3657678205aa441a673d77"),
+                 ("7b2efe20a09a0fe813c4feac04833e7efd739caf8b3657678205aa441a673d77",
+                  "761a73cdee4bc86d814b266b0b58417c92453ca2e1b75d7e5a92a5541d3ef726")),
 }
 
 
@@ -49,7 +54,7 @@ def test_stylus_map_digest_is_pinned(name):
     kw, chunk, want = CASES[name]
     g = hj.default_geometry()
     stats = run_map(MapSpec(**kw), g, chunk_size=chunk, devices=[jax.devices()[0]])
-    assert _digest(stats) == want
+    assert _digest(stats) in want
 
 
 def test_stylus_map_digest_with_several_nominals():
@@ -57,4 +62,5 @@ def test_stylus_map_digest_with_several_nominals():
     noms = np.asarray(g.nominal) + np.array([[0.0] * 6, [10, 0, 0, 10, 0, 0], [0, -10, 5, 0, -10, 5]])
     stats = run_map(MapSpec(samples=12000, axes=("x", "y", "z"), bins=3), g, noms, chunk_size=8192,
                     devices=[jax.devices()[0]])
-    assert _digest(stats) == "73c0a50ee810fd0de46aa82b31f9a0b109d1569bd0cff4772374e28ad44f144d"
+    assert _digest(stats) in ("73c0a50ee810fd0de46aa82b31f9a0b109d1569bd0cff4772374e28ad44f144d",
+                              "9f6b426ef0c1e3e07548df57c08e819a31aebddaf5850b1f538711ece1c76a39")
