@@ -238,6 +238,19 @@ class Mechanism:
         pad = 0.01 * (hi - lo)
         return lo - pad, hi + pad
 
+    def coordinate_dilation(self, d, workspace) -> np.ndarray:
+        """``(k,)`` map units: how far each map coordinate can move when a pose of
+        ``workspace`` moves by a chart error of size ``|W e| <= d`` (the error norm): what a
+        nominal table must dilate its cells by, since the estimate, not the true pose, picks
+        the cell. By default, for a mechanism whose map coordinates are its chart,
+        ``|e_k| <= d / w_k``; a mechanism with other map coordinates overrides it."""
+        if type(self).coordinates is not Mechanism.coordinates:
+            raise NotImplementedError(f"the {self.name} mechanism's map coordinates are not its chart: it must supply "
+                                      "coordinate_dilation(d, workspace) for nominal tables")
+        w = self.error_weights
+        w = np.ones(self.n) if w is None else np.asarray(w, np.float64)
+        return float(d) / w
+
     def workspace_cell_radius(self, centre, half_widths) -> jax.Array:
         """``(...)`` mm: a bound of ``distance(x0, c)`` for every pose ``x0`` whose map
         coordinates lie in the box ``|u_k - centre_k| <= a_k`` (``half_widths (..., k)``) about

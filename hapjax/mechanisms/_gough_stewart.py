@@ -589,6 +589,14 @@ class GoughStewart(Mechanism):
         w = float(np.asarray(self.error_weights, np.float64)[3])
         return math.sqrt(1.0 + (self._a_max() / w) ** 2)
 
+    def coordinate_dilation(self, d, workspace) -> np.ndarray:
+        """``(6,)`` mm and deg: an error ``|W e| <= d`` moves the translation by at most ``d``
+        mm per axis and each rotation-vector component by at most ``d / ρ`` rad
+        (``W = diag(1, 1, 1, ρ, ρ, ρ)``, :attr:`error_weights`), in degrees here."""
+        w = np.asarray(self.error_weights, np.float64)
+        out = float(d) / w
+        return np.concatenate([out[:3], np.rad2deg(out[3:])])
+
     def workspace_cell_radius(self, centre, half_widths) -> jax.Array:
         """A bound of ``distance(x0, c)`` over the box of map coordinates (``half_widths (..., 6)``:
         mm and deg): the chart box with the rotation half-widths in rad, bounded by

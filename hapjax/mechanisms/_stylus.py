@@ -399,6 +399,29 @@ class Geometry(Mechanism):
         x0, r = np.asarray(x0, np.float64), float(radius)
         return x0 - r, x0 + r
 
+    def coordinate_dilation(self, d, workspace) -> np.ndarray:
+        """``(5,)`` mm and deg: how far the map coordinates of an estimate ``x + e``,
+        ``|e| <= d``, can lie from those of a workspace pose ``x``.
+
+        Centre: ``|Δm| = |e_p + e_q| / 2 <= d / √2``. Direction: ``q - p`` (length ``L``)
+        moves by ``|e_q - e_p| <= √2 d``, so ``w`` turns by at most ``ψ = asin(√2 d / L)``;
+        the elevation moves by at most ``ψ`` and the azimuth by at most
+        ``asin(sin ψ / cos θ_max)`` (the widest longitude of a spherical cap of radius ``ψ``
+        about a direction of elevation ``|θ| <= θ_max``, the workspace's largest).
+        ``ValueError`` where ``√2 d >= L`` or the cap reaches a pole."""
+        L = float(self.stylus_length)
+        d = float(d)
+        if not math.sqrt(2.0) * d < L:
+            raise ValueError(f"an error of {d} mm can flip the stylus direction (L = {L} mm): no table can be certified")
+        psi = math.asin(math.sqrt(2.0) * d / L)
+        lo, hi = np.asarray(workspace.lower, np.float64), np.asarray(workspace.upper, np.float64)
+        theta = math.radians(max(abs(lo[4]), abs(hi[4])))
+        if not math.sin(psi) < math.cos(theta):
+            raise ValueError("the workspace reaches elevation ±90° within the estimate's error: its azimuth is undefined "
+                             "there and no table can be certified")
+        dphi = math.asin(math.sin(psi) / math.cos(theta))
+        return np.array([d / math.sqrt(2.0)] * 3 + [math.degrees(dphi), math.degrees(psi)])
+
     def workspace_cell_radius(self, centre, half_widths) -> jax.Array:
         """``|a_m| + (L/2) |a_w|``, ``(...)`` mm: a bound of ``distance(x0, c)`` over the box of
         map coordinates ``|u_k - centre_k| <= a_k`` (``half_widths (..., 5)``: centre mm,
