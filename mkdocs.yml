@@ -17,6 +17,7 @@ nav:
       - Rotary delta: delta.md
   - Convergence maps: maps.md
   - Design: design.md
+  - Nominal tables: tables.md
   - API reference: api.md
 
 theme:

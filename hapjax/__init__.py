@@ -13,6 +13,7 @@ from .mechanisms._io import geometry_to_dict as geometry_to_dict
 from .mechanisms._io import inverse_kinematics as inverse_kinematics
 from .mechanisms._io import load_geometry as load_geometry
 from .mechanisms._io import load_nominals as load_nominals
+from .mechanisms._io import load_table as load_table
 from .mechanisms._io import mechanism_names as mechanism_names
 from .mechanisms._io import rod_jacobian as rod_jacobian
 from .mechanisms._io import rod_lengths as rod_lengths
@@ -73,6 +74,10 @@ from .design._design import evaluate_nominals as evaluate_nominals
 from .design._design import held_out_set as held_out_set
 from .design._design import place_nominals as place_nominals
 from .design._design import smallest_count as smallest_count
+from .design._table import NominalTable as NominalTable
+from .design._table import TableCertificate as TableCertificate
+from .design._table import certify_table as certify_table
+from .design._table import smallest_certified_count as smallest_certified_count
 from .design._geometry_opt import DesignConstraints as DesignConstraints
 from .design._geometry_opt import GeometryConstraints as GeometryConstraints
 from .design._geometry_opt import GeometryResult as GeometryResult

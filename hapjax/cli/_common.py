@@ -208,7 +208,8 @@ def load_geometry(path):
 
 
 def load_nominals(path, geometry):
-    """The ``(M, n)`` nominal poses in ``path`` (``--nominals``), checked against ``geometry``.
+    """``(poses, table)``: the ``(M, n)`` nominal poses in ``path`` (``--nominals``), checked
+    against ``geometry``, and the file's selection table (``None`` without one).
 
     The file is read strictly here (:func:`read_json`), then interpreted by
     :func:`hapjax.mechanisms._io.load_nominals` (a plain list ``[[n numbers], ...]`` or
@@ -216,10 +217,12 @@ def load_nominals(path, geometry):
     agree with the poses and the geometry.
     """
     from ..mechanisms._io import load_nominals as interpret
+    from ..mechanisms._io import load_table
 
     data = read_json(path, "--nominals")
     try:
         arr = interpret(path, geometry)
+        table = load_table(path, geometry)
     except ValueError as err:
         raise ValueError(f"--nominals: {one_line(err)}") from None
     if isinstance(data, dict):
@@ -229,7 +232,7 @@ def load_nominals(path, geometry):
         if mech != geometry.name:
             raise ValueError(f"--nominals {path}: the poses are for the {mech!r} mechanism, the geometry is a "
                              f"{geometry.name}")
-    return arr
+    return arr, table
 
 
 def axis_range(text: str) -> tuple:

@@ -102,7 +102,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--geometry", metavar="FILE.json", help="geometry JSON (default: the reconstructed default)")
     p.add_argument("--nominals", metavar="FILE.json",
                    help='nominal poses, [[n numbers], ...] or {"nominal_poses_mm": [[n numbers], ...]} (n = 6 for '
-                        "the stylus); each pose uses the nearest (default: the geometry's nominal)")
+                        "the stylus); each pose uses the nearest, or the nominal of its cell when the file holds a "
+                        '"table" (as hapjax optimize nominals writes it; a box map inside the table\'s box). '
+                        "Default: the geometry's nominal")
     _add_workspace_arguments(p, spec)
     p.add_argument("--samples", type=count, default=spec.samples, metavar="N",
                    help="(pose, initial error) samples, rounded up to whole poses of E (+1 with --worst-direction) "
@@ -162,13 +164,14 @@ def _inputs(args):
 
     g = load_geometry(args.geometry)
     is_default = geometry_to_dict(g) == _run._default_dict(g.name)
-    nominals = None if args.nominals is None else load_nominals(args.nominals, g)
+    nominals, table = (None, None) if args.nominals is None else load_nominals(args.nominals, g)
     kind, ws = _workspace(args, g)
     spec = _maps.MapSpec(
         workspace=ws, kind=kind, r=args.r, poses=args.poses,
         samples=args.samples, errors_per_pose=args.errors_per_pose, worst_direction=args.worst_direction,
         d=args.d, iters=args.iters, alpha=args.alpha, tol=args.tol, other_pose=args.other_pose,
         axes=None if args.axes is None else tuple(a.strip() for a in args.axes.split(",")), bins=args.bins, seed=args.seed, dtype=args.dtype,
+        table=table,
     )
     return g, nominals, spec, is_default
 

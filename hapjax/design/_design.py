@@ -51,13 +51,17 @@ def _pad(a: jax.Array, size: int) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames=("iters", "random_directions"))
-def _chunk_figures(geometry, nominals, x, key, d, iters, random_directions):
+def _chunk_figures(geometry, nominals, x, idx, key, d, iters, random_directions):
     """``σ(E) (s,)``, worst-direction ``ρ̂ (s,)`` (inf where it diverged) and ``r (s,)`` of a
-    chunk, in the error norm ``|W e|`` (initial errors of size ``d`` in it)."""
-    e = obj.error_matrix_assigned(geometry, nominals, x)
+    chunk, each pose with nominal ``idx`` (``-1``: its nearest), in the error norm ``|W e|``
+    (initial errors of size ``d`` in it)."""
+    near, _ = obj.nearest(geometry, x, nominals)
+    idx = jnp.where(idx < 0, near, idx)
+    r = obj.metric(geometry, x, nominals[idx])
+    jinv_all = jnp.linalg.inv(geometry.jacobian(nominals))
+    e = obj.weigh(geometry, jnp.eye(x.shape[-1], dtype=x.dtype) - jinv_all[idx] @ geometry.jacobian(x))
     v = obj.top_right_singular_vector(e)
-    idx, r = obj.nearest(geometry, x, nominals)
-    jinv = jnp.moveaxis(jnp.linalg.inv(geometry.jacobian(nominals))[idx], 0, -1)
+    jinv = jnp.moveaxis(jinv_all[idx], 0, -1)
     w = obj.weights(geometry, x.dtype)
     dirs = [d * v if w is None else d * v / w]
     for k in range(random_directions):
@@ -87,11 +91,13 @@ def _stats(v: np.ndarray) -> dict:
 
 def evaluate_nominals(
     geometry, nominals, x, key, *, d: float = ERROR_MM, iters: int = 8, rho_target: float = RHO_TARGET,
-    random_directions: int = 1, chunk: int = 32768,
+    random_directions: int = 1, chunk: int = 32768, table=None,
 ) -> dict:
     """Held-out figures of a nominal set ``(M, n)`` on poses ``x (s, n)`` of any mechanism.
 
-    Each pose uses its nearest nominal (Theorem metric). ``σ(E)`` is exact (SVD), in the error
+    Each pose uses its nearest nominal (Theorem metric), or with ``table``
+    (:class:`hapjax.design._table.NominalTable`) the nominal of its cell (the true pose's:
+    ``ValueError`` for a pose outside every cell). ``σ(E)`` is exact (SVD), in the error
     norm. ``ρ̂`` is the measured contraction of
     :func:`hapjax.estimator._contraction.contraction_soa` (α = 1, ``iters`` iterations) from
     initial errors of size ``d`` (mm in the error norm): the worst linear direction and
@@ -112,7 +118,14 @@ def evaluate_nominals(
     size = min(chunk, n)
     sig, rho, rmax = [], [], []
     for c, (a, b) in enumerate(_chunks(n, size)):
-        s, w, r = _chunk_figures(g, nominals, _pad(x[a:b], size), jax.random.fold_in(key, c), jnp.asarray(d, x.dtype),
+        xc = _pad(x[a:b], size)
+        if table is None:
+            idx = jnp.full((size,), -1, jnp.int32)
+        else:
+            from ..design._table import table_indices
+
+            idx = jnp.asarray(table_indices(g, table, xc), jnp.int32)
+        s, w, r = _chunk_figures(g, nominals, xc, idx, jax.random.fold_in(key, c), jnp.asarray(d, x.dtype),
                                  iters=iters, random_directions=random_directions)
         sig.append(np.asarray(s)[: b - a])
         rho.append(np.asarray(w)[: b - a])
@@ -128,6 +141,7 @@ def evaluate_nominals(
         "d_mm": float(d),
         "iters": int(iters),
         "r_max_mm": max(rmax),
+        "rule": "nearest" if table is None else "table",
     }
 
 
@@ -201,7 +215,7 @@ def place_nominals(
     selection = samples.selection_set(key, workspace, geometry)
     cands = baseline_candidates(jax.random.fold_in(key, 7), geometry, workspace, base, count, grids=grids,
                                 max_grid_factor=max_grid_factor)
-    hard, ascend = pl.hard_values_fn(geometry), pl.ascent_fn(geometry, workspace)
+    hard, ascend = pl.hard_values_fn(geometry, settings.rule), pl.ascent_fn(geometry, workspace, rule=settings.rule)
     values = {label: hard(noms, selection) for label, noms in cands.items()}
     scores = {label: pl.selection_score(hard, ascend, noms, selection, settings.probes, values[label])
               for label, noms in cands.items()}

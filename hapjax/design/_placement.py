@@ -48,7 +48,9 @@ from ..mechanisms._workspace import (WORKSPACE_AXES, _uniform_rows, poses_from_c
 #: Per-pose values a placement can minimise the smooth worst case of.
 OBJECTIVES = ("sigma", "rho")
 #: Training-time assignments of poses to nominals (see :class:`PlacementSettings`).
-ASSIGNMENTS = ("robust", "soft", "hard")
+ASSIGNMENTS = ("robust", "soft", "hard", "best")
+#: How many nominals nearest a pose the ``"best"`` rule compares (all of them up to this many).
+BEST_OF = 8
 
 
 # ----------------------------------------------------------------------------- the workspace chart
@@ -294,7 +296,10 @@ class PlacementSettings:
             nearest with a distance scale τ annealed from ``tau_start`` to ``tau_end`` mm:
             ``"robust"`` (default; :func:`robust_sigma_e`, an upper bound of the
             nearest-nominal value), ``"soft"`` (:func:`soft_sigma_e`, a softmin average) or
-            ``"hard"`` (nearest only). Every reported figure uses the nearest-nominal rule.
+            ``"hard"`` (nearest only); or ``"best"``, the rule of a nominal table: each pose
+            takes the best of its ``BEST_OF`` nearest nominals (:func:`sigma_e_best`, the
+            limit of a fine table, :mod:`hapjax.design._table`). The figures reported for
+            the first three use the nearest-nominal rule; for ``"best"``, the same rule.
         probes: worst selection poses refined by local ascent when scoring an iterate; 0 scores
             the plain sampled worst case (which ranks placements worse on the held-out set:
             σ(E) has narrow peaks that the selection set's samples miss).
@@ -314,6 +319,11 @@ class PlacementSettings:
     tau_start: float = 5.0
     tau_end: float = 0.2
     probes: int = 1024
+
+    @property
+    def rule(self) -> str:
+        """The selection rule the hard values, mining and scoring use: ``"best"`` or ``"nearest"``."""
+        return "best" if self.assignment == "best" else "nearest"
 
     def __post_init__(self):
         if self.assignment not in ASSIGNMENTS:
@@ -359,10 +369,25 @@ def robust_sigma_e(geometry, nominals, x, tau, k: int) -> jax.Array:
     return jnp.max(s - (r - r[:, :1]) / tau, axis=-1)
 
 
+def sigma_e_best(geometry, nominals, x, k: int = BEST_OF) -> jax.Array:
+    """``(s,)`` ``min_j σ(E(x; x0_j))`` over the ``k`` nominals nearest each pose (all of them
+    when ``M <= k``): the value of a pose under a nominal table fine enough that its cell takes
+    the pose's best nominal. Differentiable (the gradient goes to the best nominal)."""
+    s, _ = _nearest_sigmas(geometry, nominals, x, k)
+    return jnp.min(s, axis=-1)
+
+
+def rule_values(rule: str, geometry, nominals, x) -> jax.Array:
+    """``σ(E)`` of each pose under a selection rule: ``"nearest"`` or ``"best"``."""
+    return sigma_e_best(geometry, nominals, x) if rule == "best" else obj.sigma_e_assigned(geometry, nominals, x)
+
+
 def per_pose_values(settings: PlacementSettings, geometry, nominals, x, key, tau=None) -> jax.Array:
     """``(n,)`` the value whose worst case is minimised, each pose with its nominal (assigned
     robustly or softly when ``tau`` is given and the settings ask for it)."""
     if settings.objective == "sigma":
+        if settings.assignment == "best":
+            return sigma_e_best(geometry, nominals, x)
         if tau is not None and settings.assignment == "soft":
             return soft_sigma_e(geometry, nominals, x, tau, settings.soft_k)
         if tau is not None and settings.assignment == "robust":
@@ -397,7 +422,7 @@ def make_step(settings: PlacementSettings, geometry, workspace, optimizer) -> Ca
     def loss_fn(u, x, key, temperature, tau):
         noms = nominals_from_params(u, workspace, geometry)
         v = per_pose_values(settings, geometry, noms, x, key, tau)
-        hard = v if settings.assignment == "hard" else per_pose_values(settings, geometry, noms, x, key)
+        hard = v if settings.assignment in ("hard", "best") else per_pose_values(settings, geometry, noms, x, key)
         return obj.smooth_max(v, settings.smooth, temperature), jnp.max(jax.lax.stop_gradient(hard))
 
     @jax.jit
@@ -416,8 +441,8 @@ def make_step(settings: PlacementSettings, geometry, workspace, optimizer) -> Ca
         return optax.apply_updates(u, updates), opt_state, loss, worst
 
     step.trace_count = lambda: traces[0]
-    step.hard_values = hard_values_fn(geometry)
-    step.ascend = ascent_fn(geometry, workspace)
+    step.hard_values = hard_values_fn(geometry, settings.rule)
+    step.ascend = ascent_fn(geometry, workspace, rule=settings.rule)
     return step
 
 
@@ -488,19 +513,20 @@ def _schedules(settings: PlacementSettings) -> tuple[np.ndarray, np.ndarray]:
     return t0 * (t1 / t0) ** frac, settings.tau_start * (settings.tau_end / settings.tau_start) ** frac
 
 
-_hard_values = jax.jit(obj.sigma_e_assigned)
+_hard_values = jax.jit(rule_values, static_argnums=0)
 
 
-def hard_values_fn(geometry) -> Callable:
-    """``(nominals (M, n), x (s, n)) -> σ(E) (s,)`` with the nearest-nominal rule, jitted once
-    per shape for every geometry (the geometry is an argument, not a constant)."""
-    return functools.partial(_hard_values, geometry)
+def hard_values_fn(geometry, rule: str = "nearest") -> Callable:
+    """``(nominals (M, n), x (s, n)) -> σ(E) (s,)`` with the selection ``rule``
+    (:func:`rule_values`), jitted once per shape for every geometry (the geometry is an
+    argument, not a constant)."""
+    return functools.partial(_hard_values, rule, geometry)
 
 
-@functools.partial(jax.jit, static_argnames=("workspace", "steps", "size"))
-def _ascend(geometry, noms, x, workspace, steps, size):
+@functools.partial(jax.jit, static_argnames=("workspace", "steps", "size", "rule"))
+def _ascend(geometry, noms, x, workspace, steps, size, rule="nearest"):
     def total(u):
-        return jnp.sum(obj.sigma_e_assigned(geometry, noms, nominals_from_params(u, workspace, geometry)))
+        return jnp.sum(rule_values(rule, geometry, noms, nominals_from_params(u, workspace, geometry)))
 
     def body(k, u):
         h = size * (1.0 - k.astype(u.dtype) / steps)
@@ -510,13 +536,13 @@ def _ascend(geometry, noms, x, workspace, steps, size):
     return nominals_from_params(jax.lax.fori_loop(0, steps, body, u0), workspace, geometry)
 
 
-def ascent_fn(geometry, workspace, steps: int = 24, size: float = 0.05) -> Callable:
-    """``(nominals, x (s, n)) -> x' (s, n)``: each pose moved uphill in ``σ(E)`` (hard
-    nearest-nominal rule, re-assigned every step) by projected sign-gradient steps in
+def ascent_fn(geometry, workspace, steps: int = 24, size: float = 0.05, rule: str = "nearest") -> Callable:
+    """``(nominals, x (s, n)) -> x' (s, n)``: each pose moved uphill in ``σ(E)`` (under the
+    selection ``rule``, re-assigned every step) by projected sign-gradient steps in
     normalised workspace coordinates (``size`` shrinking linearly to 0), kept inside the box.
     It turns sampled bad poses into near-local maxima, so the worst case is not missed
     between samples. Jitted once per shape and settings."""
-    return functools.partial(_ascend, geometry, workspace=workspace, steps=steps, size=size)
+    return functools.partial(_ascend, geometry, workspace=workspace, steps=steps, size=size, rule=rule)
 
 
 def selection_score(hard, ascend, nominals, selection, probes: int, values=None) -> float:

@@ -82,6 +82,9 @@ class MapSpec:
         bins: cells per axis.
         seed: integer seed.
         dtype: ``"float64"`` or ``"float32"``.
+        table: ``None`` (each pose uses its nearest nominal) or a nominal table
+            (:class:`hapjax.NominalTable`, or its ``to_dict`` form): each pose uses the
+            nominal of its cell (the true pose's cell; box maps inside the table's box only).
     """
 
     workspace: object = None
@@ -100,10 +103,16 @@ class MapSpec:
     bins: int = 24
     seed: int = 0
     dtype: str = "float64"
+    table: tuple | None = None
 
     def __post_init__(self):
         if self.axes is not None:
             object.__setattr__(self, "axes", tuple(self.axes))
+        if self.table is not None and not isinstance(self.table, tuple):
+            # Held as nested tuples (axes, edges, assignment): hashable, and exact in the fingerprint.
+            t = self.table if isinstance(self.table, dict) else self.table.to_dict()
+            object.__setattr__(self, "table", (tuple(t["axes"]), tuple(tuple(float(v) for v in e) for e in t["edges"]),
+                                               tuple(int(a) for a in t["assignment"])))
         if self.kind not in ("box", "ball"):
             raise ValueError(f"workspace kind must be 'box' or 'ball', got {self.kind!r}")
         if self.poses not in ("random", "grid"):
@@ -179,7 +188,19 @@ class MapSpec:
         d = dataclasses.asdict(self)
         d["workspace"] = None if self.workspace is None else dataclasses.asdict(self.workspace)
         d["axes"] = None if self.axes is None else list(self.axes)
+        if self.table is None:
+            del d["table"]  # keeps the fingerprints of maps without a table
+        else:
+            d["table"] = self.nominal_table().to_dict()
         return d
+
+    def nominal_table(self):
+        """The :class:`hapjax.NominalTable` of ``table`` (``None`` without one)."""
+        if self.table is None:
+            return None
+        from ..design._table import NominalTable
+
+        return NominalTable(*self.table)
 
 
 def validate_nominals(geometry: Mechanism, nominals) -> np.ndarray:
@@ -328,6 +349,17 @@ def make_problem(spec: MapSpec, geometry: Mechanism, nominals=None) -> _Problem:
     width = agg_.HIST_BINS + 2 + len(agg_.ISUM_COLUMNS) + nominals.shape[0] + len(agg_.FMAX_COLUMNS)
     if cells * width * 8 > MAX_AGGREGATE_BYTES:
         raise ValueError(f"{cells} cells need {cells * width * 8 / 2**20:.0f} MiB of aggregates; use fewer bins or axes")
+    table = spec.nominal_table()
+    if table is not None:
+        if spec.kind != "box":
+            raise ValueError("a nominal table selects by cell of the workspace box: it needs a box map, not the ball")
+        if table.axes != tuple(geometry.workspace_axes):
+            raise ValueError(f"the table's axes {list(table.axes)} are not the {geometry.name} map coordinates "
+                             f"{list(geometry.workspace_axes)}")
+        if table.assignment.min() < 0 or table.assignment.max() >= nominals.shape[0]:
+            raise ValueError(f"the table assigns nominal indices up to {table.assignment.max()}, but there are "
+                             f"{nominals.shape[0]} nominals")
+        table.check_covers(spec.workspace, "the map's workspace")
     jinv = np.linalg.inv(np.asarray(geometry.astype(jnp.float64).jacobian(jnp.asarray(nominals))))
     edges = tuple(cell_edges(spec, geometry, nominals))
     return _Problem(spec, geometry.astype(spec.dtype), geometry.astype(jnp.float64), nominals, jinv, lmin, edges)
@@ -374,9 +406,14 @@ def block_samples(prob: _Problem, key_data, pose) -> dict[str, jax.Array]:
     noms = jnp.asarray(prob.nominals, dtype)
     dist = [g.distance_soa(xt, noms[j]) for j in range(noms.shape[0])]
     nearest, r = jnp.zeros(pose.shape, jnp.int32), dist[0]
-    for j in range(1, len(dist)):
-        closer = dist[j] < r
-        nearest, r = jnp.where(closer, j, nearest), jnp.where(closer, dist[j], r)
+    if spec.table is None:
+        for j in range(1, len(dist)):
+            closer = dist[j] < r
+            nearest, r = jnp.where(closer, j, nearest), jnp.where(closer, dist[j], r)
+    else:  # the nominal of the pose's table cell (box poses lie in the table's box: clamped edges only)
+        nearest = spec.nominal_table().nominal_of(jnp.stack(g.coords_soa(xt), axis=-1), clamp=True).astype(jnp.int32)
+        for j in range(1, len(dist)):
+            r = jnp.where(nearest == j, dist[j], r)
     jtab = jnp.asarray(prob.jinv, dtype)
     jinv_pose = jtab[0] if len(dist) == 1 else jnp.moveaxis(jtab[nearest], 0, -1)  # (n,n) or (n,n,b)
     rate = _analytic_rate(prob, r, nearest)

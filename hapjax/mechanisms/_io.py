@@ -131,7 +131,7 @@ def _check_rods(geometry) -> None:
 
 
 #: Keys a nominal-set file may hold besides ``nominal_poses_mm``.
-NOMINAL_FILE_KEYS = ("count", "mechanism", "table", "settings", "certificate")
+NOMINAL_FILE_KEYS = ("count", "mechanism", "table", "settings", "certificate", "certified_workspace_rho")
 
 
 def _read_json(path, what: str):
@@ -195,6 +195,23 @@ def load_nominals(path: str | os.PathLike, geometry=None):
     return np.asarray(arr, np.float64)
 
 
+def load_table(path: str | os.PathLike, geometry=None):
+    """The selection table of a nominal file (:class:`hapjax.NominalTable`), or ``None`` when
+    the file has none (its poses then use the nearest-nominal rule); checked against the
+    file's poses and ``geometry``'s map coordinates, ``ValueError`` naming the problem."""
+    from ..design._table import NominalTable
+
+    path = os.fspath(path)
+    noms = load_nominals(path, geometry)
+    data = _read_json(path, "nominal file")
+    if not isinstance(data, dict) or "table" not in data:
+        return None
+    try:
+        return NominalTable.from_dict(data["table"], geometry, noms.shape[0])
+    except ValueError as err:
+        raise ValueError(f"nominal file {path}: {err}") from None
+
+
 def save_nominals(nominals, path: str | os.PathLike, *, table: dict | None = None, **extra) -> None:
     """Write ``(M, n)`` nominal poses as ``{"nominal_poses_mm": [...], "count": M}`` (plus a
     selection ``table`` and ``extra`` keys of :data:`NOMINAL_FILE_KEYS`), atomically."""
@@ -208,7 +225,7 @@ def save_nominals(nominals, path: str | os.PathLike, *, table: dict | None = Non
         raise ValueError(f"unknown nominal-file key {bad[0]!r}; known: {', '.join(NOMINAL_FILE_KEYS)}")
     data = {"nominal_poses_mm": arr.tolist(), "count": int(arr.shape[0]), **extra}
     if table is not None:
-        data["table"] = table
+        data["table"] = table if isinstance(table, dict) else table.to_dict()
     from .._files import write_json
 
     write_json(path, data)
