@@ -147,3 +147,38 @@ def test_both_targets_run_and_their_outputs_load_back(name, files, tmp_path, cap
     start = hj.load_geometry(tmp_path / "g" / "geometry-start.json")
     for a, b in zip(*(hj.geometry_to_dict(x).values() for x in (start, m))):
         assert a == b  # the start is the geometry as given
+
+
+def test_table_options_are_checked(files, tmp_path, capsys):
+    base = ["optimize", "nominals", "--out", tmp_path / "o", "--dry-run"]
+    refused([*base, "--assignment", "soft"], capsys, "--assignment", "--selection nearest")
+    refused([*base, "--table-shape", "2,2"], capsys, "table shape", "5 positive counts")
+    refused([*base, "--table-shape", "a"], capsys, "table shape")
+    refused([*base, "--certify-target", "1.5"], capsys, "--certify-target")
+    assert _plan(["nominals", "--table-shape", "3"])["table_shape"] == (3,) * 5
+    assert _plan(["nominals", "--geometry", files["delta"]])["table_shape"] == (8, 8, 8)
+    assert _plan(["nominals", "--selection", "nearest", "--assignment", "soft"])["settings"].assignment == "soft"
+    assert _plan(["nominals"])["settings"].assignment == "best"
+
+
+def test_table_selection_writes_a_certified_table_that_map_reads(tmp_path, capsys):
+    g = hj.default_geometry()
+    code, out, err = run(["optimize", "nominals", "--count", "2", "--out", tmp_path / "n", "--table-shape", "1,1,2,2,1",
+                          "--certify-budget", "256", *SMALL_N], capsys)
+    assert code == 0, err
+    path = tmp_path / "n" / "nominals.json"
+    data = json.loads(path.read_text())
+    table = hj.load_table(path, g)
+    assert table.shape == (1, 1, 2, 2, 1) and set(table.assignment) <= {0, 1}
+    cells = data["certificate"]["cells"]["rho"]
+    assert data["certified_workspace_rho"] == pytest.approx(max(cells))
+    result = json.loads((tmp_path / "n" / "result.json").read_text())
+    assert result["selection"] == "table" and result["held_out"]["optimised"]["rule"] == "table"
+    assert result["memory_bytes"]["jinv_float32"] == 2 * 36 * 4
+    code, out, err = run(["map", "--nominals", path, "--samples", "400", "--bins", "2", "--out", tmp_path / "m",
+                          "--no-plot"], capsys)
+    assert code == 0, err
+    code, out, err = run(["optimize", "nominals", "--count", "2", "--selection", "nearest", "--out", tmp_path / "k",
+                          *SMALL_N], capsys)
+    assert code == 0, err
+    assert "table" not in json.loads((tmp_path / "k" / "nominals.json").read_text())

@@ -12,9 +12,11 @@ from ._common import (add_output_arguments, add_workspace_bounds, check_output, 
 
 HELP = "optimise nominal-pose placement or the mechanism's geometry"
 DESCRIPTION = (
-    "nominals: place M nominal poses (nearest-nominal rule in the Theorem's metric) to minimise a "
-    "smooth worst case of sigma(E) (or of the measured rate), and compare with baselines on a "
-    "held-out sample set. geometry: optimise the mechanism's design parameters (the stylus's base "
+    "nominals: place M nominal poses to minimise a smooth worst case of sigma(E) (or of the "
+    "measured rate) under a selection rule (a certified table of workspace cells, each taking its "
+    "best nominal, or the nearest nominal in the Theorem's metric), and compare with baselines on a "
+    "held-out sample set; --certify-target finds the smallest M whose certified workspace-wide rate "
+    "meets a target. geometry: optimise the mechanism's design parameters (the stylus's base "
     "points under rod-length, separation, radius and conditioning constraints; any other "
     "mechanism's fields within a box about the given values, under conditioning, separation and "
     "actuator-range constraints), optionally the nominal pose too. The workspace defaults to the "
@@ -76,6 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..design import _design as de
     from ..design import _geometry_opt as go
     from ..design import _placement as pl
+    from ..design import _table as tb
 
     sub = parser.add_subparsers(dest="target", metavar="TARGET", required=True)
     formatter = parser.formatter_class
@@ -89,9 +92,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="minimise the worst sigma(E) or the unrolled measured rate at d")
     n.add_argument("--starts", type=count, default=_default(de.place_nominals, "starts"),
                    help="optimiser starts, from the baselines with the lowest top-1%% sigma(E)")
-    n.add_argument("--assignment", choices=("robust", "soft", "hard"), default=ps("assignment"),
-                   help="training-time assignment, annealed to the nearest-nominal rule: robust (worst "
-                        "of the nearest nominals, penalised by their extra distance), soft (softmin average) or hard")
+    n.add_argument("--selection", choices=("table", "nearest"), default="table",
+                   help="run-time selection rule: table (the estimate's cell of a table over the workspace "
+                        "coordinates, each cell assigned the nominal with the smallest certified rate over the cell "
+                        "dilated by the error radius; written with its certificate) or nearest (nearest nominal in "
+                        "the Theorem's metric)")
+    n.add_argument("--table-shape", default=None, metavar="C1,...,Ck",
+                   help="table cells per map axis, or one count for every axis (default: c per length axis and 2c "
+                        "per angle axis, at most 512 cells: stylus 2,2,2,4,4; delta 8,8,8; gough_stewart 2,2,2,4,4,4)")
+    n.add_argument("--certify-budget", type=count, default=tb.DEFAULT_BUDGET, metavar="N",
+                   help="sub-cell evaluations of the table's certificate (more: tighter, slower)")
+    n.add_argument("--certify-target", type=real, default=None, metavar="RHO",
+                   help="also find the smallest M (1, 2, 4, ... <= --count-max) whose certified workspace-wide rate "
+                        "is <= RHO at d = 1 mm, with its table and memory, beside the held-out measured rate (slow: "
+                        "minutes)")
+    n.add_argument("--assignment", choices=("robust", "soft", "hard"), default=None,
+                   help=f"training-time assignment of --selection nearest, annealed to the nearest-nominal rule: "
+                        f"robust (worst of the nearest nominals, penalised by their extra distance; the default), "
+                        f"soft (softmin average) or hard. --selection table trains each pose on its best nominal")
     n.add_argument("--n-base", type=count, default=ts("n_base"), help="uniform training samples always in the batch")
     n.add_argument("--n-selection", type=count, default=ts("n_selection"),
                    help="samples that pick the result among the runs' iterates and the baselines")
@@ -205,6 +223,9 @@ def _plan(args) -> dict:
     from ..design import _geometry_opt as go
     from ..design import _objectives as obj
     from ..design import _placement as pl
+    from ..design import _table as tb
+
+    ps_default = lambda name: field_default(pl.PlacementSettings, name)  # noqa: E731
 
     check_range("--held-out-factor", args.held_out_factor, 5, 1000)
     check_range("--steps", args.steps, 0, MAX_STEPS)
@@ -225,11 +246,23 @@ def _plan(args) -> dict:
         for name in ("n_base", "n_selection", "n_pool", "n_hard", "batch", "probes"):
             check_range(_option(name), getattr(args, name), 0 if name == "probes" else 1, MAX_SAMPLES)
         check_range("--rounds", args.rounds, 1, 1000)
+        check_range("--certify-budget", args.certify_budget, 1, 1 << 26)
+        if args.selection == "table" and args.assignment is not None:
+            raise ValueError("--assignment sets the training of --selection nearest; --selection table trains each "
+                             "pose on its best nominal")
+        if args.certify_target is not None and not 0 < args.certify_target < 1:
+            raise ValueError(f"--certify-target must lie in (0, 1), got {args.certify_target:g}")
+        plan["table_shape"] = (tb.default_shape(geometry) if args.table_shape is None
+                               else tb.parse_shape(args.table_shape, geometry))
+        if args.selection == "table":
+            check_range("--table-shape cells", int(__import__("math").prod(plan["table_shape"])), 1, 1 << 20)
         plan["samples"] = pl.TrainingSamples(args.n_base, args.n_selection, args.n_pool, args.n_hard, args.rounds)
         check_range("--held-out-factor x the training samples", args.held_out_factor * plan["samples"].total, 1,
                     16 * MAX_SAMPLES, " (use fewer or smaller sample sets)")
         plan["settings"] = pl.PlacementSettings(objective=args.objective, smooth=smooth, steps=args.steps,
-                                                batch=args.batch, assignment=args.assignment, probes=args.probes,
+                                                batch=args.batch, probes=args.probes,
+                                                assignment="best" if args.selection == "table"
+                                                else args.assignment or ps_default("assignment"),
                                                 learning_rate=args.learning_rate)
     else:
         for name in ("n_train", "n_dense"):
@@ -287,20 +320,36 @@ def _run_nominals(args, folder, jax, plan) -> int:
 
     from ..design import _design as de
     from ..design import _placement as pl
+    from ..design import _table as tb
     from ..plots import _plot_design as plot
 
     t0 = time.perf_counter()
     geometry, workspace, smooth = plan["geometry"], plan["workspace"], plan["smooth"]
-    samples, settings = plan["samples"], plan["settings"]
+    samples, settings, shape = plan["samples"], plan["settings"], plan["table_shape"]
+    table_rule = args.selection == "table"
     key = jax.random.key(args.seed)
     print(f"{geometry.name}: workspace {_workspace_json(geometry, workspace)}")
+    rule_text = (f"table of {'x'.join(map(str, shape))} cells over ({', '.join(geometry.workspace_axes)})"
+                 if table_rule else "nearest nominal in the Theorem's metric")
+    print(f"selection rule: {rule_text}")
     placement = de.place_nominals(key, geometry, workspace, args.count, samples=samples, settings=settings,
                                   starts=args.starts, progress=lambda n: _bar(n, args.no_progress))
     held = de.held_out_set(key, workspace, samples, geometry, args.held_out_factor)
     ekey = jax.random.fold_in(key, 1 << 21)
+    # The sampled tables are assigned on every sample the optimiser saw (never on the held-out set).
+    assign = jax.numpy.concatenate([samples.selection_set(key, workspace, geometry)]
+                                   + [samples.pool(key, workspace, geometry, r) for r in range(samples.rounds)])
     print(f"held-out: {held.shape[0]} poses, disjoint from the {samples.total} the optimiser saw")
     print(f"chosen on the selection set: {placement.chosen} (worst sigma(E) {placement.selection_worst:.4f})")
-    results = {"optimised": de.evaluate_nominals(geometry, placement.nominals, held, ekey)}
+
+    def evaluate(noms, table=None):
+        # Table rule: each candidate with its own table, assigned on the selection set (sampled); the
+        # certified tables of the result and of the best baseline follow below.
+        if table_rule and table is None:
+            table = tb.sampled_table(geometry, noms, assign, shape, workspace)
+        return de.evaluate_nominals(geometry, noms, held, ekey, table=table)
+
+    results = {"optimised": evaluate(placement.nominals)}
     print(f"  optimised ({args.count}): {_fmt(results['optimised'])}")
     results["centre (M=1)"] = de.evaluate_nominals(geometry, pl.centre_nominals(workspace, geometry), held, ekey)
     print(f"  centre (M=1): {_fmt(results['centre (M=1)'])}")
@@ -310,7 +359,7 @@ def _run_nominals(args, folder, jax, plan) -> int:
     # grids that scored best on the selection set and the optimiser's starts.
     chosen = [k for k in grids if k.startswith("grid 2x2x2 ")] + ranked[:3] + [k for k in placement.starts if k in grids]
     for label in list(dict.fromkeys(chosen)) + (["k-means"] if "k-means" in placement.baselines else []):
-        results[label] = de.evaluate_nominals(geometry, placement.baselines[label], held, ekey)
+        results[label] = evaluate(placement.baselines[label])
         print(f"  {label}: {_fmt(results[label])}")
     same_m = {k: v for k, v in results.items() if k != "optimised" and (k != "centre (M=1)" or args.count == 1)}
     best = min(same_m, key=lambda k: same_m[k]["sigma_e"]["worst"]) if same_m else None
@@ -319,6 +368,26 @@ def _run_nominals(args, folder, jax, plan) -> int:
         b, o = same_m[best]["sigma_e"]["worst"], results["optimised"]["sigma_e"]["worst"]
         gain = 100.0 * (b - o) / b
         print(f"best baseline at M={args.count}: {best}; held-out worst sigma(E) gain {gain:.1f} %")
+    noms = np.asarray(placement.nominals, np.float64)
+    certificate, certified = None, {}
+    if table_rule:
+        cert = tb.certify_table(geometry, noms, workspace, shape, d=de.ERROR_MM, budget=args.certify_budget,
+                                prefer=tb.sampled_table(geometry, noms, assign, shape, workspace).assignment)
+        certificate = cert.summary()
+        certified["optimised"] = certificate["certified_workspace_rho"]
+        results["optimised (certified table)"] = de.evaluate_nominals(geometry, noms, held, ekey, table=cert.table)
+        print(f"  optimised, certified table: {_fmt(results['optimised (certified table)'])}")
+        print(f"certified workspace-wide rho (d = {de.ERROR_MM:g} mm): {_rate(cert.value)}; sub-cell sigma(E) "
+              f"found up to {certificate['max_lower']:.4f} with the assigned nominals, >= {cert.best_lower:.4f} "
+              f"with any ({cert.evaluations} sub-cells, {cert.seconds:.1f} s)")
+        if best is not None and best in placement.baselines:
+            bn = np.asarray(placement.baselines[best])
+            bc = tb.certify_table(geometry, bn, workspace, shape, d=de.ERROR_MM, budget=args.certify_budget,
+                                  prefer=tb.sampled_table(geometry, bn, assign, shape, workspace).assignment)
+            certified[best] = bc.summary()["certified_workspace_rho"]
+            print(f"  {best}: certified workspace-wide rho {_rate(bc.value)}")
+        memory = tb.memory_bytes(cert.table, noms.shape[0], geometry.n)
+        print(f"an embedded loop stores {memory['jinv_float32']} B of J0^-1 (float32) and a {memory['table']} B table")
     r_star, k_refresh = de.r_star_and_k(geometry)
     out = {
         "mechanism": geometry.name,
@@ -326,8 +395,12 @@ def _run_nominals(args, folder, jax, plan) -> int:
         "count": args.count,
         "objective": args.objective,
         "seed": args.seed,
-        "assignment_rule": "nearest nominal in the Theorem's metric (Mechanism.distance)",
-        "settings": {"steps": args.steps, "smooth": [smooth.kind, smooth.parameter], "assignment": args.assignment,
+        "selection": args.selection,
+        "assignment_rule": (f"table: the pose's cell of {'x'.join(map(str, shape))} over the map coordinates; "
+                            "baselines and 'optimised' with tables assigned on the training samples, "
+                            "'optimised (certified table)' with the certified table written to nominals.json"
+                            if table_rule else "nearest nominal in the Theorem's metric (Mechanism.distance)"),
+        "settings": {"steps": args.steps, "smooth": [smooth.kind, smooth.parameter], "assignment": settings.assignment,
                      "learning_rate": settings.learning_rate, "starts": args.starts,
                      "probes": args.probes, "n_selection": args.n_selection},
         "training_samples": samples.total,
@@ -342,15 +415,33 @@ def _run_nominals(args, folder, jax, plan) -> int:
         "paper_rule": {"r_star_mm": r_star, "K_intervals": k_refresh, "rho_target": de.RHO_TARGET, "d_mm": de.ERROR_MM},
         "trace_count": placement.history["trace_count"],
     }
+    if table_rule:
+        out["table_shape"] = list(shape)
+        out["certified_workspace_rho"] = certified
+        out["certificate"] = {k: v for k, v in certificate.items() if k != "cells"}
+        out["memory_bytes"] = memory
     if args.search_count:
         out["count_search"] = de.smallest_count(key, geometry, workspace, samples=samples, settings=settings,
                                                 count_max=args.count_max, factor=args.held_out_factor,
                                                 progress=None if args.no_progress else print)
         print(f"smallest M with held-out worst rho <= {de.RHO_TARGET}: {out['count_search']['smallest']}")
+    if args.certify_target is not None:
+        print(f"smallest M with a certified workspace-wide rho <= {args.certify_target:g} (d = {de.ERROR_MM:g} mm):")
+        found = tb.smallest_certified_count(key, geometry, workspace, rho_target=args.certify_target, d=de.ERROR_MM,
+                                            count_max=args.count_max, budget=args.certify_budget, samples=samples,
+                                            progress=print)
+        found.pop("certificate")
+        out["certify_target"] = found
+        bestc = found["best_certified"]
+        print(f"smallest certified M: {found['smallest_certified']} (best certified rho "
+              f"{_rate(bestc['certified_workspace_rho'])} at M = {bestc['count']}); smallest M with a held-out worst "
+              f"rho <= {args.certify_target:g}: {found['smallest_sampled']}")
     out["run_time_s"] = time.perf_counter() - t0
-    noms = np.asarray(placement.nominals, np.float64)
-    folder.write_json("nominals.json", {"nominal_poses_mm": noms.tolist(), "count": int(noms.shape[0]),
-                                        "mechanism": geometry.name})
+    extra = {"mechanism": geometry.name}
+    if table_rule:
+        extra.update(table=cert.table.to_dict(), certified_workspace_rho=certificate["certified_workspace_rho"],
+                     certificate=certificate)
+    folder.write_json("nominals.json", {"nominal_poses_mm": noms.tolist(), "count": int(noms.shape[0]), **extra})
     folder.write_json("result.json", _to_json(out))
     folder.write_json("history.json", _to_json(placement.history))
     if not args.no_plot:
@@ -359,6 +450,10 @@ def _run_nominals(args, folder, jax, plan) -> int:
         with folder.stage("comparison.png") as tmp:
             plot.plot_comparison(results, tmp, f"held-out figures, M = {args.count} ({held.shape[0]} poses)")
     return 0
+
+
+def _rate(v) -> str:
+    return "none (a cell has no bound)" if v is None or v == float("inf") else f"{v:.4f}"
 
 
 def _run_geometry(args, folder, jax, plan) -> int:
