@@ -428,14 +428,7 @@ def certify_table(mechanism, nominals, workspace=None, shape=None, *, d: float =
             break
         take = min(room, max(SMALL, len(worth) // 4))
         order = worth[np.argsort(-value[worth], kind="stable")][:take]
-        axis = _split_axes(m, centre[order], half[order])
-        rows = np.arange(len(order))
-        a_child = half[order].copy()
-        a_child[rows, axis] *= 0.5
-        step = np.zeros_like(a_child)
-        step[rows, axis] = a_child[rows, axis]
-        child_c = np.concatenate([centre[order] - step, centre[order] + step])
-        child_a = np.concatenate([a_child, a_child])
+        child_c, child_a = nb.halve(centre[order], half[order], _split_axes(m, centre[order], half[order]))
         child_cell = np.concatenate([cell[order], cell[order]])
         new = _evaluate(m, noms, child_c, child_a, cand_of_cell[child_cell])
         evaluations += len(child_c)
@@ -502,7 +495,7 @@ def sampled_table(mechanism, nominals, x, table_shape, workspace=None) -> Nomina
 def _all_sigmas_chunk(mechanism, nominals, x):
     jinv = jnp.linalg.inv(mechanism.jacobian(nominals))
     e = obj.weigh(mechanism, jnp.eye(x.shape[-1], dtype=x.dtype) - jinv[None] @ mechanism.jacobian(x)[:, None])
-    return obj.top_singular_value(e)
+    return jnp.linalg.svd(e, compute_uv=False)[..., 0]
 
 
 def _all_sigmas(mechanism, nominals, x, chunk: int = 8192):

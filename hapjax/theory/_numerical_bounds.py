@@ -471,6 +471,17 @@ def halving_axis(radius, centres, half):
     return h, jnp.argmin(halved - tie, axis=-1)
 
 
+def halve(centres, half, axis) -> tuple[np.ndarray, np.ndarray]:
+    """The two children of each box (centres, half-widths ``(k, n)``) halved along ``axis (k,)``:
+    ``(centres (2k, n), half-widths (2k, n))``, the lower children first."""
+    rows = np.arange(len(centres))
+    a = half.copy()
+    a[rows, axis] *= 0.5
+    step = np.zeros_like(a)
+    step[rows, axis] = a[rows, axis]
+    return np.concatenate([centres - step, centres + step]), np.concatenate([a, a])
+
+
 def _evaluate_generic(mechanism, nominal, centres, half):
     n = centres.shape[0]
     # Two batch shapes only (two compilations), as for the stylus.
@@ -564,13 +575,7 @@ def _delta_certified_generic(mechanism, r, *, budget: int = DEFAULT_BUDGET, init
         if len(order) == 0:
             break
         rest = np.setdiff1d(np.arange(len(c)), order)
-        rows = np.arange(len(order))
-        a_child = a[order].copy()
-        a_child[rows, axis[order]] *= 0.5
-        step = np.zeros_like(a_child)
-        step[rows, axis[order]] = a_child[rows, axis[order]]
-        child_c = np.concatenate([c[order] - step, c[order] + step])
-        child_a = np.concatenate([a_child, a_child])
+        child_c, child_a = halve(c[order], a[order], axis[order])
         new = keep(child_c, child_a, _evaluate_generic(m, nominal, child_c, child_a))
         evaluations += len(child_c)
         cells = [np.concatenate([v[rest], w]) for v, w in zip(cells, new)]

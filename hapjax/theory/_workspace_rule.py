@@ -367,14 +367,7 @@ def workspace_refresh(mechanism, workspace=None, rule: RefreshRule = RefreshRule
         if k_ws >= k_up or len(binding) == 0:
             break
         rest = np.setdiff1d(np.arange(len(coords)), binding)
-        axis = _split_axis(m, coords[binding], half[binding])
-        rows = np.arange(len(binding))
-        a_child = half[binding].copy()
-        a_child[rows, axis] *= 0.5
-        shift = np.zeros_like(a_child)
-        shift[rows, axis] = a_child[rows, axis]
-        c_child = np.concatenate([coords[binding] - shift, coords[binding] + shift])
-        a_child = np.concatenate([a_child, a_child])
+        c_child, a_child = nb.halve(coords[binding], half[binding], _split_axis(m, coords[binding], half[binding]))
         parent = np.concatenate([binding, binding])
         new = evaluate(c_child, a_child, kc[parent], kp[parent])
         evaluations += len(c_child)
