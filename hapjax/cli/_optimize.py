@@ -336,9 +336,8 @@ def _run_nominals(args, folder, jax, plan) -> int:
                                   starts=args.starts, progress=lambda n: _bar(n, args.no_progress))
     held = de.held_out_set(key, workspace, samples, geometry, args.held_out_factor)
     ekey = jax.random.fold_in(key, 1 << 21)
-    # The sampled tables are assigned on every sample the optimiser saw (never on the held-out set).
-    assign = jax.numpy.concatenate([samples.selection_set(key, workspace, geometry)]
-                                   + [samples.pool(key, workspace, geometry, r) for r in range(samples.rounds)])
+    # The sampled tables are assigned on the selection set (never on the held-out set).
+    assign = samples.selection_set(key, workspace, geometry)
     print(f"held-out: {held.shape[0]} poses, disjoint from the {samples.total} the optimiser saw")
     print(f"chosen on the selection set: {placement.chosen} (worst sigma(E) {placement.selection_worst:.4f})")
 
@@ -397,7 +396,7 @@ def _run_nominals(args, folder, jax, plan) -> int:
         "seed": args.seed,
         "selection": args.selection,
         "assignment_rule": (f"table: the pose's cell of {'x'.join(map(str, shape))} over the map coordinates; "
-                            "baselines and 'optimised' with tables assigned on the training samples, "
+                            "baselines and 'optimised' with tables assigned on the selection set, "
                             "'optimised (certified table)' with the certified table written to nominals.json"
                             if table_rule else "nearest nominal in the Theorem's metric (Mechanism.distance)"),
         "settings": {"steps": args.steps, "smooth": [smooth.kind, smooth.parameter], "assignment": settings.assignment,
