@@ -174,6 +174,9 @@ def test_table_selection_writes_a_certified_table_that_map_reads(tmp_path, capsy
     assert data["certified_workspace_rho"] == pytest.approx(max(cells))
     result = json.loads((tmp_path / "n" / "result.json").read_text())
     assert result["selection"] == "table" and result["held_out"]["optimised"]["rule"] == "table"
+    scores = result["table_scores"]
+    assert scores[result["result"]] == min(scores.values()) and "optimised" in scores
+    assert np.asarray(hj.load_nominals(path, g)).shape == (2, 6)  # the result, optimised or a baseline
     assert result["memory_bytes"]["jinv_float32"] == 2 * 36 * 4
     code, out, err = run(["map", "--nominals", path, "--samples", "400", "--bins", "2", "--out", tmp_path / "m",
                           "--no-plot"], capsys)

@@ -348,6 +348,24 @@ def _run_nominals(args, folder, jax, plan) -> int:
             table = tb.sampled_table(geometry, noms, assign, shape, workspace)
         return de.evaluate_nominals(geometry, noms, held, ekey, table=table)
 
+    chosen_nominals, table_scores = placement.nominals, None
+    if table_rule:
+        # Placement trains on each pose's best nominal, the limit of a fine table; the file holds a
+        # table of `shape`. So the result is the candidate (the optimised set or a baseline) whose own
+        # table scores lowest on samples the tables were not assigned on (two mined pools).
+        score_set = jax.numpy.concatenate([samples.pool(key, workspace, geometry, r) for r in range(min(2, samples.rounds))])
+        cands = {"optimised": placement.nominals, **placement.baselines}
+        table_scores = {}
+        for label, cn in cands.items():
+            t = tb.sampled_table(geometry, cn, assign, shape, workspace)
+            table_scores[label] = float(np.max(tb.sigma_e_table(geometry, cn, t, score_set)))
+        pick = min(table_scores, key=table_scores.get)
+        chosen_nominals = cands[pick]
+        print(f"with its table, the lowest worst sigma(E) on {score_set.shape[0]} further training samples: {pick} "
+              f"({table_scores[pick]:.4f}; optimised {table_scores['optimised']:.4f})")
+        if pick != "optimised":
+            print(f"  the result is {pick}: on a {'x'.join(map(str, shape))} table it beats the set optimised for "
+                  "the best-nominal rule (a finer --table-shape serves an optimised set better)")
     results = {"optimised": evaluate(placement.nominals)}
     print(f"  optimised ({args.count}): {_fmt(results['optimised'])}")
     results["centre (M=1)"] = de.evaluate_nominals(geometry, pl.centre_nominals(workspace, geometry), held, ekey)
@@ -367,19 +385,19 @@ def _run_nominals(args, folder, jax, plan) -> int:
         b, o = same_m[best]["sigma_e"]["worst"], results["optimised"]["sigma_e"]["worst"]
         gain = 100.0 * (b - o) / b
         print(f"best baseline at M={args.count}: {best}; held-out worst sigma(E) gain {gain:.1f} %")
-    noms = np.asarray(placement.nominals, np.float64)
+    noms = np.asarray(chosen_nominals, np.float64)
     certificate, certified = None, {}
     if table_rule:
         cert = tb.certify_table(geometry, noms, workspace, shape, d=de.ERROR_MM, budget=args.certify_budget,
                                 prefer=tb.sampled_table(geometry, noms, assign, shape, workspace).assignment)
         certificate = cert.summary()
-        certified["optimised"] = certificate["certified_workspace_rho"]
-        results["optimised (certified table)"] = de.evaluate_nominals(geometry, noms, held, ekey, table=cert.table)
-        print(f"  optimised, certified table: {_fmt(results['optimised (certified table)'])}")
+        certified["result"] = certificate["certified_workspace_rho"]
+        results["result (certified table)"] = de.evaluate_nominals(geometry, noms, held, ekey, table=cert.table)
+        print(f"  result ({pick}), certified table: {_fmt(results['result (certified table)'])}")
         print(f"certified workspace-wide rho (d = {de.ERROR_MM:g} mm): {_rate(cert.value)}; sub-cell sigma(E) "
               f"found up to {certificate['max_lower']:.4f} with the assigned nominals, >= {cert.best_lower:.4f} "
               f"with any ({cert.evaluations} sub-cells, {cert.seconds:.1f} s)")
-        if best is not None and best in placement.baselines:
+        if best is not None and best in placement.baselines and best != pick:
             bn = np.asarray(placement.baselines[best])
             bc = tb.certify_table(geometry, bn, workspace, shape, d=de.ERROR_MM, budget=args.certify_budget,
                                   prefer=tb.sampled_table(geometry, bn, assign, shape, workspace).assignment)
@@ -397,7 +415,8 @@ def _run_nominals(args, folder, jax, plan) -> int:
         "selection": args.selection,
         "assignment_rule": (f"table: the pose's cell of {'x'.join(map(str, shape))} over the map coordinates; "
                             "baselines and 'optimised' with tables assigned on the selection set, "
-                            "'optimised (certified table)' with the certified table written to nominals.json"
+                            "'result (certified table)': the set written to nominals.json (the candidate whose table "
+                            "scored lowest on two mined pools), with its certified table"
                             if table_rule else "nearest nominal in the Theorem's metric (Mechanism.distance)"),
         "settings": {"steps": args.steps, "smooth": [smooth.kind, smooth.parameter], "assignment": settings.assignment,
                      "learning_rate": settings.learning_rate, "starts": args.starts,
@@ -416,6 +435,8 @@ def _run_nominals(args, folder, jax, plan) -> int:
     }
     if table_rule:
         out["table_shape"] = list(shape)
+        out["result"] = pick
+        out["table_scores"] = table_scores
         out["certified_workspace_rho"] = certified
         out["certificate"] = {k: v for k, v in certificate.items() if k != "cells"}
         out["memory_bytes"] = memory
