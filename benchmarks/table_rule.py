@@ -1,0 +1,108 @@
+"""Nominal tables on the default stylus (docs/tables.md): for three seeds, M = 8 nominals placed
+for the table rule (``assignment="best"``) against every product grid, the centre and k-means,
+each with its own table (assigned on the selection set), on a held-out set of more
+than 2e6 poses disjoint from them; the held-out worst σ(E) of each, the pointwise best nominal
+of the optimised set and of the best baseline, and both certified tables.
+
+    python benchmarks/table_rule.py [--seeds 0 1 2] [--starts 2] [--out benchmarks/results/table_rule.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "table_rule.json"))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--starts", type=int, default=2)
+    parser.add_argument("--factor", type=int, default=6, help="held-out poses per training sample")
+    parser.add_argument("--certify-budget", type=int, default=1 << 17)
+    parser.add_argument("--quick", action="store_true", help="tiny settings, to check the script")
+    args = parser.parse_args()
+    import jax
+    import numpy as np
+
+    jax.config.update("jax_enable_x64", True)
+    import hapjax as hj
+    from hapjax.design import _design as de
+    from hapjax.design import _placement as pl
+    from hapjax.design import _table as tb
+
+    g = hj.default_geometry()
+    ws = g.default_workspace()
+    shape = tb.default_shape(g)
+    samples = pl.TrainingSamples(1024, 4096, 4096, 512, 2) if args.quick else pl.TrainingSamples()
+    settings = pl.PlacementSettings(assignment="best", steps=4 if args.quick else 300, probes=64 if args.quick else 1024)
+    if args.quick:
+        args.certify_budget = 1024
+    load = os.getloadavg()
+    runs = []
+    for seed in args.seeds:
+        t0 = time.perf_counter()
+        key = jax.random.key(seed)
+        p = de.place_nominals(key, g, ws, 8, samples=samples, settings=settings, starts=args.starts)
+        t_place = time.perf_counter() - t0
+        held = de.held_out_set(key, ws, samples, g, args.factor)
+        seen = samples.selection_set(key, ws, g)
+        cands = {"optimised": p.nominals, "centre (M=1)": pl.centre_nominals(ws, g), **p.baselines}
+        tables = {label: tb.sampled_table(g, noms, seen, shape, ws) for label, noms in cands.items()}
+        # Every candidate's table-rule worst on the selection set; the held-out set then takes the
+        # optimised set, the centre and the eight best baselines there (the others are far worse).
+        on_selection = {label: float(np.max(tb.sigma_e_table(g, cands[label], tables[label], seen))) for label in cands}
+        ranked = sorted((k for k in cands if k not in ("optimised", "centre (M=1)")), key=on_selection.get)
+        worst = {}
+        z_grid = "grid 2x2x2 (z, azimuth, elevation)"
+        for label in dict.fromkeys(["optimised", "centre (M=1)", *ranked[:8], z_grid]):
+            worst[label] = float(np.max(tb.sigma_e_table(g, cands[label], tables[label], held)))
+        same_m = {k: v for k, v in worst.items() if k not in ("optimised", "centre (M=1)")}
+        best = min(same_m, key=same_m.get)
+        point = {}
+        for label in ("optimised", best, z_grid):
+            f = jax.jit(pl.sigma_e_best)
+            point[label] = float(max(np.max(np.asarray(f(g, cands[label], held[i:i + 65536])))
+                                     for i in range(0, held.shape[0], 65536)))
+        certs = {}
+        for label in ("optimised", best):
+            noms = np.asarray(cands[label])
+            c = tb.certify_table(g, noms, ws, shape, budget=args.certify_budget, prefer=tables[label].assignment)
+            certs[label] = {k: v for k, v in c.summary().items() if k != "cells"}
+            certs[label]["held_out_worst_sigma_e"] = float(np.max(tb.sigma_e_table(g, noms, c.table, held)))
+        gain = 100.0 * (same_m[best] - worst["optimised"]) / same_m[best]
+        row = {"seed": seed, "held_out_samples": int(held.shape[0]), "training_samples": samples.total,
+               "chosen": p.chosen, "selection_worst": p.selection_worst, "place_seconds": t_place,
+               "held_out_worst_sigma_e_table": worst, "selection_worst_sigma_e_table": on_selection, "best_baseline": best, "gain_percent": gain,
+               "pointwise_best_worst_sigma_e": point, "certified": certs,
+               "nominals": np.asarray(p.nominals).tolist(), "seconds": time.perf_counter() - t0}
+        print(json.dumps({k: v for k, v in row.items() if k not in ("nominals", "selection_worst_sigma_e_table")}),
+              flush=True)
+        runs.append(row)
+        _write(args.out, {"partial": True, "runs": runs})  # an interrupted run keeps its finished seeds
+    gains = [r["gain_percent"] for r in runs]
+    out = {
+        "what": "M = 8 nominals for the table rule on the default stylus (reconstructed geometry), default workspace",
+        "table_shape": list(shape), "d_mm": 1.0, "starts": args.starts, "steps": settings.steps,
+        "runs": runs,
+        "gain_percent": {"min": min(gains), "max": max(gains), "per_seed": gains},
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load_before": load,
+                    "load_after": os.getloadavg(), "jax": jax.__version__},
+    }
+    _write(args.out, out)
+    print(f"wrote {args.out}")
+
+
+def _write(path, data):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)
+
+
+if __name__ == "__main__":
+    main()
