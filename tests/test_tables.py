@@ -3,6 +3,7 @@ can move, the certificate is never below a sampled-plus-ascent worst case over t
 cells (adversarial starts included), the table's lookup and JSON round-trip, and the maps and
 held-out figures use the table's nominal."""
 
+import functools
 import json
 
 import jax
@@ -92,22 +93,22 @@ def test_table_json_round_trip_and_errors(tmp_path):
     assert hj.load_table(path, g) is None
 
 
-def _ascend_in_boxes(m, noms, idx, lo, hi, u0, steps=40):
-    """Sign-gradient ascent of σ(E(x; x0_idx)) in map coordinates, each point kept in its box."""
-    noms = jnp.asarray(noms)
+@functools.partial(jax.jit, static_argnames=("steps",))
+def _ascend_in_box(m, noms, j, lo, hi, u0, steps=40):
+    """Sign-gradient ascent of σ(E(x; x0_j)) in map coordinates, kept in the box [lo, hi]
+    (jitted once per mechanism: every cell has the same shapes)."""
 
     def total(u):
-        x = m.poses_from_coordinates(u)
-        jinv = jnp.linalg.inv(m.jacobian(noms))[idx]
-        e = obj.weigh(m, jnp.eye(m.n) - jinv @ m.jacobian(x))
+        jinv = jnp.linalg.inv(m.jacobian(noms[j]))
+        e = obj.weigh(m, jnp.eye(m.n) - jinv @ m.jacobian(m.poses_from_coordinates(u)))
         return jnp.sum(obj.top_singular_value(e))
 
-    grad = jax.jit(jax.grad(total))
-    u = jnp.asarray(u0)
     size = 0.1 * (hi - lo)
-    for k in range(steps):
-        u = jnp.clip(u + size * (1 - k / steps) * jnp.sign(grad(u)), lo, hi)
-    return u
+
+    def body(k, u):
+        return jnp.clip(u + size * (1 - k / steps) * jnp.sign(jax.grad(total)(u)), lo, hi)
+
+    return jax.lax.fori_loop(0, steps, body, u0)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -129,8 +130,7 @@ def test_certificate_is_never_below_sampled_plus_ascent(name):
         corners = lo_c[c] + (hi_c[c] - lo_c[c]) * ((np.arange(2**k)[:, None] >> np.arange(k)) & 1)
         u0 = np.concatenate([corners, lo_c[c] + rng.uniform(0, 1, (200, k)) * (hi_c[c] - lo_c[c])])
         j = int(cert.table.assignment[c])
-        idx = jnp.full((len(u0),), j)
-        u = _ascend_in_boxes(m, noms, idx, jnp.asarray(lo_c[c]), jnp.asarray(hi_c[c]), u0)
+        u = _ascend_in_box(m, jnp.asarray(noms), j, jnp.asarray(lo_c[c]), jnp.asarray(hi_c[c]), jnp.asarray(u0))
         x = m.poses_from_coordinates(u)
         worst = float(jnp.max(hj.bounds.sigma_e(m, x, jnp.asarray(noms[j]))))
         assert worst <= cert.delta[c] + 1e-12, (name, c, worst, cert.delta[c])
