@@ -37,6 +37,7 @@ from ..design import _objectives as obj
 from ..design import _placement as pl
 from ..theory import _bounds
 from ..theory import _numerical_bounds as nb
+from ..theory import _workspace_rule as wr
 
 #: Largest number of cells of the default table.
 DEFAULT_CELLS = 512
@@ -259,15 +260,11 @@ def _generic_subcells(mechanism, nominals, coords, half, cand):
 
 
 def _batched(fn, mechanism, nominals, coords, half, cand):
-    n = coords.shape[0]
-    size = SMALL if n <= SMALL else CHUNK
-    pad = (-n) % size
-    rep = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)])  # noqa: E731
-    coords, half, cand = rep(coords), rep(half), rep(cand)
+    """``fn(mechanism, nominals, coords, half, cand)`` in fixed-size batches of sub-cells (two
+    batch shapes: two compilations)."""
     noms = jnp.asarray(nominals)
-    outs = [fn(mechanism, noms, jnp.asarray(coords[i:i + size]), jnp.asarray(half[i:i + size]),
-               jnp.asarray(cand[i:i + size])) for i in range(0, coords.shape[0], size)]
-    return [np.concatenate([np.asarray(o[k], np.float64) for o in outs])[:n] for k in range(len(outs[0]))]
+    return wr._padded(lambda m, c, a, k: fn(m, noms, c, a, k), mechanism, coords, half, cand,
+                      size=SMALL if coords.shape[0] <= SMALL else CHUNK)
 
 
 def _evaluate(mechanism, nominals, coords, half, cand):
@@ -452,21 +449,11 @@ def certify_table(mechanism, nominals, workspace=None, shape=None, *, d: float =
         subcells=int(len(cell)), evaluations=int(evaluations), seconds=time.perf_counter() - t0)
 
 
-@jax.jit
-def _halving(mechanism, centres, half):
-    return (nb.halving_axis(mechanism.workspace_cell_radius, centres, half)[1],)
-
-
 def _split_axes(mechanism, centres, half) -> np.ndarray:
-    """Per sub-cell, the map axis whose halving shrinks its metric radius most."""
-    n = centres.shape[0]
-    size = SMALL if n <= SMALL else CHUNK
-    pad = (-n) % size
-    rep = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)])  # noqa: E731
-    centres, half = rep(centres), rep(half)
-    out = [np.asarray(_halving(mechanism, jnp.asarray(centres[i:i + size]), jnp.asarray(half[i:i + size]))[0])
-           for i in range(0, centres.shape[0], size)]
-    return np.concatenate(out)[:n].astype(np.int64)
+    """Per sub-cell, the map axis whose halving shrinks its metric radius most
+    (:func:`hapjax.theory._numerical_bounds.halving_axis`, batched as the sub-cells are)."""
+    (axis,) = wr._padded(wr._halving_axes, mechanism, centres, half, size=SMALL if centres.shape[0] <= SMALL else CHUNK)
+    return axis.astype(np.int64)
 
 
 # ----------------------------------------------------------------------------- sampled figures

@@ -191,7 +191,7 @@ def _stylus_cells(geometry, coords, half, rho_target, d):
 def _evaluate_lemma(geometry, rule, coords, half):
     args = (jnp.asarray(rule.rho_target, jnp.float64), jnp.asarray(rule.d, jnp.float64))
     return _padded(lambda g, c, a: _stylus_cells(g, c, a, *args), geometry, coords, half,
-                   CHUNK if len(coords) > 256 else 256)  # two batch shapes, two compilations
+                   size=CHUNK if len(coords) > 256 else 256)  # two batch shapes, two compilations
 
 
 # --- the generic route: Lipschitz constants over a cell (host side) ------------------------
@@ -242,14 +242,13 @@ def _generic_rate(mechanism, centre, sig, h, lam, d):
     return lambda r: sb * H(r + h) * r + sb * 0.5 * d * lam * H(r + lam * d + h)
 
 
-def _padded(fn, mechanism, coords, half, size=256):
-    """``fn(mechanism, coords, half)`` over fixed-size padded batches (one compilation), as NumPy."""
-    n = coords.shape[0]
+def _padded(fn, mechanism, *arrays, size=256):
+    """``fn(mechanism, *arrays)`` over fixed-size batches of the arrays' first axis, the last
+    batch padded by repeating the last row (one compilation per size), as float64 NumPy."""
+    n = arrays[0].shape[0]
     pad = (-n) % size
-    coords = np.concatenate([coords, np.repeat(coords[-1:], pad, 0)])
-    half = np.concatenate([half, np.repeat(half[-1:], pad, 0)])
-    outs = [fn(mechanism, jnp.asarray(coords[i:i + size]), jnp.asarray(half[i:i + size]))
-            for i in range(0, coords.shape[0], size)]
+    arrays = [np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in arrays]
+    outs = [fn(mechanism, *(jnp.asarray(a[i:i + size]) for a in arrays)) for i in range(0, n + pad, size)]
     return [np.concatenate([np.asarray(o[k], np.float64) for o in outs])[:n] for k in range(len(outs[0]))]
 
 
@@ -289,7 +288,7 @@ def _halving_axes(mechanism, coords, half):
 def _split_axis(mechanism, coords, half):
     """Per cell, the map axis whose halving shrinks the metric radius most
     (:func:`hapjax.theory._numerical_bounds.halving_axis`)."""
-    (axis,) = _padded(_halving_axes, mechanism, coords, half, CHUNK if len(coords) > 256 else 256)
+    (axis,) = _padded(_halving_axes, mechanism, coords, half, size=CHUNK if len(coords) > 256 else 256)
     return axis.astype(np.int64)
 
 
