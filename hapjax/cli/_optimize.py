@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import math
 import os
 import time
 
@@ -255,7 +256,7 @@ def _plan(args) -> dict:
         plan["table_shape"] = (tb.default_shape(geometry) if args.table_shape is None
                                else tb.parse_shape(args.table_shape, geometry))
         if args.selection == "table":
-            check_range("--table-shape cells", int(__import__("math").prod(plan["table_shape"])), 1, 1 << 20)
+            check_range("--table-shape cells", math.prod(plan["table_shape"]), 1, 1 << 20)
         plan["samples"] = pl.TrainingSamples(args.n_base, args.n_selection, args.n_pool, args.n_hard, args.rounds)
         check_range("--held-out-factor x the training samples", args.held_out_factor * plan["samples"].total, 1,
                     16 * MAX_SAMPLES, " (use fewer or smaller sample sets)")
@@ -341,12 +342,17 @@ def _run_nominals(args, folder, jax, plan) -> int:
     print(f"held-out: {held.shape[0]} poses, disjoint from the {samples.total} the optimiser saw")
     print(f"chosen on the selection set: {placement.chosen} (worst sigma(E) {placement.selection_worst:.4f})")
 
-    def evaluate(noms, table=None):
+    tables = {}  # label -> the candidate's sampled table, computed once
+
+    def table_of(label, noms):
+        if label not in tables:
+            tables[label] = tb.sampled_table(geometry, noms, assign, shape, workspace)
+        return tables[label]
+
+    def evaluate(label, noms):
         # Table rule: each candidate with its own table, assigned on the selection set (sampled); the
         # certified tables of the result and of the best baseline follow below.
-        if table_rule and table is None:
-            table = tb.sampled_table(geometry, noms, assign, shape, workspace)
-        return de.evaluate_nominals(geometry, noms, held, ekey, table=table)
+        return de.evaluate_nominals(geometry, noms, held, ekey, table=table_of(label, noms) if table_rule else None)
 
     chosen_nominals, table_scores = placement.nominals, None
     if table_rule:
@@ -357,8 +363,7 @@ def _run_nominals(args, folder, jax, plan) -> int:
         cands = {"optimised": placement.nominals, **placement.baselines}
         table_scores = {}
         for label, cn in cands.items():
-            t = tb.sampled_table(geometry, cn, assign, shape, workspace)
-            table_scores[label] = float(np.max(tb.sigma_e_table(geometry, cn, t, score_set)))
+            table_scores[label] = float(np.max(tb.sigma_e_table(geometry, cn, table_of(label, cn), score_set)))
         pick = min(table_scores, key=table_scores.get)
         chosen_nominals = cands[pick]
         print(f"with its table, the lowest worst sigma(E) on {score_set.shape[0]} further training samples: {pick} "
@@ -366,7 +371,7 @@ def _run_nominals(args, folder, jax, plan) -> int:
         if pick != "optimised":
             print(f"  the result is {pick}: on a {'x'.join(map(str, shape))} table it beats the set optimised for "
                   "the best-nominal rule (a finer --table-shape serves an optimised set better)")
-    results = {"optimised": evaluate(placement.nominals)}
+    results = {"optimised": evaluate("optimised", placement.nominals)}
     print(f"  optimised ({args.count}): {_fmt(results['optimised'])}")
     results["centre (M=1)"] = de.evaluate_nominals(geometry, pl.centre_nominals(workspace, geometry), held, ekey)
     print(f"  centre (M=1): {_fmt(results['centre (M=1)'])}")
@@ -376,7 +381,7 @@ def _run_nominals(args, folder, jax, plan) -> int:
     # grids that scored best on the selection set and the optimiser's starts.
     chosen = [k for k in grids if k.startswith("grid 2x2x2 ")] + ranked[:3] + [k for k in placement.starts if k in grids]
     for label in list(dict.fromkeys(chosen)) + (["k-means"] if "k-means" in placement.baselines else []):
-        results[label] = evaluate(placement.baselines[label])
+        results[label] = evaluate(label, placement.baselines[label])
         print(f"  {label}: {_fmt(results[label])}")
     same_m = {k: v for k, v in results.items() if k != "optimised" and (k != "centre (M=1)" or args.count == 1)}
     best = min(same_m, key=lambda k: same_m[k]["sigma_e"]["worst"]) if same_m else None
@@ -389,7 +394,7 @@ def _run_nominals(args, folder, jax, plan) -> int:
     certificate, certified = None, {}
     if table_rule:
         cert = tb.certify_table(geometry, noms, workspace, shape, d=de.ERROR_MM, budget=args.certify_budget,
-                                prefer=tb.sampled_table(geometry, noms, assign, shape, workspace).assignment)
+                                prefer=table_of(pick, chosen_nominals).assignment)
         certificate = cert.summary()
         certified["result"] = certificate["certified_workspace_rho"]
         results["result (certified table)"] = de.evaluate_nominals(geometry, noms, held, ekey, table=cert.table)
@@ -398,9 +403,9 @@ def _run_nominals(args, folder, jax, plan) -> int:
               f"found up to {certificate['max_lower']:.4f} with the assigned nominals, >= {cert.best_lower:.4f} "
               f"with any ({cert.evaluations} sub-cells, {cert.seconds:.1f} s)")
         if best is not None and best in placement.baselines and best != pick:
-            bn = np.asarray(placement.baselines[best])
-            bc = tb.certify_table(geometry, bn, workspace, shape, d=de.ERROR_MM, budget=args.certify_budget,
-                                  prefer=tb.sampled_table(geometry, bn, assign, shape, workspace).assignment)
+            bn = placement.baselines[best]
+            bc = tb.certify_table(geometry, np.asarray(bn), workspace, shape, d=de.ERROR_MM, budget=args.certify_budget,
+                                  prefer=table_of(best, bn).assignment)
             certified[best] = bc.summary()["certified_workspace_rho"]
             print(f"  {best}: certified workspace-wide rho {_rate(bc.value)}")
         memory = tb.memory_bytes(cert.table, noms.shape[0], geometry.n)
