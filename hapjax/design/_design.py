@@ -151,7 +151,8 @@ class Placement:
     baselines ``{label: (M, n)}``, their selection-set scores, the optimiser's history, and
     which candidate was chosen (``"optimised from <label>"`` or a baseline's label) with its
     selection-set score (never above the best baseline's), and the baselines the optimiser
-    started from."""
+    started from. For the table rule, ``table`` is the chosen set's
+    :class:`hapjax.design._placement.CellTable` (fitted on training poses), ``None`` otherwise."""
 
     nominals: jax.Array
     baselines: dict
@@ -160,6 +161,7 @@ class Placement:
     chosen: str = ""
     selection_worst: float = float("nan")
     starts: tuple = ()
+    table: object = None
 
 
 def _balanced(shape, max_factor: int) -> bool:
@@ -215,9 +217,16 @@ def place_nominals(
     selection = samples.selection_set(key, workspace, geometry)
     cands = baseline_candidates(jax.random.fold_in(key, 7), geometry, workspace, base, count, grids=grids,
                                 max_grid_factor=max_grid_factor)
-    hard, ascend = pl.hard_values_fn(geometry, settings.rule), pl.ascent_fn(geometry, workspace, rule=settings.rule)
-    values = {label: hard(noms, selection) for label, noms in cands.items()}
-    scores = {label: pl.selection_score(hard, ascend, noms, selection, settings.probes, values[label])
+    tables = dict.fromkeys(cands)
+    if settings.rule == "table":
+        # Each baseline with its own table, fitted on training poses (the base set and the first pool).
+        shape = pl.training_table_shape(settings, geometry)
+        fit = jnp.concatenate([base, samples.pool(key, workspace, geometry, 0)])
+        tables = {label: pl.fit_table(geometry, workspace, shape, noms, fit) for label, noms in cands.items()}
+    rules = {label: (pl.hard_values_fn(geometry, settings.rule, tables[label]),
+                     pl.ascent_fn(geometry, workspace, rule=settings.rule, table=tables[label])) for label in cands}
+    values = {label: rules[label][0](noms, selection) for label, noms in cands.items()}
+    scores = {label: pl.selection_score(*rules[label], noms, selection, settings.probes, values[label])
               for label, noms in cands.items()}
     order = sorted(scores, key=scores.get)
     # Starts: the lowest upper tail (mean of the top 1 % of σ(E) on the selection set). The
@@ -240,11 +249,11 @@ def place_nominals(
     if bar is not None:
         bar.close()
     history["trace_count"] = step.trace_count()
-    chosen, nominals, worst = order[0], cands[order[0]], scores[order[0]]
+    chosen, nominals, worst, table = order[0], cands[order[0]], scores[order[0]], tables[order[0]]
     if best.best_worst < worst:
-        chosen, nominals, worst = f"optimised from {best_label}", best.nominals, best.best_worst
+        chosen, nominals, worst, table = f"optimised from {best_label}", best.nominals, best.best_worst, best.table
     history["chosen"] = chosen
-    return Placement(nominals, cands, scores, history, chosen, worst, tuple(start_order[:starts]))
+    return Placement(nominals, cands, scores, history, chosen, worst, tuple(start_order[:starts]), table)
 
 
 def r_star_and_k(geometry, nominal=None, rho_target: float = RHO_TARGET, d: float = ERROR_MM, step_mm: float = STEP_MM):

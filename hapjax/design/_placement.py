@@ -23,6 +23,14 @@ iterate kept is the one with the lowest *hard* (nearest-nominal) worst case on a
 selection set (see ``PlacementSettings.probes``); the start counts, so a run never returns
 worse than its start on that set.
 
+For the table rule (``assignment="table"``, docs/tables.md#placement) a pose takes the nominal
+of its cell in a product grid of cells over the map coordinates: ``σ(E(x; x0_{a(C(x))}))``
+with ``C(x)`` the pose's cell and ``a`` the table's assignment (:class:`CellTable`). The
+assignment is held fixed while the nominals move (the loss is then smooth in them, and each
+pose costs one nominal) and re-computed between rounds from the current nominals
+(:func:`reassign_table`: each cell takes the nominal of smallest sampled worst case over its
+training poses), an alternating minimisation of the table rule's sampled worst case.
+
 Functions that used to take the stylus length ``L`` take the mechanism in its place; a bare
 number is still read as the stylus length, with the stylus's workspace coordinates. The
 stylus keeps its own formulas (sampling, metric, k-means in end-point coordinates), so its
@@ -33,7 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -48,7 +56,7 @@ from ..mechanisms._workspace import (WORKSPACE_AXES, _uniform_rows, poses_from_c
 #: Per-pose values a placement can minimise the smooth worst case of.
 OBJECTIVES = ("sigma", "rho")
 #: Training-time assignments of poses to nominals (see :class:`PlacementSettings`).
-ASSIGNMENTS = ("robust", "soft", "hard", "best")
+ASSIGNMENTS = ("robust", "soft", "hard", "best", "table")
 #: How many nominals nearest a pose the ``"best"`` rule compares (all of them up to this many).
 BEST_OF = 8
 
@@ -298,8 +306,14 @@ class PlacementSettings:
             nearest-nominal value), ``"soft"`` (:func:`soft_sigma_e`, a softmin average) or
             ``"hard"`` (nearest only); or ``"best"``, the rule of a nominal table: each pose
             takes the best of its ``BEST_OF`` nearest nominals (:func:`sigma_e_best`, the
-            limit of a fine table, :mod:`hapjax.design._table`). The figures reported for
-            the first three use the nearest-nominal rule; for ``"best"``, the same rule.
+            limit of a fine table, :mod:`hapjax.design._table`); or ``"table"``, the table
+            rule itself: each pose takes the nominal of its cell of a ``table_shape`` table
+            (:func:`table_sigma_e`), the assignment re-computed every ``reassign_every``
+            rounds (:func:`reassign_table`). The figures reported for the first three use the
+            nearest-nominal rule; for ``"best"`` and ``"table"``, the same rule.
+        table_shape: cells per map axis of ``"table"`` (``None``: the mechanism's default,
+            :func:`hapjax.design._table.default_shape`, stylus 2x2x2x4x4).
+        reassign_every: rounds between re-assignments of ``"table"``'s cells.
         probes: worst selection poses refined by local ascent when scoring an iterate; 0 scores
             the plain sampled worst case (which ranks placements worse on the held-out set:
             σ(E) has narrow peaks that the selection set's samples miss).
@@ -319,11 +333,14 @@ class PlacementSettings:
     tau_start: float = 5.0
     tau_end: float = 0.2
     probes: int = 1024
+    table_shape: tuple | None = None
+    reassign_every: int = 1
 
     @property
     def rule(self) -> str:
-        """The selection rule the hard values, mining and scoring use: ``"best"`` or ``"nearest"``."""
-        return "best" if self.assignment == "best" else "nearest"
+        """The selection rule the hard values, mining and scoring use: ``"table"``, ``"best"`` or
+        ``"nearest"``."""
+        return self.assignment if self.assignment in ("best", "table") else "nearest"
 
     def __post_init__(self):
         if self.assignment not in ASSIGNMENTS:
@@ -334,6 +351,13 @@ class PlacementSettings:
             raise ValueError(f"steps and probes must be >= 0 and batch >= 1, got {self.steps}, {self.probes}, {self.batch}")
         if not (self.learning_rate > 0 and self.temperature_start > 0 and self.d > 0):
             raise ValueError("learning_rate, temperature_start and d must be positive")
+        if self.reassign_every < 1:
+            raise ValueError(f"reassign_every must be >= 1 round, got {self.reassign_every}")
+        if self.table_shape is not None:
+            shape = tuple(int(c) for c in self.table_shape)
+            if not shape or min(shape) < 1:
+                raise ValueError(f"table_shape must be positive cell counts, got {self.table_shape!r}")
+            object.__setattr__(self, "table_shape", shape)
 
 
 def _nearest_sigmas(geometry, nominals, x, k: int) -> tuple[jax.Array, jax.Array]:
@@ -377,15 +401,134 @@ def sigma_e_best(geometry, nominals, x, k: int = BEST_OF) -> jax.Array:
     return jnp.min(s, axis=-1)
 
 
-def rule_values(rule: str, geometry, nominals, x) -> jax.Array:
-    """``σ(E)`` of each pose under a selection rule: ``"nearest"`` or ``"best"``."""
+# ----------------------------------------------------------------------------- the table rule in training
+
+
+class CellTable(NamedTuple):
+    """A nominal table as jitted code takes it (a pytree, so that a new assignment does not
+    recompile): per map axis the increasing cell edges ``(c_k + 1,)`` in map units, and the
+    nominal index of each of the ``prod c_k`` cells, C order (last axis fastest), as
+    :class:`hapjax.design._table.NominalTable` lays them out."""
+
+    edges: tuple
+    assignment: jax.Array
+
+
+def cell_table(geometry, workspace, shape, assignment, dtype=jnp.float64) -> CellTable:
+    """A :class:`CellTable` of equal cells over ``workspace`` (``shape`` cells per map axis)."""
+    lo, hi = _box(workspace)
+    if len(shape) != lo.size or min(shape) < 1:
+        raise ValueError(f"a table shape needs {lo.size} positive counts, got {tuple(shape)}")
+    edges = tuple(jnp.asarray(np.linspace(lo[k], hi[k], shape[k] + 1), dtype) for k in range(lo.size))
+    a = jnp.asarray(assignment, jnp.int32)
+    if a.shape != (int(np.prod(shape)),):
+        raise ValueError(f"a {'x'.join(map(str, shape))} table needs {int(np.prod(shape))} assignments, got {a.shape}")
+    return CellTable(edges, a)
+
+
+def table_cells(edges, coords: jax.Array) -> jax.Array:
+    """``(...)`` int32 cell of map coordinates ``(..., k)``, each clamped into the box (what a
+    real-time loop does with its estimate); equal to ``NominalTable.cell_of(coords,
+    clamp=True)`` for finite coordinates (a point on an inner edge goes to the upper cell)."""
+    cell = jnp.zeros(coords.shape[:-1], jnp.int32)
+    for k, e in enumerate(edges):
+        i = jnp.searchsorted(e[1:-1], coords[..., k], side="right").astype(jnp.int32)
+        cell = cell * (e.shape[0] - 1) + jnp.clip(i, 0, e.shape[0] - 2)
+    return cell
+
+
+def table_nominals(geometry, table: CellTable, x: jax.Array) -> jax.Array:
+    """``(s,)`` the nominal index that ``table`` gives each pose ``x (s, n)`` (its own cell)."""
+    return table.assignment[table_cells(table.edges, map_coordinates(geometry, x))]
+
+
+def table_sigma_e(geometry, nominals, x, table: CellTable) -> jax.Array:
+    """``(s,)`` ``σ(E(x; x0_{a(C(x))}))``: each pose with the nominal of its cell ``C(x)``
+    (:func:`table_nominals`), in the error norm. One nominal per pose; differentiable in the
+    nominals (the assignment is a constant of the pose) and in the pose within its cell."""
+    idx = table_nominals(geometry, table, x)
+    jinv = jnp.linalg.inv(geometry.jacobian(nominals))
+    e = jnp.eye(x.shape[-1], dtype=x.dtype) - jinv[idx] @ geometry.jacobian(x)
+    return obj.top_singular_value(obj.weigh(geometry, e))
+
+
+@functools.partial(jax.jit, static_argnames="cells")
+def _cell_worst_chunk(geometry, nominals, x, edges, cells: int):
+    """``(cells, M)`` ``max σ(E(x; x0_j))`` over the poses ``x`` of each cell (``-inf``: none; a
+    NaN counts as ``inf``)."""
+    cell = table_cells(edges, map_coordinates(geometry, x))
+    jinv = jnp.linalg.inv(geometry.jacobian(nominals))
+    e = jnp.eye(x.shape[-1], dtype=x.dtype) - jinv[None] @ geometry.jacobian(x)[:, None]
+    s = obj.top_singular_value(obj.weigh(geometry, e))
+    return jax.ops.segment_max(jnp.where(jnp.isnan(s), jnp.inf, s), cell, num_segments=cells)
+
+
+def cell_worst(geometry, nominals, x, table: CellTable, chunk: int = 8192) -> np.ndarray:
+    """``(C, M)`` the sampled worst ``σ(E(x; x0_j))`` of every cell ``C`` of ``table`` over the
+    poses ``x (s, n)`` in it, for every nominal ``j`` (``-inf`` for a cell without poses), in
+    fixed-size chunks (the last padded with its last pose, which changes no maximum)."""
+    cells = int(table.assignment.shape[0])
+    noms = jnp.asarray(nominals, x.dtype)
+    worst = np.full((cells, noms.shape[0]), -np.inf)
+    size = min(chunk, x.shape[0])
+    for a in range(0, x.shape[0], size):
+        xx = x[a:a + size]
+        if xx.shape[0] < size:
+            xx = jnp.concatenate([xx, jnp.repeat(xx[-1:], size - xx.shape[0], axis=0)])
+        worst = np.maximum(worst, np.asarray(_cell_worst_chunk(geometry, noms, xx, table.edges, cells)))
+    return worst
+
+
+def reassign_table(geometry, nominals, x, table: CellTable) -> CellTable:
+    """The table whose cells each take the nominal of smallest sampled worst case over the
+    poses ``x`` in the cell, ``a(C) = argmin_j max_{x in C} σ(E(x; x0_j))``. A cell keeps its
+    nominal where that one attains the minimum, or where no pose of ``x`` lies in it, so the
+    sampled worst case of every cell over ``x`` never rises (host-side, not differentiated)."""
+    worst = cell_worst(geometry, nominals, x, table)
+    old = np.asarray(table.assignment)
+    rows = np.arange(old.size)
+    best = np.argmin(worst, axis=1)
+    keep = (worst[rows, old] <= worst[rows, best]) | np.all(worst == -np.inf, axis=1)
+    return table._replace(assignment=jnp.asarray(np.where(keep, old, best), jnp.int32))
+
+
+def fit_table(geometry, workspace, shape, nominals, x) -> CellTable:
+    """A :class:`CellTable` of ``shape`` cells for ``nominals``: each cell starts with the
+    nominal nearest its centre pose (Theorem metric) and is then re-assigned on the poses
+    ``x`` (:func:`reassign_table`)."""
+    lo, hi = _box(workspace)
+    axes = [lo[k] + (np.arange(c) + 0.5) * (hi[k] - lo[k]) / c for k, c in enumerate(shape)]
+    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, lo.size)
+    noms = jnp.asarray(nominals, x.dtype)
+    y = poses_from_map(_in_dtype(geometry, x.dtype), jnp.asarray(centres, x.dtype))
+    near = jnp.argmin(obj.metric(geometry, y[:, None, :], noms[None]), axis=-1)
+    return reassign_table(geometry, noms, x, cell_table(geometry, workspace, shape, near, x.dtype))
+
+
+def training_table_shape(settings: PlacementSettings, geometry) -> tuple[int, ...]:
+    """``settings.table_shape``, or the mechanism's default table shape."""
+    if settings.table_shape is not None:
+        return settings.table_shape
+    from ..design._table import default_shape
+
+    return default_shape(geometry)
+
+
+def rule_values(rule: str, geometry, nominals, x, table: CellTable | None = None) -> jax.Array:
+    """``σ(E)`` of each pose under a selection rule: ``"nearest"``, ``"best"`` or ``"table"``
+    (the nominal of the pose's cell of ``table``)."""
+    if rule == "table":
+        return table_sigma_e(geometry, nominals, x, table)
     return sigma_e_best(geometry, nominals, x) if rule == "best" else obj.sigma_e_assigned(geometry, nominals, x)
 
 
-def per_pose_values(settings: PlacementSettings, geometry, nominals, x, key, tau=None) -> jax.Array:
+def per_pose_values(settings: PlacementSettings, geometry, nominals, x, key, tau=None, table=None) -> jax.Array:
     """``(n,)`` the value whose worst case is minimised, each pose with its nominal (assigned
-    robustly or softly when ``tau`` is given and the settings ask for it)."""
+    robustly or softly when ``tau`` is given and the settings ask for it; by ``table`` for the
+    table rule)."""
     if settings.objective == "sigma":
+        if settings.assignment == "table":
+            return table_sigma_e(geometry, nominals, x, table)
         if settings.assignment == "best":
             return sigma_e_best(geometry, nominals, x)
         if tau is not None and settings.assignment == "soft":
@@ -414,19 +557,20 @@ def _error_directions(geometry, nominals, x, key, d, k):
 
 
 def make_step(settings: PlacementSettings, geometry, workspace, optimizer) -> Callable:
-    """A jitted step ``(u, opt_state, x_train, key, temperature) -> (u, opt_state, loss, worst)``:
-    ``loss`` is the smooth objective of the batch at the incoming ``u``, ``worst`` its hard max.
-    ``trace_count()`` on the returned function tells how often it was traced (tests)."""
+    """A jitted step ``(u, opt_state, x_train, key, temperature, tau, table=None) -> (u,
+    opt_state, loss, worst)``: ``loss`` is the smooth objective of the batch at the incoming
+    ``u``, ``worst`` its hard max; ``table`` (a :class:`CellTable`) is the table rule's current
+    assignment. ``trace_count()`` on the returned function tells how often it was traced (tests)."""
     traces = [0]
 
-    def loss_fn(u, x, key, temperature, tau):
+    def loss_fn(u, x, key, temperature, tau, table):
         noms = nominals_from_params(u, workspace, geometry)
-        v = per_pose_values(settings, geometry, noms, x, key, tau)
-        hard = v if settings.assignment in ("hard", "best") else per_pose_values(settings, geometry, noms, x, key)
+        v = per_pose_values(settings, geometry, noms, x, key, tau, table)
+        hard = v if settings.assignment in ("hard", "best", "table") else per_pose_values(settings, geometry, noms, x, key)
         return obj.smooth_max(v, settings.smooth, temperature), jnp.max(jax.lax.stop_gradient(hard))
 
     @jax.jit
-    def step(u, opt_state, x_train, key, temperature, tau):
+    def step(u, opt_state, x_train, key, temperature, tau, table=None):
         traces[0] += 1  # a Python side effect: runs only while tracing
         kb, kd = jax.random.split(key)
         n = x_train.shape[0]
@@ -434,7 +578,7 @@ def make_step(settings: PlacementSettings, geometry, workspace, optimizer) -> Ca
             x = x_train[jax.random.choice(kb, n, (settings.batch,), replace=False)]
         else:
             x = x_train
-        (loss, worst), grad = jax.value_and_grad(loss_fn, has_aux=True)(u, x, kd, temperature, tau)
+        (loss, worst), grad = jax.value_and_grad(loss_fn, has_aux=True)(u, x, kd, temperature, tau, table)
         # optax's Adam raises a float to its int32 step count: allow that promotion here.
         with jax.numpy_dtype_promotion("standard"):
             updates, opt_state = optimizer.update(grad, opt_state, u)
@@ -498,11 +642,14 @@ class TrainingSamples:
 class PlacementRun:
     """Result of one start: the best nominals ``(M, n)`` (lowest hard worst case on the
     selection set, checked at the end of every round), that worst case, and the history
-    (per step: smooth loss, hard batch worst case, temperature, τ; per round: selection worst)."""
+    (per step: smooth loss, hard batch worst case, temperature, τ; per round: selection worst).
+    For the table rule, ``table`` is the :class:`CellTable` the best nominals were scored with
+    (assigned on training poses only); ``None`` otherwise."""
 
     nominals: jax.Array
     best_worst: float
     history: dict
+    table: CellTable | None = None
 
 
 def _schedules(settings: PlacementSettings) -> tuple[np.ndarray, np.ndarray]:
@@ -516,17 +663,19 @@ def _schedules(settings: PlacementSettings) -> tuple[np.ndarray, np.ndarray]:
 _hard_values = jax.jit(rule_values, static_argnums=0)
 
 
-def hard_values_fn(geometry, rule: str = "nearest") -> Callable:
+def hard_values_fn(geometry, rule: str = "nearest", table: CellTable | None = None) -> Callable:
     """``(nominals (M, n), x (s, n)) -> σ(E) (s,)`` with the selection ``rule``
-    (:func:`rule_values`), jitted once per shape for every geometry (the geometry is an
-    argument, not a constant)."""
+    (:func:`rule_values`; ``"table"`` with ``table``, also accepted as a keyword of the call),
+    jitted once per shape for every geometry (the geometry is an argument, not a constant)."""
+    if table is not None:
+        return functools.partial(_hard_values, rule, geometry, table=table)
     return functools.partial(_hard_values, rule, geometry)
 
 
 @functools.partial(jax.jit, static_argnames=("workspace", "steps", "size", "rule"))
-def _ascend(geometry, noms, x, workspace, steps, size, rule="nearest"):
+def _ascend(geometry, noms, x, workspace, steps, size, rule="nearest", table=None):
     def total(u):
-        return jnp.sum(rule_values(rule, geometry, noms, nominals_from_params(u, workspace, geometry)))
+        return jnp.sum(rule_values(rule, geometry, noms, nominals_from_params(u, workspace, geometry), table))
 
     def body(k, u):
         h = size * (1.0 - k.astype(u.dtype) / steps)
@@ -536,13 +685,16 @@ def _ascend(geometry, noms, x, workspace, steps, size, rule="nearest"):
     return nominals_from_params(jax.lax.fori_loop(0, steps, body, u0), workspace, geometry)
 
 
-def ascent_fn(geometry, workspace, steps: int = 24, size: float = 0.05, rule: str = "nearest") -> Callable:
+def ascent_fn(geometry, workspace, steps: int = 24, size: float = 0.05, rule: str = "nearest",
+              table: CellTable | None = None) -> Callable:
     """``(nominals, x (s, n)) -> x' (s, n)``: each pose moved uphill in ``σ(E)`` (under the
-    selection ``rule``, re-assigned every step) by projected sign-gradient steps in
-    normalised workspace coordinates (``size`` shrinking linearly to 0), kept inside the box.
-    It turns sampled bad poses into near-local maxima, so the worst case is not missed
-    between samples. Jitted once per shape and settings."""
-    return functools.partial(_ascend, geometry, workspace=workspace, steps=steps, size=size, rule=rule)
+    selection ``rule``, re-assigned every step; for ``"table"`` the nominal of the cell the
+    pose is in, by ``table``) by projected sign-gradient steps in normalised workspace
+    coordinates (``size`` shrinking linearly to 0), kept inside the box. It turns sampled bad
+    poses into near-local maxima, so the worst case is not missed between samples. Jitted
+    once per shape and settings."""
+    kw = {} if table is None else {"table": table}
+    return functools.partial(_ascend, geometry, workspace=workspace, steps=steps, size=size, rule=rule, **kw)
 
 
 def selection_score(hard, ascend, nominals, selection, probes: int, values=None) -> float:
@@ -566,36 +718,53 @@ def run_placement(
 
     The steps are split into ``samples.rounds`` rounds. Each round trains on the base set
     plus a buffer of hard poses; at its end the buffer is refilled with the worst (hard
-    nearest-nominal ``σ(E)``) poses of a fresh pool and of itself (an exchange method for the
-    semi-infinite min-max), and the iterate is scored on the selection set. ``step`` reuses a
-    function from :func:`make_step` (same settings and ``M``: it compiles once for every start);
-    ``progress`` is an optional tqdm-like bar.
+    ``σ(E)`` under the selection rule) poses of a fresh pool and of itself (an exchange method
+    for the semi-infinite min-max), and the iterate is scored on the selection set. ``step``
+    reuses a function from :func:`make_step` (same settings and ``M``: it compiles once for
+    every start); ``progress`` is an optional tqdm-like bar.
+
+    For the table rule the table is fitted to the start on the base set and the first pool
+    (:func:`fit_table`); at the end of every ``settings.reassign_every``-th round its cells are
+    re-assigned (:func:`reassign_table`) on the base set, the buffer and the next pool (the
+    training poses; never the selection set), before the iterate is scored and the buffer
+    mined under it.
     """
     dtype = start_nominals.dtype
     workspace = check_workspace(workspace, geometry)
     optimizer = optax.adam(settings.learning_rate)
     step = make_step(settings, geometry, workspace, optimizer) if step is None else step
-    hard = step.hard_values
     base = samples.base_set(key, workspace, geometry).astype(dtype)
     selection = samples.selection_set(key, workspace, geometry).astype(dtype)
     u = params_from_nominals(start_nominals, workspace, geometry)
     opt_state = optimizer.init(u)
+    pool = lambda r: samples.pool(key, workspace, geometry, r).astype(dtype)  # noqa: E731
 
-    ascend = step.ascend
+    table = None
+    if settings.rule == "table":
+        shape = training_table_shape(settings, geometry)
+        table = fit_table(geometry, workspace, shape, start_nominals, jnp.concatenate([base, pool(0)]))
 
-    def mine(u, buffer, r):
+    def rule(table):
+        kw = {} if table is None else {"table": table}
+        return functools.partial(step.hard_values, **kw), functools.partial(step.ascend, **kw)
+
+    def mine(u, buffer, fresh, table):
+        hard, ascend = rule(table)
         noms = nominals_from_params(u, workspace, geometry)
-        cand = jnp.concatenate([buffer, samples.pool(key, workspace, geometry, r).astype(dtype)])
+        cand = jnp.concatenate([buffer, fresh])
         worst = cand[jax.lax.top_k(hard(noms, cand), samples.n_hard)[1]]
         return ascend(noms, worst)
 
-    def score(u):
+    def score(u, table):
+        hard, ascend = rule(table)
         return selection_score(hard, ascend, nominals_from_params(u, workspace, geometry), selection, settings.probes)
 
-    buffer = mine(u, jnp.zeros((0, geometry.n), dtype), 0)
+    buffer = mine(u, jnp.zeros((0, geometry.n), dtype), pool(0), table)
     temps, taus = _schedules(settings)
     hist = {"loss": [], "worst": [], "temperature": [], "tau": [], "round_selection_worst": []}
-    best_u, best = u, score(u)
+    if table is not None:
+        hist["reassigned_cells"] = []
+    best_u, best_table, best = u, table, score(u, table)
     hist["round_selection_worst"].append(best)
     bounds = np.linspace(0, settings.steps, samples.rounds + 1).round().astype(int)
     skey = jax.random.fold_in(key, 1 << 20)  # step randomness, apart from the sample indices
@@ -603,7 +772,7 @@ def run_placement(
         x_train = jnp.concatenate([base, buffer])
         for i in range(bounds[r], bounds[r + 1]):
             t, tau = jnp.asarray(temps[i], dtype), jnp.asarray(taus[i], dtype)
-            u, opt_state, loss, worst = step(u, opt_state, x_train, jax.random.fold_in(skey, i), t, tau)
+            u, opt_state, loss, worst = step(u, opt_state, x_train, jax.random.fold_in(skey, i), t, tau, table)
             hist["loss"].append(float(loss))
             hist["worst"].append(float(worst))
             hist["temperature"].append(float(temps[i]))
@@ -611,10 +780,16 @@ def run_placement(
             if progress is not None:
                 progress.set_postfix(objective=f"{float(loss):.4f}", best=f"{best:.4f}")
                 progress.update(1)
-        w = score(u)
+        fresh = pool(r + 1) if r + 1 < samples.rounds else None
+        if table is not None and (r + 1) % settings.reassign_every == 0:
+            seen = jnp.concatenate([x_train] if fresh is None else [x_train, fresh])
+            new = reassign_table(geometry, nominals_from_params(u, workspace, geometry), seen, table)
+            hist["reassigned_cells"].append(int(np.sum(np.asarray(new.assignment) != np.asarray(table.assignment))))
+            table = new
+        w = score(u, table)
         hist["round_selection_worst"].append(w)
         if w < best:
-            best, best_u = w, u
-        if r + 1 < samples.rounds:
-            buffer = mine(u, buffer, r + 1)
-    return PlacementRun(nominals_from_params(best_u, workspace, geometry), best, hist)
+            best, best_u, best_table = w, u, table
+        if fresh is not None:
+            buffer = mine(u, buffer, fresh, table)
+    return PlacementRun(nominals_from_params(best_u, workspace, geometry), best, hist, best_table)
