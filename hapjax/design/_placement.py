@@ -725,9 +725,9 @@ def run_placement(
 
     For the table rule the table is fitted to the start on the base set and the first pool
     (:func:`fit_table`); at the end of every ``settings.reassign_every``-th round its cells are
-    re-assigned (:func:`reassign_table`) on the base set, the buffer and the next pool (the
-    training poses; never the selection set), before the iterate is scored and the buffer
-    mined under it.
+    re-assigned (:func:`reassign_table`) on the base set, the buffer and every pool drawn so
+    far, the next one included (the training poses, never the selection set: more poses per
+    cell, a steadier assignment), before the iterate is scored and the buffer mined under it.
     """
     dtype = start_nominals.dtype
     workspace = check_workspace(workspace, geometry)
@@ -737,12 +737,12 @@ def run_placement(
     selection = samples.selection_set(key, workspace, geometry).astype(dtype)
     u = params_from_nominals(start_nominals, workspace, geometry)
     opt_state = optimizer.init(u)
-    pool = lambda r: samples.pool(key, workspace, geometry, r).astype(dtype)  # noqa: E731
+    pools = [samples.pool(key, workspace, geometry, 0).astype(dtype)]  # the pools drawn so far
 
     table = None
     if settings.rule == "table":
         shape = training_table_shape(settings, geometry)
-        table = fit_table(geometry, workspace, shape, start_nominals, jnp.concatenate([base, pool(0)]))
+        table = fit_table(geometry, workspace, shape, start_nominals, jnp.concatenate([base, pools[0]]))
 
     def rule(table):
         kw = {} if table is None else {"table": table}
@@ -759,7 +759,7 @@ def run_placement(
         hard, ascend = rule(table)
         return selection_score(hard, ascend, nominals_from_params(u, workspace, geometry), selection, settings.probes)
 
-    buffer = mine(u, jnp.zeros((0, geometry.n), dtype), pool(0), table)
+    buffer = mine(u, jnp.zeros((0, geometry.n), dtype), pools[0], table)
     temps, taus = _schedules(settings)
     hist = {"loss": [], "worst": [], "temperature": [], "tau": [], "round_selection_worst": []}
     if table is not None:
@@ -780,9 +780,11 @@ def run_placement(
             if progress is not None:
                 progress.set_postfix(objective=f"{float(loss):.4f}", best=f"{best:.4f}")
                 progress.update(1)
-        fresh = pool(r + 1) if r + 1 < samples.rounds else None
+        fresh = samples.pool(key, workspace, geometry, r + 1).astype(dtype) if r + 1 < samples.rounds else None
+        if table is not None and fresh is not None:
+            pools.append(fresh)
         if table is not None and (r + 1) % settings.reassign_every == 0:
-            seen = jnp.concatenate([x_train] if fresh is None else [x_train, fresh])
+            seen = jnp.concatenate([base, buffer, *pools])
             new = reassign_table(geometry, nominals_from_params(u, workspace, geometry), seen, table)
             hist["reassigned_cells"].append(int(np.sum(np.asarray(new.assignment) != np.asarray(table.assignment))))
             table = new
