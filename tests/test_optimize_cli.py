@@ -158,7 +158,10 @@ def test_table_options_are_checked(files, tmp_path, capsys):
     assert _plan(["nominals", "--table-shape", "3"])["table_shape"] == (3,) * 5
     assert _plan(["nominals", "--geometry", files["delta"]])["table_shape"] == (8, 8, 8)
     assert _plan(["nominals", "--selection", "nearest", "--assignment", "soft"])["settings"].assignment == "soft"
-    assert _plan(["nominals"])["settings"].assignment == "best"
+    table = _plan(["nominals", "--table-shape", "2,1,2,3,2"])["settings"]
+    assert table.assignment == "table" and table.table_shape == (2, 1, 2, 3, 2)
+    assert _plan(["nominals", "--table-training", "best"])["settings"].assignment == "best"
+    assert _plan(["nominals", "--selection", "nearest"])["settings"].table_shape is None
 
 
 def test_table_selection_writes_a_certified_table_that_map_reads(tmp_path, capsys):

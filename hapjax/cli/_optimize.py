@@ -110,7 +110,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     n.add_argument("--assignment", choices=("robust", "soft", "hard"), default=None,
                    help=f"training-time assignment of --selection nearest, annealed to the nearest-nominal rule: "
                         f"robust (worst of the nearest nominals, penalised by their extra distance; the default), "
-                        f"soft (softmin average) or hard. --selection table trains each pose on its best nominal")
+                        f"soft (softmin average) or hard (--selection table: see --table-training)")
+    n.add_argument("--table-training", choices=("table", "best"), default="table",
+                   help="training rule of --selection table: table (each pose with the nominal of its cell of the "
+                        "--table-shape table, each cell re-assigned every round to its nominal of smallest sampled "
+                        "worst sigma(E); the default, lower held-out worst sigma(E) on the default stylus at M = 8) "
+                        "or best (each pose with the best of its nearest nominals, the limit of a fine table)")
     n.add_argument("--n-base", type=count, default=ts("n_base"), help="uniform training samples always in the batch")
     n.add_argument("--n-selection", type=count, default=ts("n_selection"),
                    help="samples that pick the result among the runs' iterates and the baselines")
@@ -249,8 +254,8 @@ def _plan(args) -> dict:
         check_range("--rounds", args.rounds, 1, 1000)
         check_range("--certify-budget", args.certify_budget, 1, 1 << 26)
         if args.selection == "table" and args.assignment is not None:
-            raise ValueError("--assignment sets the training of --selection nearest; --selection table trains each "
-                             "pose on its best nominal")
+            raise ValueError("--assignment sets the training of --selection nearest; --table-training sets that of "
+                             "--selection table")
         if args.certify_target is not None and not 0 < args.certify_target < 1:
             raise ValueError(f"--certify-target must lie in (0, 1), got {args.certify_target:g}")
         plan["table_shape"] = (tb.default_shape(geometry) if args.table_shape is None
@@ -262,8 +267,9 @@ def _plan(args) -> dict:
                     16 * MAX_SAMPLES, " (use fewer or smaller sample sets)")
         plan["settings"] = pl.PlacementSettings(objective=args.objective, smooth=smooth, steps=args.steps,
                                                 batch=args.batch, probes=args.probes,
-                                                assignment="best" if args.selection == "table"
+                                                assignment=args.table_training if args.selection == "table"
                                                 else args.assignment or ps_default("assignment"),
+                                                table_shape=plan["table_shape"] if args.selection == "table" else None,
                                                 learning_rate=args.learning_rate)
     else:
         for name in ("n_train", "n_dense"):
@@ -356,9 +362,10 @@ def _run_nominals(args, folder, jax, plan) -> int:
 
     chosen_nominals, table_scores = placement.nominals, None
     if table_rule:
-        # Placement trains on each pose's best nominal, the limit of a fine table; the file holds a
-        # table of `shape`. So the result is the candidate (the optimised set or a baseline) whose own
-        # table scores lowest on samples the tables were not assigned on (two mined pools).
+        # Placement trains on a table fitted to training poses (or, with --table-training best, on each
+        # pose's best nominal); the file holds a table of `shape` assigned on the selection set. So the
+        # result is the candidate (the optimised set or a baseline) whose own table scores lowest on
+        # samples the tables were not assigned on (two mined pools).
         score_set = jax.numpy.concatenate([samples.pool(key, workspace, geometry, r) for r in range(min(2, samples.rounds))])
         cands = {"optimised": placement.nominals, **placement.baselines}
         table_scores = {}
@@ -369,8 +376,7 @@ def _run_nominals(args, folder, jax, plan) -> int:
         print(f"with its table, the lowest worst sigma(E) on {score_set.shape[0]} further training samples: {pick} "
               f"({table_scores[pick]:.4f}; optimised {table_scores['optimised']:.4f})")
         if pick != "optimised":
-            print(f"  the result is {pick}: on a {'x'.join(map(str, shape))} table it beats the set optimised for "
-                  "the best-nominal rule (a finer --table-shape serves an optimised set better)")
+            print(f"  the result is {pick}: on a {'x'.join(map(str, shape))} table it beats the optimised set")
     results = {"optimised": evaluate("optimised", placement.nominals)}
     print(f"  optimised ({args.count}): {_fmt(results['optimised'])}")
     results["centre (M=1)"] = de.evaluate_nominals(geometry, pl.centre_nominals(workspace, geometry), held, ekey)
