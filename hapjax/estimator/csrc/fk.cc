@@ -1,0 +1,381 @@
+// The fixed-Jacobian estimator (docs/theory.md#estimator) as XLA FFI handlers for the CPU:
+//
+//   x_{k+1} = x_k + alpha * Jinv * (q_m - q(x_k)),   k = 0 .. iters-1,
+//
+// for the three mechanisms of hapjax, float32 and float64. Each handler takes
+//   params   the mechanism's constants (below), flat, the run's dtype;
+//   jinv     (m, m) J0^-1, row-major;
+//   alpha    () the step size;
+//   lm, x0   (n, m) measured actuator coordinates and initial estimates (AoS);
+// and writes
+//   x        (n, m) x_N;
+//   res0     (n,) max_i |q_m - q(x_0)|_i;
+//   resn     (n,) max_i |q_m - q(x_N)|_i (NaN wherever a residual is NaN);
+//   flags    (n,) uint8: bit 0 every input of the sample finite, bit 1 x_N finite.
+// The status table is applied in JAX (hapjax.estimator._solvers).
+//
+// The inverse kinematics is the arithmetic of the mechanism's `lengths_soa`:
+//   stylus         q = (|p - q|, |p - c_2|, |p - c_3|, |q - c_4|, |q - c_5|, |q - c_6|),
+//                  params c_2..c_6 (5 x 3 mm);
+//   gough_stewart  q_i = |t + R(w) a_i - b_i|, R(w) a = a + A (w x a) + B (w (w . a) - s a),
+//                  s = |w|^2, A, B eight-term series below s = 0.25, closed forms above;
+//                  params b_1..b_6 then a_1..a_6 (2 x 6 x 3 mm);
+//   delta          the closed-form elbow-out motor angles (hapjax/mechanisms/_delta.py),
+//                  params R_b, R_e, l_a, l_f (mm).
+//
+// Layout: the batch runs in blocks of BLOCK samples over the threads (OpenMP, dynamic
+// schedule); a block is transposed to per-coordinate arrays and every iterate is one
+// vectorised pass over it, which stays in L1. The last block is padded by repeating the
+// batch's last sample, so every sample runs through the same vector code whatever the
+// batch size: a sample's result does not depend on the batch it is solved in.
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+
+#include "xla/ffi/api/ffi.h"
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+namespace ffi = xla::ffi;
+
+// libmvec's vector variants of atan2 (_ZGV?N?vv_atan2[f], glibc 2.35 on x86-64), declared as
+// <bits/math-vector.h> declares them under -ffast-math only, so that the delta's pass
+// vectorises; elsewhere the delta's pass calls libm's scalar atan2 (HAPJAX_SCALAR_ATAN2 forces it).
+#if defined(__x86_64__) && defined(__GLIBC__) && defined(__GLIBC_PREREQ)
+#if __GLIBC_PREREQ(2, 35) && !defined(HAPJAX_SCALAR_ATAN2)
+extern "C" {
+__attribute__((__simd__("notinbranch"))) float atan2f(float, float) noexcept;
+__attribute__((__simd__("notinbranch"))) double atan2(double, double) noexcept;
+}
+#define HAPJAX_VECTOR_ATAN2 1
+#endif
+#endif
+#ifndef HAPJAX_VECTOR_ATAN2
+#define HAPJAX_VECTOR_ATAN2 0
+#endif
+
+namespace {
+
+inline float vatan2(float y, float x) { return ::atan2f(y, x); }
+inline double vatan2(double y, double x) { return ::atan2(y, x); }
+
+constexpr int BLOCK = 256;
+
+#ifndef HAPJAX_NATIVE_FLAGS
+#define HAPJAX_NATIVE_FLAGS "unknown"
+#endif
+
+template <typename T>
+inline T nan_max(T a, T b) {  // max propagating NaN, as jnp.max
+    return (b > a || b != b) ? b : a;
+}
+
+// --- mechanisms: `constants` reads params; `residual` writes r = q_m - q(v) -------------------
+
+struct Stylus {
+    static constexpr int M = 6;
+    static constexpr int P = 15;
+    template <typename T>
+    struct Consts {
+        T c[15];
+    };
+    template <typename T>
+    static void constants(const T* p, Consts<T>& k) {
+        for (int i = 0; i < 15; i++) k.c[i] = p[i];
+    }
+    template <typename T>
+    static inline void residual(const Consts<T>& k, const T* L, const T* v, T* r) {
+        const T* c = k.c;
+#define SQ(a) ((a) * (a))
+        r[0] = L[0] - std::sqrt(SQ(v[0] - v[3]) + SQ(v[1] - v[4]) + SQ(v[2] - v[5]));
+        r[1] = L[1] - std::sqrt(SQ(v[0] - c[0]) + SQ(v[1] - c[1]) + SQ(v[2] - c[2]));
+        r[2] = L[2] - std::sqrt(SQ(v[0] - c[3]) + SQ(v[1] - c[4]) + SQ(v[2] - c[5]));
+        r[3] = L[3] - std::sqrt(SQ(v[3] - c[6]) + SQ(v[4] - c[7]) + SQ(v[5] - c[8]));
+        r[4] = L[4] - std::sqrt(SQ(v[3] - c[9]) + SQ(v[4] - c[10]) + SQ(v[5] - c[11]));
+        r[5] = L[5] - std::sqrt(SQ(v[3] - c[12]) + SQ(v[4] - c[13]) + SQ(v[5] - c[14]));
+#undef SQ
+    }
+    // Every sample takes the vector path.
+    template <typename T>
+    static inline bool exceptional(const T*) { return false; }
+    template <typename T>
+    static inline void residual_exact(const Consts<T>& k, const T* L, const T* v, T* r) { residual(k, L, v, r); }
+};
+
+struct GoughStewart {
+    static constexpr int M = 6;
+    static constexpr int P = 36;
+    static constexpr int NTERMS = 8;
+    template <typename T>
+    struct Consts {
+        T b[18], a[18], ca[NTERMS], cb[NTERMS];
+    };
+    template <typename T>
+    static void constants(const T* p, Consts<T>& k) {
+        for (int i = 0; i < 18; i++) k.b[i] = p[i], k.a[i] = p[18 + i];
+        // sum_k (-s)^k / (2k + m)!, coefficients in double rounded to T (as hapjax's _series).
+        for (int m = 1; m <= 2; m++)
+            for (int j = 0; j < NTERMS; j++) {
+                double f = 1.0;
+                for (int i = 2; i <= 2 * j + m; i++) f *= i;
+                (m == 1 ? k.ca : k.cb)[j] = static_cast<T>((j % 2 ? -1.0 : 1.0) / f);
+            }
+    }
+    template <typename T>
+    static inline T horner(const T* c, T s) {
+        T acc = c[NTERMS - 1];
+        #pragma GCC unroll 8
+        for (int j = NTERMS - 2; j >= 0; j--) acc = acc * s + c[j];
+        return acc;
+    }
+    template <typename T>
+    static inline void legs(const Consts<T>& k, const T* L, const T* v, T A, T B, T s, T* r) {
+        #pragma GCC unroll 8
+        for (int i = 0; i < 6; i++) {
+            const T a0 = k.a[3 * i], a1 = k.a[3 * i + 1], a2 = k.a[3 * i + 2];
+            const T c0 = v[4] * a2 - v[5] * a1, c1 = v[5] * a0 - v[3] * a2, c2 = v[3] * a1 - v[4] * a0;
+            const T wa = v[3] * a0 + v[4] * a1 + v[5] * a2;
+            const T p0 = a0 + A * c0 + B * (v[3] * wa - s * a0);
+            const T p1 = a1 + A * c1 + B * (v[4] * wa - s * a1);
+            const T p2 = a2 + A * c2 + B * (v[5] * wa - s * a2);
+            const T d0 = (v[0] + p0) - k.b[3 * i];
+            const T d1 = (v[1] + p1) - k.b[3 * i + 1];
+            const T d2 = (v[2] + p2) - k.b[3 * i + 2];
+            const T ss = d0 * d0 + d1 * d1 + d2 * d2;
+            r[i] = L[i] - (ss > 0 ? std::sqrt(ss) : T(0) * ss);  // hapjax's safe square root
+        }
+    }
+    template <typename T>
+    static inline T angle2(const T* v) { return v[3] * v[3] + v[4] * v[4] + v[5] * v[5]; }
+    // The vector path evaluates the series only; samples whose |w|^2 reaches the series'
+    // range (or is not finite) at any iterate are solved again by residual_exact.
+    template <typename T>
+    static inline void residual(const Consts<T>& k, const T* L, const T* v, T* r) {
+        const T s = angle2(v);
+        legs(k, L, v, horner(k.ca, s), horner(k.cb, s), s, r);
+    }
+    template <typename T>
+    static inline bool exceptional(const T* v) { return !(angle2(v) < T(0.25)); }
+    template <typename T>
+    static inline void residual_exact(const Consts<T>& k, const T* L, const T* v, T* r) {
+        const T s = angle2(v);
+        if (s < T(0.25)) return legs(k, L, v, horner(k.ca, s), horner(k.cb, s), s, r);
+        const T th = std::sqrt(s);
+        const T half = std::sin(T(0.5) * th) / th;
+        legs(k, L, v, std::sin(th) / th, T(2) * half * half, s, r);
+    }
+};
+
+struct Delta {
+    static constexpr int M = 3;
+    static constexpr int P = 4;
+    template <typename T>
+    struct Consts {
+        T k0, la2, cc0, lf2;
+    };
+    template <typename T>
+    static void constants(const T* p, Consts<T>& k) {
+        k.k0 = p[0] - p[1], k.la2 = T(2) * p[2], k.cc0 = p[2] * p[2], k.lf2 = p[3] * p[3];
+    }
+    template <typename T>
+    static inline T arm(const Consts<T>& k, T px, T py, T pz) {
+        const T u = px - k.k0, w = -pz;
+        const T A = k.la2 * u, B = k.la2 * w;
+        const T C = k.cc0 + u * u + py * py + w * w - k.lf2;
+        const T rho2 = A * A + B * B;
+        const T S = std::sqrt(rho2 - C * C);  // NaN out of reach
+        const T sg = B >= 0 ? T(1) : T(-1);
+        return vatan2(B * C - sg * A * S, A * C + sg * B * S);
+    }
+    template <typename T>
+    static inline void residual(const Consts<T>& k, const T* L, const T* v, T* r) {
+        const T c1 = T(-0.5), s1 = T(0.86602540378443864676), c2 = T(-0.5), s2 = T(-0.86602540378443864676);
+        r[0] = L[0] - arm(k, v[0], v[1], v[2]);
+        r[1] = L[1] - arm(k, c1 * v[0] + s1 * v[1], c1 * v[1] - s1 * v[0], v[2]);
+        r[2] = L[2] - arm(k, c2 * v[0] + s2 * v[1], c2 * v[1] - s2 * v[0], v[2]);
+    }
+    template <typename T>
+    static inline bool exceptional(const T*) { return false; }
+    template <typename T>
+    static inline void residual_exact(const Consts<T>& k, const T* L, const T* v, T* r) { residual(k, L, v, r); }
+};
+
+// --- the estimator ---------------------------------------------------------------------------
+
+template <typename Mech, typename T>
+struct Run {
+    static constexpr int M = Mech::M;
+    typename Mech::template Consts<T> k;
+    T J[M * M];
+    T alpha;
+    int64_t iters;
+
+    // One sample from its initial estimate with the exact residual per iterate.
+    void solve_one(const T* L, T* v, T* res0, T* resn) const {
+        T r[M];
+        for (int64_t it = 0;; it++) {
+            Mech::residual_exact(k, L, v, r);
+            T a = std::fabs(r[0]);
+            #pragma GCC unroll 8
+            for (int i = 1; i < M; i++) a = nan_max(a, std::fabs(r[i]));
+            if (it == 0) *res0 = a;
+            if (it == iters) {
+                *resn = a;
+                return;
+            }
+            T d[M];
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) {
+                T acc = J[M * i] * r[0];
+                #pragma GCC unroll 8
+                for (int j = 1; j < M; j++) acc += J[M * i + j] * r[j];
+                d[i] = acc;
+            }
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) v[i] += alpha * d[i];
+        }
+    }
+
+    // One iterate over a block: the residual at tv (its max into t0 on the first pass, into
+    // tn on the last), then the step, except on the last pass.
+    template <bool FIRST, bool LAST>
+    void pass(T (&tl)[M][BLOCK], T (&tv)[M][BLOCK], T* __restrict t0, T* __restrict tn,
+              uint8_t* __restrict tb) const {
+#pragma GCC ivdep
+        for (int s = 0; s < BLOCK; s++) {
+            T L[M], v[M], r[M];
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) L[i] = tl[i][s], v[i] = tv[i][s];
+            tb[s] |= Mech::exceptional(v);
+            Mech::residual(k, L, v, r);
+            T a = std::fabs(r[0]);
+            #pragma GCC unroll 8
+            for (int i = 1; i < M; i++) a = nan_max(a, std::fabs(r[i]));
+            if (FIRST) t0[s] = a;
+            if (LAST) {
+                tn[s] = a;
+            } else {
+                #pragma GCC unroll 8
+                for (int i = 0; i < M; i++) {
+                    T acc = J[M * i] * r[0];
+                    #pragma GCC unroll 8
+                    for (int j = 1; j < M; j++) acc += J[M * i + j] * r[j];
+                    tv[i][s] = v[i] + alpha * acc;
+                }
+            }
+        }
+    }
+
+    void block(int64_t n, int64_t start, const T* lm, const T* x0, T* x, T* res0, T* resn, uint8_t* flags) const {
+        alignas(64) T tl[M][BLOCK];
+        alignas(64) T tv[M][BLOCK];
+        alignas(64) T t0[BLOCK];
+        alignas(64) T tn[BLOCK];
+        alignas(64) uint8_t tb[BLOCK];
+        const int count = n - start < BLOCK ? static_cast<int>(n - start) : BLOCK;
+        for (int s = 0; s < BLOCK; s++) {
+            const int64_t src = start + (s < count ? s : count - 1);  // pad with the last sample
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) tl[i][s] = lm[M * src + i], tv[i][s] = x0[M * src + i];
+            tb[s] = 0;
+        }
+        if (iters == 0) {
+            pass<true, true>(tl, tv, t0, tn, tb);
+        } else {
+            pass<true, false>(tl, tv, t0, tn, tb);
+            for (int64_t it = 1; it < iters; it++) pass<false, false>(tl, tv, t0, tn, tb);
+            pass<false, true>(tl, tv, t0, tn, tb);
+        }
+        for (int s = 0; s < count; s++) {
+            const int64_t dst = start + s;
+            T v[M];
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) v[i] = tv[i][s];
+            T r0 = t0[s], rn = tn[s];
+            if (tb[s]) {
+                #pragma GCC unroll 8
+                for (int i = 0; i < M; i++) v[i] = x0[M * dst + i];
+                solve_one(&lm[M * dst], v, &r0, &rn);
+            }
+            bool fin_in = true, fin_out = true;
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) {
+                fin_in = fin_in && std::isfinite(lm[M * dst + i]) && std::isfinite(x0[M * dst + i]);
+                fin_out = fin_out && std::isfinite(v[i]);
+                x[M * dst + i] = v[i];
+            }
+            res0[dst] = r0;
+            resn[dst] = rn;
+            flags[dst] = static_cast<uint8_t>(fin_in | (fin_out << 1));
+        }
+    }
+
+    void all(int64_t n, const T* lm, const T* x0, T* x, T* res0, T* resn, uint8_t* flags) const {
+        const int64_t nblocks = (n + BLOCK - 1) / BLOCK;
+#pragma omp parallel for schedule(dynamic, 16) if (nblocks > 16)
+        for (int64_t b = 0; b < nblocks; b++) block(n, b * BLOCK, lm, x0, x, res0, resn, flags);
+    }
+};
+
+template <typename Mech, ffi::DataType DT>
+ffi::Error solve(ffi::Buffer<DT> params, ffi::Buffer<DT> jinv, ffi::Buffer<DT> alpha, ffi::Buffer<DT> lm,
+                 ffi::Buffer<DT> x0, ffi::ResultBuffer<DT> x, ffi::ResultBuffer<DT> res0,
+                 ffi::ResultBuffer<DT> resn, ffi::ResultBuffer<ffi::U8> flags, int64_t iters) {
+    using T = ffi::NativeType<DT>;
+    constexpr int M = Mech::M;
+    if (params.element_count() != Mech::P) return ffi::Error::InvalidArgument("wrong number of mechanism constants");
+    if (jinv.element_count() != M * M) return ffi::Error::InvalidArgument("jinv must be (m, m)");
+    const auto dims = lm.dimensions();
+    if (dims.size() != 2 || dims[1] != M || x0.element_count() != lm.element_count())
+        return ffi::Error::InvalidArgument("lm and x0 must be (n, m)");
+    if (iters < 0) return ffi::Error::InvalidArgument("iters must be >= 0");
+    const int64_t n = dims[0];
+    Run<Mech, T> run;
+    Mech::constants(params.typed_data(), run.k);
+    std::memcpy(run.J, jinv.typed_data(), sizeof(run.J));
+    run.alpha = alpha.typed_data()[0];
+    run.iters = iters;
+    if (n > 0)
+        run.all(n, lm.typed_data(), x0.typed_data(), x->typed_data(), res0->typed_data(), resn->typed_data(),
+                flags->typed_data());
+    return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define HAPJAX_HANDLER(name, Mech, DT)                                                     \
+    XLA_FFI_DEFINE_HANDLER_SYMBOL(name, (solve<Mech, DT>),                                 \
+                                  ffi::Ffi::Bind()                                         \
+                                      .Arg<ffi::Buffer<DT>>()   /* params */               \
+                                      .Arg<ffi::Buffer<DT>>()   /* jinv */                 \
+                                      .Arg<ffi::Buffer<DT>>()   /* alpha */                \
+                                      .Arg<ffi::Buffer<DT>>()   /* lm */                   \
+                                      .Arg<ffi::Buffer<DT>>()   /* x0 */                   \
+                                      .Ret<ffi::Buffer<DT>>()   /* x */                    \
+                                      .Ret<ffi::Buffer<DT>>()   /* res0 */                 \
+                                      .Ret<ffi::Buffer<DT>>()   /* resn */                 \
+                                      .Ret<ffi::Buffer<ffi::U8>>() /* flags */             \
+                                      .Attr<int64_t>("iters"));
+
+HAPJAX_HANDLER(hapjax_fk_stylus_f32, Stylus, ffi::F32)
+HAPJAX_HANDLER(hapjax_fk_stylus_f64, Stylus, ffi::F64)
+HAPJAX_HANDLER(hapjax_fk_gough_stewart_f32, GoughStewart, ffi::F32)
+HAPJAX_HANDLER(hapjax_fk_gough_stewart_f64, GoughStewart, ffi::F64)
+HAPJAX_HANDLER(hapjax_fk_delta_f32, Delta, ffi::F32)
+HAPJAX_HANDLER(hapjax_fk_delta_f64, Delta, ffi::F64)
+
+// The compiler, its flags and the thread count, for the benchmarks' records.
+extern "C" const char* hapjax_native_info() {
+    return HAPJAX_VECTOR_ATAN2 ? "compiler: " __VERSION__ "; flags: " HAPJAX_NATIVE_FLAGS "; atan2: libmvec"
+                               : "compiler: " __VERSION__ "; flags: " HAPJAX_NATIVE_FLAGS "; atan2: libm";
+}
+
+extern "C" int hapjax_native_threads() {
+#ifdef _OPENMP
+    return omp_get_max_threads();
+#else
+    return 1;
+#endif
+}
