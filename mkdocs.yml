@@ -18,6 +18,7 @@ nav:
   - Convergence maps: maps.md
   - Design: design.md
   - Nominal tables: tables.md
+  - Performance: performance.md
   - API reference: api.md
 
 theme:

@@ -40,6 +40,8 @@ from .mechanisms._workspace import sample_ball as sample_ball
 from .mechanisms._workspace import sample_workspace as sample_workspace
 from .mechanisms._workspace import theorem_distance as theorem_distance
 from .mechanisms._workspace import workspace_coordinates as workspace_coordinates
+from .estimator._native import KERNEL_ENV as KERNEL_ENV
+from .estimator._native import kernel_info as kernel_info
 from .estimator._solvers import Solution as Solution
 from .estimator._solvers import fk_closed_form as fk_closed_form
 from .estimator._solvers import fk_fixed_jacobian as fk_fixed_jacobian

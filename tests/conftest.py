@@ -12,6 +12,11 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 SLOW = {
+    "test_native.py::test_derivatives_equal_the_jax_kernel[gough_stewart]": "default: the stylus case (one jvp rule)",
+    "test_native.py::test_derivatives_equal_the_jax_kernel[delta]": "default: the stylus case (one jvp rule)",
+    "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[stylus-float64]": "default: the float32 case",
+    "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[gough_stewart-float64]": "default: the float32 case",
+    "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[delta-float64]": "default: the float32 case",
     "test_protocol.py::test_maps_on_two_devices_match_one":
         "two subprocess maps per mechanism (default: test_maps device-count invariance)",
     "test_kernel.py::test_sharded_matches_unsharded_on_two_devices":

@@ -20,7 +20,7 @@ import numpy as np
 from .._checks import as_poses, batch_shape, float_dtype, is_concrete
 from ..mechanisms._base import check_mechanism
 from ..mechanisms._stylus import MAX_NOMINAL_CONDITION
-from . import _kernel
+from . import _kernel, _native
 from ._status import STATUS_DTYPE, Status
 
 #: Default length tolerance ``tol`` (mm) of the iterative solvers, by dtype.
@@ -140,8 +140,12 @@ def fk_fixed_jacobian(
         x̂_{k+1} = x̂_k + α J_0^{-1} (l_m - l(x̂_k)),   J_0 = J(x_0) at the nominal pose x_0.
 
     ``J_0^{-1}`` is formed once per call (once per sample for per-sample nominals) and
-    reused by every iteration. The iterations run in the structure-of-arrays kernel of
-    :mod:`hapjax.estimator._kernel`, in blocks, sharded over ``jax.devices()`` for large batches.
+    reused by every iteration. With a shared nominal and no history, on the CPU, the
+    iterations run in the native kernel where it was built at install time
+    (docs/performance.md; :func:`hapjax.kernel_info` says which path runs,
+    ``HAPJAX_KERNEL=jax`` forces the other); otherwise in the structure-of-arrays JAX kernel
+    of :mod:`hapjax.estimator._kernel`, in blocks. Both give the same status codes and
+    derivatives, and a sample's result does not depend on the batch it is solved in.
 
     Args:
         geometry: any mechanism (:func:`hapjax.default_geometry`, :func:`hapjax.load_geometry`);
@@ -169,17 +173,22 @@ def fk_fixed_jacobian(
     alpha = _check_alpha(alpha)
     geometry, lengths, x_init, nominal, shape, dtype = _prepare(geometry, lengths, x_init, nominal, need_nominal=True)
     tol = _default_tol(tol, dtype)
-    return _fixed_jacobian_jit(geometry, lengths, x_init, nominal, jnp.asarray(alpha, dtype), iters, tol, return_history, shape)
+    native = None if (return_history or nominal.ndim > 1) else _native.target(geometry, dtype)
+    return _fixed_jacobian_jit(geometry, lengths, x_init, nominal, jnp.asarray(alpha, dtype), iters, tol, return_history,
+                               shape, native)
 
 
-@functools.partial(jax.jit, static_argnums=(5, 6, 7, 8))
-def _fixed_jacobian_jit(geometry, lengths, x_init, nominal, alpha, iters, tol, return_history, shape):
+@functools.partial(jax.jit, static_argnums=(5, 6, 7, 8, 9))
+def _fixed_jacobian_jit(geometry, lengths, x_init, nominal, alpha, iters, tol, return_history, shape, native=None):
     n = int(np.prod(shape, dtype=np.int64))
     m = geometry.n
     lm = jnp.broadcast_to(lengths, shape + (m,)).reshape(n, m)
     x = jnp.broadcast_to(x_init, shape + (m,)).reshape(n, m)
     if nominal.ndim == 1 and not return_history:
-        x_n, (status, res) = _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol)
+        if native is not None:
+            x_n, status, res = _fixed_jacobian_native(native, iters, tol, geometry, lm, x, nominal, alpha)
+        else:
+            x_n, (status, res) = _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol)
         return Solution(x=x_n.reshape(shape + (m,)), status=status.reshape(shape), residual=res.reshape(shape))
     finite_input = _finite_rows(lm) & _finite_rows(x)
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
@@ -232,6 +241,58 @@ def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
         return _kernel.fixed_jacobian_aos(geometry.lengths_soa, lm_s, x_s, jinv, alpha, iters, epilogue)
 
     return _kernel.sharded(solve, lm, x)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _fixed_jacobian_native(name, iters, tol, geometry, lm, x, nominal, alpha):
+    """:func:`_fixed_jacobian_fast` on the native kernel ``name`` (:mod:`._native`):
+    ``(x_N (n, m), status (n,), residual (n,))``. The status table and the feasibility test
+    (evaluated only when a sample did not converge) run here in JAX; derivatives are those
+    of the JAX kernel (:func:`_native_jvp`)."""
+    jinv = jnp.linalg.inv(geometry.jacobian(nominal))
+    x_n, res0, res, finite_input, finite_it = _native.solve(name, geometry, lm, x, jinv, alpha, iters)
+    finite_input &= jnp.all(jnp.isfinite(nominal))
+    undecided = finite_input & ~(finite_it & (res <= tol))
+    ok = _feasible_where(geometry, lm, nominal, undecided)
+    return x_n, _iterative_status(finite_input, res0, res, finite_it, ok, tol), res
+
+
+def _feasible_where(geometry, lm, nominal, undecided, block: int = _kernel.AOS_BLOCK):
+    """``(n,)`` the feasibility of ``lm (n, m)``, evaluated only in the blocks of ``block``
+    samples that hold an ``undecided`` one (elsewhere ``True``, which the status table then
+    ignores). Blocks are windows of the input, the last one moved back to end at ``n``."""
+    n = lm.shape[0]
+
+    def feasible(lm_b):
+        if hasattr(geometry, "feasible_rows") and lm_b.shape[0] > _kernel.SMALL:
+            return geometry.feasible_rows(lm_b, nominal)
+        return _feasible(geometry, lm_b, nominal)
+
+    def one(lm_b, und_b):
+        return jax.lax.cond(jnp.any(und_b), feasible, lambda _: jnp.ones(lm_b.shape[:1], bool), lm_b)
+
+    if n <= block:
+        return one(lm, undecided)
+
+    def body(i, ok):
+        start = jnp.minimum(i * block, n - block)
+        window = one(jax.lax.dynamic_slice_in_dim(lm, start, block), jax.lax.dynamic_slice_in_dim(undecided, start, block))
+        return jax.lax.dynamic_update_slice_in_dim(ok, window, start, 0)
+
+    return jax.lax.fori_loop(0, -(-n // block), body, jnp.ones((n,), bool))
+
+
+@_fixed_jacobian_native.defjvp
+def _native_jvp(name, iters, tol, primals, tangents):
+    """Values from the native kernel, tangents from the JAX kernel's (the same estimator), so
+    that ``jax.grad``/``jax.jvp`` through the native path equal those of the JAX path."""
+
+    def jax_path(geometry, lm, x, nominal, alpha):
+        x_n, (status, res) = _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol)
+        return x_n, status, res
+
+    _, tangents_out = jax.jvp(jax_path, primals, tangents)
+    return _fixed_jacobian_native(name, iters, tol, *primals), tangents_out
 
 
 def _history(geometry, lm, x, jinv, alpha, iters):

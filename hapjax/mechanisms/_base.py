@@ -315,10 +315,27 @@ class Mechanism:
             return ok | deg
         return jnp.all(jnp.isfinite(q), axis=-1)
 
+    def native_kernel(self) -> str | None:
+        """The native estimator kernel that evaluates this mechanism's :meth:`lengths_soa`
+        (``"stylus"``, ``"gough_stewart"``, ``"delta"``), or ``None`` for the pure-JAX kernel.
+        A mechanism that returns a name also gives :meth:`native_params`; a subclass that
+        changes the inverse kinematics gets ``None`` (:func:`_native_kind`)."""
+        return None
+
+    def native_params(self, dtype) -> jax.Array:
+        """The flat constants the native kernel reads (see ``csrc/fk.cc``), ``dtype``."""
+        raise NotImplementedError
+
     def jacobian_lipschitz(self, x0, radius) -> float:
         """``H`` with ``‖J(x) - J(y)‖₂ ≤ H · distance(x, y)`` for ``x, y`` in the metric ball
         of ``radius`` about ``x0`` (per mm); used by the certified covering."""
         raise NotImplementedError
+
+
+def _native_kind(mechanism, owner: type, kind: str) -> str | None:
+    """``kind`` when ``mechanism`` evaluates ``owner``'s inverse kinematics (a subclass that
+    overrides ``lengths_soa`` gets the JAX kernel), else ``None``."""
+    return kind if type(mechanism).lengths_soa is owner.lengths_soa else None
 
 
 @jax.jit

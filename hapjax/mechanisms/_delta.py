@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _strict
-from ._base import Box, Mechanism, register
+from ._base import Box, Mechanism, _native_kind, register
 
 #: Motor azimuths ``φ_i`` of arms 1, 2, 3, degrees from +x towards +y.
 ARM_ANGLES_DEG = (0.0, 120.0, 240.0)
@@ -213,6 +213,13 @@ class Delta(Mechanism):
         """Motor angles of structure-of-arrays poses ``(3, B)``: a list of 3 rows ``(B,)``
         (the same arithmetic as :meth:`lengths`)."""
         return self._theta_rows(x[0], x[1], x[2])
+
+    def native_kernel(self) -> str | None:
+        return _native_kind(self, Delta, "delta")
+
+    def native_params(self, dtype) -> jax.Array:
+        """``(R_b, R_e, l_a, l_f)``, ``(4,)`` mm."""
+        return jnp.stack(self._dims(dtype))
 
     def jacobian(self, x: jax.Array) -> jax.Array:
         """Closed-form ``∂θ/∂x``, ``(..., 3) -> (..., 3, 3)`` rad/mm (row ``i`` is arm ``i``).

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._strict import check_keys, number_array
-from ._base import Box, Mechanism, register
+from ._base import Box, Mechanism, _native_kind, register
 
 #: Largest condition number of the nominal Jacobian that validation accepts.
 MAX_NOMINAL_CONDITION = 1e6
@@ -359,6 +359,14 @@ class GoughStewart(Mechanism):
         per-row (elementwise) formulas. The fast estimator kernel's only access."""
         q = self._soa_legs(x)[1]
         return [q[i] for i in range(6)]
+
+    def native_kernel(self) -> str | None:
+        return _native_kind(self, GoughStewart, "gough_stewart")
+
+    def native_params(self, dtype) -> jax.Array:
+        """``b_1 .. b_6`` then ``a_1 .. a_6`` flat, ``(36,)`` mm."""
+        return jnp.concatenate([jnp.asarray(self.base_points, dtype).reshape(-1),
+                                jnp.asarray(self.platform_points, dtype).reshape(-1)])
 
     def jacobian_soa(self, x) -> list[list]:
         """The closed-form :meth:`jacobian` of SoA poses ``(6, B)`` as a 6 x 6 nested list

@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import _soa
 from .._strict import check_keys, number_array
-from ._base import Mechanism, register, safe_norm
+from ._base import Mechanism, _native_kind, register, safe_norm
 
 # --- inverse kinematics (array and structure-of-arrays forms) ---------------------------
 
@@ -316,6 +316,13 @@ class Geometry(Mechanism):
         """Rod lengths of structure-of-arrays poses ``(6, n)``: a list of 6 rows ``(n,)``.
         The fast estimator kernel's only access to the mechanism."""
         return soa_lengths(self.base_points, x)
+
+    def native_kernel(self) -> str | None:
+        return _native_kind(self, Geometry, "stylus")
+
+    def native_params(self, dtype) -> jax.Array:
+        """``c_2 .. c_6`` flat, ``(15,)`` mm."""
+        return jnp.asarray(self.base_points, dtype).reshape(-1)
 
     def attachment_points(self, x: jax.Array) -> jax.Array:
         """``(..., 2, 3)``: the end points ``p`` and ``q``."""

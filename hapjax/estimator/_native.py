@@ -1,0 +1,123 @@
+"""The native CPU kernel of the fixed-Jacobian estimator (``csrc/fk.cc``, docs/performance.md).
+
+The kernel is a shared library built when the package is installed (``setup.py``) and
+called through XLA's foreign-function interface (``jax.ffi``): one handler per mechanism
+and dtype. :func:`target` decides, outside any trace, whether a call runs there; it does
+when the library loaded, the environment does not ask for the JAX kernel
+(``HAPJAX_KERNEL=jax``), the backend is the CPU and the mechanism offers the kernel
+(:meth:`native_params`). Everything else runs the pure-JAX kernel
+(:mod:`hapjax.estimator._kernel`), which is also the reference the tests hold it to.
+:func:`kernel_info` says which path runs and why.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import importlib.machinery
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+#: Environment variable choosing the kernel: ``auto`` (native where available), ``jax`` or
+#: ``native`` (like auto, but :func:`target` raises where the native kernel cannot run).
+KERNEL_ENV = "HAPJAX_KERNEL"
+_DTYPES = {np.dtype(np.float32): "f32", np.dtype(np.float64): "f64"}
+_MECHANISMS = ("stylus", "gough_stewart", "delta")
+
+
+def _library_path() -> str | None:
+    here = os.path.dirname(os.path.abspath(__file__))
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        path = os.path.join(here, "_fk_native" + suffix)
+        if os.path.exists(path):
+            return path
+    return None
+
+
+@functools.cache
+def _load() -> tuple[ctypes.CDLL | None, str]:
+    """``(library, reason)``: the loaded and registered library, or ``None`` and why not."""
+    path = _library_path()
+    if path is None:
+        return None, "the native kernel is not built (reinstall with a C++17 compiler and OpenMP)"
+    if not hasattr(jax, "ffi"):
+        return None, f"jax {jax.__version__} has no jax.ffi"
+    try:
+        lib = ctypes.CDLL(path)
+        for mech in _MECHANISMS:
+            for suffix in _DTYPES.values():
+                name = f"hapjax_fk_{mech}_{suffix}"
+                jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
+        lib.hapjax_native_info.restype = ctypes.c_char_p
+    except (OSError, AttributeError, RuntimeError, TypeError) as err:
+        return None, f"the native kernel at {path} did not load: {err}"
+    return lib, "loaded"
+
+
+def _mode() -> str:
+    mode = os.environ.get(KERNEL_ENV, "auto").strip().lower() or "auto"
+    if mode not in ("auto", "jax", "native"):
+        raise ValueError(f"{KERNEL_ENV} must be auto, jax or native, got {mode!r}")
+    return mode
+
+
+def _decide(geometry, dtype) -> tuple[str | None, str]:
+    """``(target or None, why)`` for ``geometry`` in ``dtype`` under the environment's mode."""
+    if _mode() == "jax":
+        return None, f"{KERNEL_ENV}=jax"
+    lib, reason = _load()
+    kind = getattr(geometry, "native_kernel", lambda: None)()
+    if lib is None:
+        return None, reason
+    if jax.default_backend() != "cpu":
+        return None, f"the default backend is {jax.default_backend()}; the native kernel is for the CPU"
+    if kind is None:
+        return None, f"{type(geometry).__name__} has no native kernel"
+    if np.dtype(dtype) not in _DTYPES:
+        return None, f"no native kernel for {np.dtype(dtype)}"
+    return f"hapjax_fk_{kind}_{_DTYPES[np.dtype(dtype)]}", "native kernel"
+
+
+def target(geometry, dtype) -> str | None:
+    """The FFI target that runs the fixed-Jacobian estimator for ``geometry`` in ``dtype``,
+    or ``None`` for the pure-JAX kernel. Raises ``ValueError`` under ``HAPJAX_KERNEL=native``
+    where the native kernel cannot run."""
+    name, why = _decide(geometry, dtype)
+    if name is None and _mode() == "native":
+        raise ValueError(f"{KERNEL_ENV}=native but {why}")
+    return name
+
+
+def kernel_info(geometry=None, dtype=np.float32) -> dict:
+    """Which kernel :func:`hapjax.fk_fixed_jacobian` runs for ``geometry`` (default the
+    stylus) in ``dtype``, with a shared nominal and no history: ``{"path": "native" | "jax",
+    "target", "reason", "library", "build", "threads", "environment"}``; ``build`` is the
+    compiler and flags the library was built with, ``threads`` its OpenMP thread count."""
+    if geometry is None:
+        from ..mechanisms._io import default_geometry
+
+        geometry = default_geometry()
+    name, why = _decide(geometry, dtype)
+    lib, _ = _load()
+    return {"path": "native" if name else "jax", "target": name, "reason": why, "library": _library_path(),
+            "build": lib.hapjax_native_info().decode() if lib is not None else None,
+            "threads": int(lib.hapjax_native_threads()) if lib is not None else None,
+            "environment": os.environ.get(KERNEL_ENV, "auto")}
+
+
+def solve(name: str, geometry, lm, x, jinv, alpha, iters: int):
+    """The native estimator on ``(n, m)`` arrays: ``(x_N (n, m), residual_0 (n,),
+    residual_N (n,), finite_input (n,), finite_N (n,))``, the arrays of
+    :func:`hapjax.estimator._kernel.fixed_jacobian_aos` (``finite_input``: every coordinate
+    of the sample's inputs finite)."""
+    n, m = lm.shape
+    dt = lm.dtype
+    out = (jax.ShapeDtypeStruct((n, m), dt), jax.ShapeDtypeStruct((n,), dt), jax.ShapeDtypeStruct((n,), dt),
+           jax.ShapeDtypeStruct((n,), jnp.uint8))
+    call = jax.ffi.ffi_call(name, out, vmap_method="sequential")
+    params = geometry.native_params(dt)
+    x_n, res0, resn, flags = call(params, jinv.astype(dt), jnp.asarray(alpha, dt), lm, x, iters=np.int64(iters))
+    return x_n, res0, resn, (flags & 1) == 1, (flags & 2) == 2

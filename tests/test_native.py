@@ -1,0 +1,238 @@
+"""The native CPU kernel of the fixed-Jacobian estimator against the pure-JAX kernel: the
+same values (bit for bit on the stylus and the Gough-Stewart platform here; the delta's
+atan2 is libm's, not XLA's), the same status codes, bit-identity across batches, the JAX
+kernel's derivatives, and a clean fallback. Skipped where the kernel is not built, unless
+``HAPJAX_REQUIRE_NATIVE=1`` (CI) makes that a failure."""
+
+import contextlib
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hapjax as hj
+from hapjax import Status
+from hapjax.estimator import _native
+
+NAMES = ("stylus", "gough_stewart", "delta")
+DTYPES = (jnp.float32, jnp.float64)
+
+if _native._load()[0] is None:
+    if os.environ.get("HAPJAX_REQUIRE_NATIVE") == "1":
+        raise RuntimeError(f"HAPJAX_REQUIRE_NATIVE=1 but {_native._load()[1]}")
+    pytest.skip(f"native kernel unavailable: {_native._load()[1]}", allow_module_level=True)
+
+
+@contextlib.contextmanager
+def kernel(mode):
+    old = os.environ.get(hj.KERNEL_ENV)
+    os.environ[hj.KERNEL_ENV] = mode
+    try:
+        yield
+    finally:
+        os.environ.pop(hj.KERNEL_ENV) if old is None else os.environ.__setitem__(hj.KERNEL_ENV, old)
+
+
+def _solve(mode, m, q, x_init, **kw):
+    with kernel(mode):
+        assert hj.kernel_info(m, q.dtype)["path"] == mode
+        return hj.fk_fixed_jacobian(m, q, x_init, **kw)
+
+
+def _problem(name, n, dtype, seed=0):
+    """``(mechanism, q, x_init, x_true)``: poses sampled in the default workspace, initial
+    estimates off by about 0.5 mm (and 0.005 rad on rotation coordinates)."""
+    m = hj.default_geometry(name)
+    x = hj.sample_poses(jax.random.key(seed), m, n)
+    scale = np.array([1.0 if u == "mm" else 0.01 for u in m.pose_units])
+    z = np.random.default_rng(seed).normal(size=(n, m.n)) * 0.5 * scale
+    x = jnp.asarray(x, dtype)
+    x_init = x + jnp.asarray(z, dtype)
+    return m, hj.inverse_kinematics(m.astype(dtype), x), x_init, x
+
+
+def _mixed(name, n, dtype):
+    """:func:`_problem` plus samples of every status: NaN and inf inputs, infeasible
+    actuator coordinates, a start far off, a NaN nominal's row left alone."""
+    m, q, x_init, x = _problem(name, n, dtype)
+    q, x_init = np.array(q), np.array(x_init)
+    q[3, 1] = np.nan
+    x_init[5, 0] = np.inf
+    q[7, 2] *= 5.0  # out of reach (the delta: an angle of 5 θ)
+    x_init[11, :3] += 300.0
+    return m, jnp.asarray(q), jnp.asarray(x_init), x
+
+
+def _q_ulps(m, q, dx):
+    """``|dx| (n, m)`` in units of the estimator's resolution: the spacing of the measured
+    actuator coordinates ``q`` propagated through ``|J0^-1|`` (what one ulp of ``q`` moves
+    each coordinate of ``x``); NaN against NaN counts 0."""
+    jinv = np.abs(np.linalg.inv(np.asarray(m.jacobian(m.nominal), np.float64)))
+    unit = np.spacing(np.abs(np.asarray(q))).astype(np.float64) @ jinv.T
+    return np.where(np.isnan(dx), 0.0, np.abs(dx) / unit)
+
+
+def test_kernel_info_names_the_path_and_build():
+    info = hj.kernel_info()
+    assert info["path"] == "native" and info["target"] == "hapjax_fk_stylus_f32"
+    assert "flags:" in info["build"] and info["threads"] >= 1
+    with kernel("jax"):
+        assert hj.kernel_info()["path"] == "jax" and "HAPJAX_KERNEL=jax" in hj.kernel_info()["reason"]
+    with kernel("fast"):
+        with pytest.raises(ValueError, match="HAPJAX_KERNEL must be"):
+            hj.kernel_info()
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("name", NAMES)
+def test_native_equals_the_jax_kernel(name, dtype):
+    """Within one unit of resolution (:func:`_q_ulps`) per coordinate for the stylus and the
+    Gough-Stewart platform, which share the JAX kernel's arithmetic (here bit for bit; the
+    batch spans several of the JAX kernel's blocks, whose program is the one large batches
+    run). The delta's atan2 is libm's (within 4 ulp), not XLA's: its estimates differ by up
+    to a few hundred units near the workspace's edge and are no farther from the true pose
+    than the JAX kernel's."""
+    m, q, x_init, x = _problem(name, 16384, dtype)
+    a = _solve("native", m, q, x_init, iters=8)
+    b = _solve("jax", m, q, x_init, iters=8)
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    assert np.mean(np.asarray(b.status) == Status.OK) > 0.5  # a test set that converges
+    diff = _q_ulps(m, q, np.asarray(a.x, np.float64) - np.asarray(b.x, np.float64))
+    if name != "delta":
+        assert diff.max() <= 1.0
+        np.testing.assert_allclose(np.asarray(a.residual), np.asarray(b.residual), rtol=0,
+                                   atol=float(np.spacing(np.max(np.abs(np.asarray(q))))))
+    else:
+        assert np.quantile(diff.max(axis=1), 0.999) <= 64
+        truth = np.asarray(x, np.float64)
+        err_a = _q_ulps(m, q, np.asarray(a.x, np.float64) - truth).max(axis=1)
+        err_b = _q_ulps(m, q, np.asarray(b.x, np.float64) - truth).max(axis=1)
+        ok = np.asarray(b.status) == Status.OK
+        assert err_a[ok].max() <= err_b[ok].max() + 64
+
+
+def test_gough_stewart_large_rotations_take_the_closed_forms():
+    """Rotations of 0.3-0.7 rad (|ω|² up to 0.49, beyond the series' range of 0.25): the
+    native kernel solves those samples again with the closed forms, whose sines are libm's;
+    the estimates stay within two units of the JAX kernel's, with the same statuses."""
+    m = hj.default_geometry("gough_stewart")
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(600, 3))
+    x = np.tile(np.asarray(m.nominal, np.float64), (600, 1))
+    x[:, 3:] = rng.uniform(0.3, 0.7, size=(600, 1)) * d / np.linalg.norm(d, axis=1, keepdims=True)
+    q = hj.inverse_kinematics(m, jnp.asarray(x))
+    x_init = jnp.asarray(x + rng.normal(size=x.shape) * np.array([0.5] * 3 + [0.005] * 3))
+    a = _solve("native", m, q, x_init, iters=8)
+    b = _solve("jax", m, q, x_init, iters=8)
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    assert _q_ulps(m, q, np.asarray(a.x) - np.asarray(b.x)).max() <= 2.0
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_status_codes_equal_the_jax_kernel(name):
+    m, q, x_init, _ = _mixed(name, 300, jnp.float64)
+    a = _solve("native", m, q, x_init, iters=8)
+    b = _solve("jax", m, q, x_init, iters=8)
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    assert {Status.NONFINITE_INPUT, Status.OK} <= set(np.asarray(a.status).tolist())
+    ok = np.asarray(a.status) == Status.OK
+    diff = _q_ulps(m, np.asarray(q)[ok], np.asarray(a.x)[ok] - np.asarray(b.x)[ok])
+    assert diff.max() <= (1.0 if name != "delta" else 1024)
+    # The bad samples leave every other sample as it is alone.
+    alone = _solve("native", m, q[:1], x_init[:1], iters=8)
+    np.testing.assert_array_equal(np.asarray(alone.x[0]), np.asarray(a.x[0]))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_empty_batch_and_zero_iterations(name):
+    m, q, x_init, _ = _problem(name, 40, jnp.float64)
+    empty = _solve("native", m, q[:0], x_init[:0], iters=8)
+    assert empty.x.shape == (0, m.n) and empty.status.shape == (0,)
+    a = _solve("native", m, q, x_init, iters=0)
+    b = _solve("jax", m, q, x_init, iters=0)
+    np.testing.assert_array_equal(np.asarray(a.x), np.asarray(x_init))
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    # The JAX kernel's residual of this small batch is its small-batch program's rounding.
+    np.testing.assert_allclose(np.asarray(a.residual), np.asarray(b.residual), rtol=1e-13)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("name", NAMES)
+def test_a_sample_gets_the_same_bits_in_every_batch(name, dtype):
+    """Batch sizes below, at and across the kernel's blocks (256) and its threads' chunks."""
+    m, q, x_init, _ = _problem(name, 5000, dtype, seed=3)
+    whole = _solve("native", m, q, x_init, iters=8)
+    for lo, hi in ((0, 1), (17, 273), (255, 257), (1000, 5000), (4999, 5000)):
+        part = _solve("native", m, q[lo:hi], x_init[lo:hi], iters=8)
+        np.testing.assert_array_equal(np.asarray(part.x), np.asarray(whole.x[lo:hi]))
+        np.testing.assert_array_equal(np.asarray(part.residual), np.asarray(whole.residual[lo:hi]))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_derivatives_equal_the_jax_kernel(name):
+    """``jax.grad`` (reverse) and ``jax.jvp`` (forward) through the native path give the
+    JAX kernel's derivatives, in the measurements, the initial estimates and the geometry."""
+    m, q, x_init, _ = _problem(name, 64, jnp.float64, seed=5)
+
+    def loss(mode):
+        def f(m, q, x_init):
+            with kernel(mode):
+                return jnp.sum(hj.fk_fixed_jacobian(m, q, x_init, iters=6).x ** 2)
+        return f
+
+    ga = jax.grad(loss("native"), argnums=(0, 1, 2))(m, q, x_init)
+    gb = jax.grad(loss("jax"), argnums=(0, 1, 2))(m, q, x_init)
+    for a, b in zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+    dq = jnp.asarray(np.random.default_rng(0).normal(size=q.shape))
+    ta = jax.jvp(lambda q: loss("native")(m, q, x_init), (q,), (dq,))
+    tb = jax.jvp(lambda q: loss("jax")(m, q, x_init), (q,), (dq,))
+    np.testing.assert_allclose(np.asarray(ta[1]), np.asarray(tb[1]), rtol=1e-12)
+    assert abs(float(ta[0]) - float(tb[0])) <= 1e-9 * abs(float(tb[0]))
+
+
+def test_jit_and_vmap_through_the_native_path():
+    m, q, x_init, _ = _problem("stylus", 96, jnp.float64)
+    with kernel("native"):
+        direct = hj.fk_fixed_jacobian(m, q, x_init, iters=8)
+        jitted = jax.jit(lambda q, x: hj.fk_fixed_jacobian(m, q, x, iters=8))(q, x_init)
+        mapped = jax.vmap(lambda q, x: hj.fk_fixed_jacobian(m, q, x, iters=8).x)(q.reshape(3, 32, 6),
+                                                                                 x_init.reshape(3, 32, 6))
+    np.testing.assert_array_equal(np.asarray(jitted.x), np.asarray(direct.x))
+    np.testing.assert_array_equal(np.asarray(mapped).reshape(96, 6), np.asarray(direct.x))
+
+
+def test_fallbacks(monkeypatch):
+    """A subclass that changes the inverse kinematics, history, per-sample nominals and a
+    missing library all run the JAX kernel, and say so."""
+    m, q, x_init, _ = _problem("stylus", 50, jnp.float64)
+
+    @jax.tree_util.register_dataclass
+    @dataclasses.dataclass(frozen=True)
+    class Shifted(type(m)):
+        def lengths_soa(self, x):
+            return [r + 0.0 for r in super().lengths_soa(x)]
+
+    shifted = Shifted(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
+    assert shifted.native_kernel() is None and hj.kernel_info(shifted)["path"] == "jax"
+    assert "has no native kernel" in hj.kernel_info(shifted)["reason"]
+    with kernel("native"):
+        with pytest.raises(ValueError, match="HAPJAX_KERNEL=native but"):
+            hj.fk_fixed_jacobian(shifted, q, x_init)
+        hist = hj.fk_fixed_jacobian(m, q, x_init, iters=4, return_history=True)
+        fast = hj.fk_fixed_jacobian(m, q, x_init, iters=4)
+    np.testing.assert_allclose(np.asarray(hist.x), np.asarray(fast.x), rtol=0, atol=1e-12)
+    monkeypatch.setattr(_native, "_library_path", lambda: None)
+    _native._load.cache_clear()
+    try:
+        info = hj.kernel_info()
+        assert info["path"] == "jax" and "not built" in info["reason"]
+        again = hj.fk_fixed_jacobian(m, q, x_init, iters=4)
+        np.testing.assert_allclose(np.asarray(again.x), np.asarray(fast.x), rtol=0, atol=1e-12)
+    finally:
+        monkeypatch.undo()
+        _native._load.cache_clear()
+    assert hj.kernel_info()["path"] == "native"
