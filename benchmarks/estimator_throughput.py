@@ -55,6 +55,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import hashlib
 import json
@@ -102,9 +103,8 @@ TARGET_N = 2**22
 #: the last one gives the ratios).
 STYLUS_SIZES = [10**3, 10**4, 10**5, 10**6, 10**7, TARGET_N]
 STYLUS_REFERENCE_SIZES = [10**4, 10**6, TARGET_N]
-#: Batch sizes of the Gough–Stewart and delta runs (the last one gives the ratios): 2^20 fills
-#: the cores; at 2^22 one hapjax call on the Gough–Stewart takes minutes.
-MECHANISM_SIZES = [10**4, 2**20]
+#: Batch sizes of the Gough–Stewart and delta runs (the last one gives the ratios).
+MECHANISM_SIZES = [10**4, TARGET_N]
 QUICK_N = 4096
 MECHANISMS = ("stylus", "gough_stewart", "delta")
 DTYPES = {"float32": (jnp.float32, np.float32), "float64": (jnp.float64, np.float64)}
@@ -427,8 +427,22 @@ def nan_aware_diff(a, b):
     return np.where(both, 0.0, np.where(np.isnan(d), np.inf, d))
 
 
+@contextlib.contextmanager
+def kernel(mode: str):
+    """``HAPJAX_KERNEL=mode`` inside the block (``jax``: the pure-JAX kernel)."""
+    old = os.environ.get(hj.KERNEL_ENV)
+    os.environ[hj.KERNEL_ENV] = mode
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ[hj.KERNEL_ENV]
+        else:
+            os.environ[hj.KERNEL_ENV] = old
+
+
 def time_hapjax(m, q, xi, xt, iters, repeats, jitted: bool):
-    """One hapjax measurement: ``(row, solution)``."""
+    """One hapjax measurement: ``(row, solution)``; ``row["kernel"]`` is the path that ran."""
     if jitted:
         solve = jax.jit(lambda g, l, x: hj.fk_fixed_jacobian(g, l, x, nominal=g.nominal, iters=iters))
 
@@ -449,8 +463,19 @@ def time_hapjax(m, q, xi, xt, iters, repeats, jitted: bool):
         "compile_seconds": max(first - best, 0.0),
         "max_error": max_by_unit(m, np.asarray(sol.x) - np.asarray(xt)),
         "status_counts": hj.status_counts(sol.status),
+        "kernel": hj.kernel_info(m, q.dtype)["path"],
     }
     return row, sol
+
+
+def time_jax_kernel(m, q, xi, xt, iters, repeats, sol):
+    """The pure-JAX kernel on the same problem (``HAPJAX_KERNEL=jax``), with its largest
+    difference from ``sol`` per pose unit."""
+    with kernel("jax"):
+        row, ref = time_hapjax(m, q, xi, xt, iters, repeats, jitted=False)
+    row["max_abs_diff_vs_hapjax"] = max_by_unit(m, nan_aware_diff(np.asarray(ref.x, np.float64), np.asarray(sol.x, np.float64)))
+    row["status_equal"] = bool(np.array_equal(np.asarray(ref.status), np.asarray(sol.status)))
+    return row
 
 
 def time_c(exe, workdir, m, np_dtype, jinv, lm, x0, xt, iters, repeats, hap_x, hap_res, tol):
@@ -491,6 +516,11 @@ def bench_mechanism(name, builds, workdir, sizes, dtypes, iters, repeats, *, jit
             if jit_variant and n == sizes[-1]:
                 entry["hapjax_jit"], _ = time_hapjax(m, q, xi, xt, iters, repeats, jitted=True)
                 log(f"{name} hapjax_jit {dname} n={n}: {entry['hapjax_jit']['pose_iterations_per_s'] / 1e6:.2f} M pose-it/s")
+            if n == sizes[-1] and entry["hapjax"]["kernel"] == "native":
+                entry["hapjax_jax_kernel"] = time_jax_kernel(m, q, xi, xt, iters, repeats, sol)
+                log(f"{name} hapjax (JAX kernel) {dname} n={n}: "
+                    f"{entry['hapjax_jax_kernel']['pose_iterations_per_s'] / 1e6:.2f} M pose-it/s, "
+                    f"max |x_JAX - x_native| {entry['hapjax_jax_kernel']['max_abs_diff_vs_hapjax']}")
             hap_x, hap_res = np.asarray(sol.x, np.float64), np.asarray(sol.residual, np.float64)
             jinv = np.asarray(_jinv(m), ndt)
             lm, x0 = np.asarray(q, ndt), np.asarray(xi, ndt)
@@ -518,7 +548,14 @@ def summarise(rows_by_dtype, iters) -> dict:
     out = {}
     for dname, block in rows_by_dtype.items():
         e = block["rows"][-1]
-        s = {"n": e["n"], "iters": iters, "hapjax_pose_iterations_per_s": e["hapjax"]["pose_iterations_per_s"]}
+        s = {"n": e["n"], "iters": iters, "kernel": e["hapjax"].get("kernel", "jax"),
+             "hapjax_pose_iterations_per_s": e["hapjax"]["pose_iterations_per_s"],
+             "hapjax_compile_seconds": e["hapjax"]["compile_seconds"]}
+        if "hapjax_jax_kernel" in e:
+            s["jax_kernel_pose_iterations_per_s"] = e["hapjax_jax_kernel"]["pose_iterations_per_s"]
+            s["native_over_jax_kernel"] = s["hapjax_pose_iterations_per_s"] / s["jax_kernel_pose_iterations_per_s"]
+            s["max_abs_diff_native_vs_jax_kernel"] = e["hapjax_jax_kernel"]["max_abs_diff_vs_hapjax"]
+            s["status_equal_native_vs_jax_kernel"] = e["hapjax_jax_kernel"]["status_equal"]
         if "hapjax_jit" in e:
             s["hapjax_jit_pose_iterations_per_s"] = e["hapjax_jit"]["pose_iterations_per_s"]
         if "c" in e:
@@ -531,6 +568,8 @@ def summarise(rows_by_dtype, iters) -> dict:
             s["c_faster_build"] = fastest
             s["c_fastest_pose_iterations_per_s"] = builds[fastest]["pose_iterations_per_s"]
             s["hapjax_over_c_fastest"] = s["hapjax_pose_iterations_per_s"] / s["c_fastest_pose_iterations_per_s"]
+            if "hapjax_jax_kernel" in e:
+                s["jax_kernel_over_c"] = s["jax_kernel_pose_iterations_per_s"] / s["c_pose_iterations_per_s"]
             if "hapjax_jit" in e:
                 s["hapjax_jit_over_c_fastest"] = s["hapjax_jit_pose_iterations_per_s"] / s["c_fastest_pose_iterations_per_s"]
             if "c_scalar_atan2" in e:
@@ -652,6 +691,8 @@ def main(argv=None) -> int:
             "load_average_1min_start": load_start[0] if load_start else None,
             "load_average_start": load_start,
         },
+        "kernel": {mech: {name: hj.kernel_info(hj.default_geometry(mech), DTYPES[name][1]) for name in dtypes}
+                   for mech in MECHANISMS},
         "hapjax": {},
         "references": {},
         "ratios": {},
@@ -762,6 +803,10 @@ def main(argv=None) -> int:
                         row["build"] = builds.commands[("stylus", name, variant)]
                         stylus_extra.setdefault(name, {})[key] = row
                     log(f"C {name} {variant} n={n}: {n * iters / best / 1e6:.1f} M pose-it/s")
+                if n == target and hj.kernel_info(g, l.dtype)["path"] == "native":
+                    stylus_extra.setdefault(name, {})["hapjax_jax_kernel"] = time_jax_kernel(g, l, xi, xt, iters, repeats, hap)
+                    log(f"hapjax (JAX kernel) {name} n={n}: "
+                        f"{stylus_extra[name]['hapjax_jax_kernel']['pose_iterations_per_s'] / 1e6:.1f} M pose-it/s")
                 if n == target and not args.quick:
                     stylus_extra.setdefault(name, {})["hapjax_jit"], _ = time_hapjax(g, l, xi, xt, iters, repeats, jitted=True)
                     log(f"hapjax_jit {name} n={n}: {stylus_extra[name]['hapjax_jit']['pose_iterations_per_s'] / 1e6:.1f} M pose-it/s")
@@ -796,6 +841,7 @@ def main(argv=None) -> int:
         for name in dtypes:
             hap_row = dict(next(r for r in result["hapjax"][name] if r["n"] == target))
             hap_row["max_error"] = {"mm": hap_row["max_error_mm"]}
+            hap_row["kernel"] = hj.kernel_info(hj.default_geometry(), DTYPES[name][1])["path"]
             entry = {"n": target, "hapjax": hap_row}
             c_row = next((r for r in refs.get(f"c_{name}", []) if r["n"] == target), None)
             tol = AGREEMENT_TOL[name]
@@ -831,8 +877,9 @@ def main(argv=None) -> int:
                 f"on {CORES} cores): these figures are not claims of throughput; compare the ratios within this run"
             )
     result["table"] = {
-        mech: {name: {k: v for k, v in s.items() if k in ("n", "hapjax_pose_iterations_per_s", "c_pose_iterations_per_s",
-                                                         "hapjax_over_c", "c_faster_build", "hapjax_over_c_fastest", "agrees")}
+        mech: {name: {k: v for k, v in s.items() if k in ("n", "kernel", "hapjax_pose_iterations_per_s", "c_pose_iterations_per_s",
+                                                         "hapjax_over_c", "c_faster_build", "hapjax_over_c_fastest", "agrees",
+                                                         "jax_kernel_over_c", "hapjax_compile_seconds")}
                for name, s in result["mechanisms"][mech]["summary"].items()}
         for mech in MECHANISMS
     }
