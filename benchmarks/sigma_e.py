@@ -6,8 +6,9 @@ Per mechanism (stylus, Gough–Stewart; float64, ``--n`` poses sampled in the de
 workspace with ``hj.sample_poses``):
 
 - hapjax: ``hapjax.design._objectives.sigma_e_assigned(m, x0[None], x)``, jitted, as the
-  placement and the table certificate call it (closed-form Jacobians, the top eigenvector of
-  ``EᵀE`` for ``σ``);
+  placement calls it (closed-form Jacobians; ``σ = |E v|`` with ``v`` the top eigenvector of
+  ``EᵀE`` from the native kernel's Jacobi sweeps where it is built, ``hj.kernel_info``), and
+  the same with ``HAPJAX_KERNEL=jax`` (``v`` from XLA's batched ``eigh``);
 - NumPy: the same closed-form Jacobian in float64 NumPy, the same ``E``, and ``σ`` both from
   ``eigh(EᵀE)`` (the same algorithm) and from ``np.linalg.norm(E, 2)`` (an SVD).
 
@@ -34,9 +35,12 @@ import numpy as np  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
+sys.path.insert(0, HERE)
 
 import hapjax as hj  # noqa: E402
 from hapjax.design import _objectives as obj  # noqa: E402
+from hapjax.estimator import _native  # noqa: E402
+from estimator_throughput import best_of  # noqa: E402
 from hapjax.mechanisms import _gough_stewart as gs  # noqa: E402
 
 
@@ -71,16 +75,14 @@ def numpy_sigma(m, jac, x0, x, method):
     return np.linalg.norm(e, 2, axis=(1, 2))
 
 
-def best_of(fn, repeats):
-    t = time.perf_counter()
-    out = fn()
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return first, min(times), out
+def _traced_under(mode, f, *args):
+    """``f(*args)`` with ``HAPJAX_KERNEL=mode`` while it runs (it is read when ``f`` traces)."""
+    old = os.environ.get(hj.KERNEL_ENV)
+    os.environ[hj.KERNEL_ENV] = mode
+    try:
+        return f(*args)
+    finally:
+        os.environ.pop(hj.KERNEL_ENV) if old is None else os.environ.__setitem__(hj.KERNEL_ENV, old)
 
 
 def main() -> None:
@@ -90,7 +92,11 @@ def main() -> None:
     ap.add_argument("--out", default=os.path.join(HERE, "results", "sigma_e.json"))
     args = ap.parse_args()
     load_start = os.getloadavg()
-    sigma = jax.jit(lambda m, x0, x: obj.sigma_e_assigned(m, x0[None], x))
+    def sigma_fn(mode):
+        f = jax.jit(lambda m, x0, x: obj.sigma_e_assigned(m, x0[None], x))
+        return lambda m, x0, x: _traced_under(mode, f, m, x0, x)
+
+    sigma, sigma_eigh = sigma_fn("auto"), sigma_fn("jax")
     out = {"benchmark": "sigma(E) over poses, hapjax (jit) against NumPy", "n": args.n, "repeats": args.repeats,
            "dtype": "float64", "unit": "poses per second", "mechanisms": {},
            "environment": {"cpu_cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
@@ -103,8 +109,13 @@ def main() -> None:
         x0 = jnp.asarray(m.nominal, jnp.float64)
         first, best, s_jax = best_of(lambda: jax.block_until_ready(sigma(m, x0, x)), args.repeats)
         xn, x0n = np.asarray(x), np.asarray(x0)
-        row = {"hapjax_poses_per_s": args.n / best, "hapjax_seconds": best, "hapjax_compile_seconds": max(first - best, 0.0)}
+        row = {"hapjax_poses_per_s": args.n / best, "hapjax_seconds": best, "hapjax_compile_seconds": max(first - best, 0.0),
+               "top_vector": "native" if _native.top_vector_target(jnp.float64, m.n) else "eigh"}
+        _, t_eigh, s_eigh = best_of(lambda: jax.block_until_ready(sigma_eigh(m, x0, x)), args.repeats)
+        row["hapjax_eigh_poses_per_s"] = args.n / t_eigh
+        row["native_over_eigh"] = t_eigh / best
         s_jax = np.asarray(s_jax)
+        row["max_rel_diff_native_vs_eigh"] = float(np.max(np.abs(s_jax - np.asarray(s_eigh)) / np.abs(np.asarray(s_eigh))))
         for method in ("eigh", "svd"):
             _, t_np, s_np = best_of(lambda: numpy_sigma(m, jac, x0n, xn, method), args.repeats)
             row[f"numpy_{method}_poses_per_s"] = args.n / t_np

@@ -236,3 +236,57 @@ def test_fallbacks(monkeypatch):
         monkeypatch.undo()
         _native._load.cache_clear()
     assert hj.kernel_info()["path"] == "native"
+
+
+# --- the top right singular vector (the design loops' sigma(E)) -----------------------------
+
+
+def _matrices(k, n, dtype, seed=0):
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(n, k, k))
+    a[:5] = 0.0
+    a[1] = np.eye(k)  # every singular value repeated
+    a[2, :, 0] = 1.0  # rank one
+    a[3, 0, 0] = np.nan
+    a[4] = np.diag(np.arange(k, 0, -1.0))
+    return jnp.asarray(a, dtype)
+
+
+@pytest.mark.parametrize("k", (3, 6, 8))
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_top_vector_gives_the_largest_singular_value(k, dtype):
+    """Unit vectors with |a v| = sigma_max(a) to round-off (against NumPy's SVD), NaN where a
+    holds a NaN, whatever the batch shape (jit, vmap, leading dimensions)."""
+    a = _matrices(k, 700, dtype)
+    name = _native.top_vector_target(dtype, k)
+    assert name is not None
+    v = np.asarray(jax.jit(lambda a: _native.top_vector(name, a))(a), np.float64)
+    a64 = np.asarray(a, np.float64)
+    ok = np.all(np.isfinite(a64), axis=(1, 2))
+    assert np.all(np.isnan(v[~ok])) and ok.sum() == 699
+    sigma = np.linalg.svd(a64[ok], compute_uv=False)[:, 0]
+    got = np.linalg.norm(np.einsum("nij,nj->ni", a64[ok], v[ok]), axis=-1)
+    eps = float(jnp.finfo(dtype).eps)
+    np.testing.assert_allclose(np.linalg.norm(v[ok], axis=-1), 1.0, atol=16 * eps)
+    assert np.all(np.abs(got - sigma) <= 16 * eps * np.maximum(sigma, 1.0))
+    batched = jax.vmap(lambda a: _native.top_vector(name, a))(a[:699].reshape(3, 233, k, k))
+    np.testing.assert_array_equal(np.asarray(batched).reshape(699, k), np.asarray(v[:699], np.dtype(dtype)))
+
+
+def test_sigma_e_and_its_gradient_match_the_eigh_path():
+    """The design loops' sigma(E) (top_singular_value) on the native vector equals the eigh
+    path's, and so does its gradient (the vector is held constant in both)."""
+    from hapjax.design import _objectives as obj
+
+    m = hj.default_geometry()
+    x = hj.sample_poses(jax.random.key(2), m, 512)
+    e = obj.error_matrix_assigned(m, jnp.asarray(m.nominal)[None], x)
+
+    def value_and_grad(mode):
+        with kernel(mode):  # read while tracing: a fresh function per mode
+            assert (_native.top_vector_target(e.dtype, 6) is None) == (mode == "jax")
+            return jax.value_and_grad(lambda e: jnp.sum(obj.top_singular_value(e) ** 2))(e)
+
+    (va, ga), (vb, gb) = value_and_grad("native"), value_and_grad("jax")
+    np.testing.assert_allclose(float(va), float(vb), rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(ga), np.asarray(gb), rtol=1e-9, atol=1e-12)

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from ..theory import _bounds
+from ..estimator import _native
 from ..estimator._contraction import roundoff_floor
 from ..mechanisms._base import Mechanism, safe_norm
 from ..mechanisms._stylus import Geometry
@@ -137,7 +138,16 @@ def top_singular_value(a: jax.Array) -> jax.Array:
     ``v`` is the top eigenvector of ``a^T a`` (half the cost of an SVD; squaring the matrix
     costs no accuracy at the top of the spectrum).
     """
-    return safe_norm(jnp.einsum("...ij,...j->...i", a, top_right_singular_vector(jax.lax.stop_gradient(a))))
+    return safe_norm(jnp.einsum("...ij,...j->...i", a, _held_top_vector(a)))
+
+
+def _held_top_vector(a: jax.Array) -> jax.Array:
+    """:func:`top_right_singular_vector` of ``a`` held constant, from the native kernel's
+    vectorised Jacobi sweeps where it runs (:func:`hapjax.estimator._native.top_vector`: a
+    batched ``eigh`` on the CPU costs one LAPACK call per matrix), else from ``eigh``."""
+    a = jax.lax.stop_gradient(a)
+    name = _native.top_vector_target(a.dtype, a.shape[-1]) if a.ndim > 2 else None
+    return top_right_singular_vector(a) if name is None else _native.top_vector(name, a)
 
 
 def top_right_singular_vector(a: jax.Array) -> jax.Array:

@@ -47,10 +47,10 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
         return None, f"jax {jax.__version__} has no jax.ffi"
     try:
         lib = ctypes.CDLL(path)
-        for mech in _MECHANISMS:
-            for suffix in _DTYPES.values():
-                name = f"hapjax_fk_{mech}_{suffix}"
-                jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
+        names = [f"hapjax_fk_{mech}_{suffix}" for mech in _MECHANISMS for suffix in _DTYPES.values()]
+        names += [f"hapjax_top_vector_{suffix}" for suffix in _DTYPES.values()]
+        for name in names:
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
         lib.hapjax_native_info.restype = ctypes.c_char_p
     except (OSError, AttributeError, RuntimeError, TypeError) as err:
         return None, f"the native kernel at {path} did not load: {err}"
@@ -106,6 +106,25 @@ def kernel_info(geometry=None, dtype=np.float32) -> dict:
             "build": lib.hapjax_native_info().decode() if lib is not None else None,
             "threads": int(lib.hapjax_native_threads()) if lib is not None else None,
             "environment": os.environ.get(KERNEL_ENV, "auto")}
+
+
+def top_vector_target(dtype, k: int) -> str | None:
+    """The FFI target of :func:`top_vector` for ``(k, k)`` matrices in ``dtype``, or ``None``
+    (the JAX path): under the environment's mode, read when the caller is traced."""
+    if _mode() == "jax" or _load()[0] is None or jax.default_backend() != "cpu":
+        return None
+    if np.dtype(dtype) not in _DTYPES or not 2 <= k <= 8:
+        return None
+    return f"hapjax_top_vector_{_DTYPES[np.dtype(dtype)]}"
+
+
+def top_vector(name: str, a: jax.Array) -> jax.Array:
+    """``(..., k)`` the unit top right singular vector of each ``(..., k, k)`` matrix (sign
+    arbitrary): the eigenvector of the largest eigenvalue of ``aᵀa`` by cyclic Jacobi sweeps
+    in the native kernel (``csrc/fk.cc``); NaN where ``a`` holds a NaN. Not differentiable:
+    callers hold it constant (``jax.lax.stop_gradient``)."""
+    out = jax.ShapeDtypeStruct(a.shape[:-1], a.dtype)
+    return jax.ffi.ffi_call(name, out, vmap_method="broadcast_all")(a)
 
 
 def solve(name: str, geometry, lm, x, jinv, alpha, iters: int):

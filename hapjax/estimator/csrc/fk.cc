@@ -31,6 +31,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -343,6 +344,114 @@ ffi::Error solve(ffi::Buffer<DT> params, ffi::Buffer<DT> jinv, ffi::Buffer<DT> a
     return ffi::Error::Success();
 }
 
+// --- the top right singular vector of small matrices --------------------------------------
+//
+// v with |E v| = sigma_max(E), for a batch of (k, k) matrices E (k <= 8): the eigenvector of
+// the largest eigenvalue of S = E^T E by the cyclic Jacobi method, vectorised across the
+// samples of a block. Each rotation in the plane (p, q) zeroes s_pq with
+//   theta = (s_qq - s_pp) / (2 s_pq), t = sign(theta) / (|theta| + sqrt(theta^2 + 1)),
+//   c = 1 / sqrt(t^2 + 1), s = t c,
+// and SWEEPS sweeps over the k (k - 1) / 2 planes reach round-off for k <= 8 (the method
+// converges quadratically). NaN entries give NaN vectors.
+
+constexpr int EIG_BLOCK = 64;
+constexpr int SWEEPS = 6;
+
+template <int K, typename T>
+void top_vector_block(int64_t n, int64_t start, const T* e, T* out) {
+    constexpr int B = EIG_BLOCK;
+    alignas(64) T S[K][K][B];
+    alignas(64) T V[K][K][B];
+    alignas(64) T cs[B], sn[B], tt[B];
+    const int count = n - start < B ? static_cast<int>(n - start) : B;
+    for (int s = 0; s < B; s++) {
+        const T* E = e + (start + (s < count ? s : count - 1)) * K * K;  // pad with the last sample
+        for (int i = 0; i < K; i++)
+            for (int j = 0; j < K; j++) {
+                T acc = E[i] * E[j];
+                for (int r = 1; r < K; r++) acc += E[K * r + i] * E[K * r + j];
+                S[i][j][s] = acc;
+                V[i][j][s] = i == j ? T(1) : T(0);
+            }
+    }
+    for (int sweep = 0; sweep < SWEEPS; sweep++)
+        for (int p = 0; p < K - 1; p++)
+            for (int q = p + 1; q < K; q++) {
+#pragma GCC ivdep
+                for (int s = 0; s < B; s++) {
+                    const T apq = S[p][q][s];
+                    const T theta = (S[q][q][s] - S[p][p][s]) / (T(2) * (apq != 0 ? apq : T(1)));
+                    T t = (theta >= 0 ? T(1) : T(-1)) / (std::fabs(theta) + std::sqrt(theta * theta + T(1)));
+                    t = apq != 0 ? t : T(0);
+                    const T c = T(1) / std::sqrt(t * t + T(1));
+                    cs[s] = c, sn[s] = t * c, tt[s] = t;
+                }
+                for (int r = 0; r < K; r++) {
+                    if (r == p || r == q) continue;
+#pragma GCC ivdep
+                    for (int s = 0; s < B; s++) {
+                        const T arp = S[r][p][s], arq = S[r][q][s];
+                        S[r][p][s] = S[p][r][s] = cs[s] * arp - sn[s] * arq;
+                        S[r][q][s] = S[q][r][s] = sn[s] * arp + cs[s] * arq;
+                    }
+                }
+#pragma GCC ivdep
+                for (int s = 0; s < B; s++) {
+                    const T apq = S[p][q][s];
+                    S[p][p][s] -= tt[s] * apq;
+                    S[q][q][s] += tt[s] * apq;
+                    S[p][q][s] = S[q][p][s] = T(0);
+                }
+                for (int r = 0; r < K; r++) {
+#pragma GCC ivdep
+                    for (int s = 0; s < B; s++) {
+                        const T vrp = V[r][p][s], vrq = V[r][q][s];
+                        V[r][p][s] = cs[s] * vrp - sn[s] * vrq;
+                        V[r][q][s] = sn[s] * vrp + cs[s] * vrq;
+                    }
+                }
+            }
+    for (int s = 0; s < count; s++) {
+        int best = 0;
+        for (int j = 1; j < K; j++)
+            if (S[j][j][s] > S[best][best][s]) best = j;
+        bool nan = false;
+        for (int j = 0; j < K; j++) nan = nan || S[j][j][s] != S[j][j][s];
+        for (int r = 0; r < K; r++) out[(start + s) * K + r] = nan ? std::numeric_limits<T>::quiet_NaN() : V[r][best][s];
+    }
+}
+
+template <int K, typename T>
+void top_vectors(int64_t n, const T* e, T* out) {
+    const int64_t nblocks = (n + EIG_BLOCK - 1) / EIG_BLOCK;
+#pragma omp parallel for schedule(dynamic, 16) if (nblocks > 64)
+    for (int64_t b = 0; b < nblocks; b++) top_vector_block<K, T>(n, b * EIG_BLOCK, e, out);
+}
+
+template <ffi::DataType DT>
+ffi::Error top_vector(ffi::Buffer<DT> e, ffi::ResultBuffer<DT> v) {
+    using T = ffi::NativeType<DT>;
+    const auto dims = e.dimensions();
+    if (dims.size() < 2 || dims[dims.size() - 1] != dims[dims.size() - 2])
+        return ffi::Error::InvalidArgument("e must be (..., k, k)");
+    const int64_t k = dims[dims.size() - 1];
+    const int64_t n = k ? static_cast<int64_t>(e.element_count()) / (k * k) : 0;
+    if (n == 0) return ffi::Error::Success();
+    const T* in = e.typed_data();
+    T* out = v->typed_data();
+    switch (k) {
+        case 2: top_vectors<2>(n, in, out); break;
+        case 3: top_vectors<3>(n, in, out); break;
+        case 4: top_vectors<4>(n, in, out); break;
+        case 5: top_vectors<5>(n, in, out); break;
+        case 6: top_vectors<6>(n, in, out); break;
+        case 7: top_vectors<7>(n, in, out); break;
+        case 8: top_vectors<8>(n, in, out); break;
+        default: return ffi::Error::InvalidArgument("k must be 2 .. 8");
+    }
+    return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define HAPJAX_HANDLER(name, Mech, DT)                                                     \
@@ -365,6 +474,11 @@ HAPJAX_HANDLER(hapjax_fk_gough_stewart_f32, GoughStewart, ffi::F32)
 HAPJAX_HANDLER(hapjax_fk_gough_stewart_f64, GoughStewart, ffi::F64)
 HAPJAX_HANDLER(hapjax_fk_delta_f32, Delta, ffi::F32)
 HAPJAX_HANDLER(hapjax_fk_delta_f64, Delta, ffi::F64)
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(hapjax_top_vector_f32, top_vector<ffi::F32>,
+                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(hapjax_top_vector_f64, top_vector<ffi::F64>,
+                              ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>());
 
 // The compiler, its flags and the thread count, for the benchmarks' records.
 extern "C" const char* hapjax_native_info() {
