@@ -1,10 +1,13 @@
 """Nominal tables on the default stylus (docs/tables.md): for three seeds, M = 8 nominals placed
-for the table rule (``assignment="best"``) against every product grid, the centre and k-means,
-each with its own table (assigned on the selection set), on a held-out set of more
-than 2e6 poses disjoint from them; the held-out worst σ(E) of each, the pointwise best nominal
-of the optimised set and of the best baseline, and both certified tables.
+for the table rule (``--training table``: each pose with the nominal of its cell, the cells
+re-assigned between rounds; ``--training best``: each pose with its best nominal, the
+fine-table limit) against every product grid, the centre and k-means, each with its own table
+(assigned on the selection set), on a held-out set of more than 2e6 poses disjoint from them;
+the held-out worst σ(E) of each, the pointwise best nominal of the optimised set and of the
+best baseline, and both certified tables.
 
-    python benchmarks/table_rule.py [--seeds 0 1 2] [--starts 2] [--out benchmarks/results/table_rule.json]
+    python benchmarks/table_rule.py [--seeds 0 1 2] [--starts 2] [--training table|best]
+        [--out benchmarks/results/table_rule.json]
 """
 
 from __future__ import annotations
@@ -23,6 +26,13 @@ def main() -> None:
     parser.add_argument("--starts", type=int, default=2)
     parser.add_argument("--factor", type=int, default=6, help="held-out poses per training sample")
     parser.add_argument("--certify-budget", type=int, default=1 << 17)
+    parser.add_argument("--training", choices=("table", "best"), default="table",
+                        help="placement's training rule (PlacementSettings.assignment)")
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--learning-rate", type=float, default=0.002)
+    parser.add_argument("--reassign-every", type=int, default=1, help="rounds between re-assignments (table)")
+    parser.add_argument("--table-shape", default=None, help="cells per axis of every table (default: default_shape)")
+    parser.add_argument("--train-shape", default=None, help="cells per axis of the training table (default: the table's)")
     parser.add_argument("--quick", action="store_true", help="tiny settings, to check the script")
     args = parser.parse_args()
     import jax
@@ -36,15 +46,18 @@ def main() -> None:
 
     g = hj.default_geometry()
     ws = g.default_workspace()
-    shape = tb.default_shape(g)
+    shape = tb.default_shape(g) if args.table_shape is None else tb.parse_shape(args.table_shape, g)
     samples = pl.TrainingSamples(1024, 4096, 4096, 512, 2) if args.quick else pl.TrainingSamples()
-    settings = pl.PlacementSettings(assignment="best", steps=4 if args.quick else 300, probes=64 if args.quick else 1024)
+    train_shape = shape if args.train_shape is None else tb.parse_shape(args.train_shape, g)
+    settings = pl.PlacementSettings(assignment=args.training, steps=4 if args.quick else args.steps,
+                                    probes=64 if args.quick else 1024, learning_rate=args.learning_rate,
+                                    table_shape=train_shape, reassign_every=args.reassign_every)
     if args.quick:
         args.certify_budget = 1024
     load = os.getloadavg()
     runs = []
     for seed in args.seeds:
-        t0 = time.perf_counter()
+        t0, load_seed = time.perf_counter(), os.getloadavg()
         key = jax.random.key(seed)
         p = de.place_nominals(key, g, ws, 8, samples=samples, settings=settings, starts=args.starts)
         t_place = time.perf_counter() - t0
@@ -75,6 +88,7 @@ def main() -> None:
             certs[label]["held_out_worst_sigma_e"] = float(np.max(tb.sigma_e_table(g, noms, c.table, held)))
         gain = 100.0 * (same_m[best] - worst["optimised"]) / same_m[best]
         row = {"seed": seed, "held_out_samples": int(held.shape[0]), "training_samples": samples.total,
+               "selection_samples": samples.n_selection, "load_before": list(load_seed), "load_after": list(os.getloadavg()),
                "chosen": p.chosen, "selection_worst": p.selection_worst, "place_seconds": t_place,
                "held_out_worst_sigma_e_table": worst, "selection_worst_sigma_e_table": on_selection, "best_baseline": best, "gain_percent": gain,
                "pointwise_best_worst_sigma_e": point, "certified": certs,
@@ -87,6 +101,8 @@ def main() -> None:
     out = {
         "what": "M = 8 nominals for the table rule on the default stylus (reconstructed geometry), default workspace",
         "table_shape": list(shape), "d_mm": 1.0, "starts": args.starts, "steps": settings.steps,
+        "training": {"assignment": settings.assignment, "table_shape": list(train_shape),
+                     "reassign_every": settings.reassign_every, "learning_rate": settings.learning_rate},
         "runs": runs,
         "gain_percent": {"min": min(gains), "max": max(gains), "per_seed": gains},
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load_before": load,
