@@ -233,6 +233,7 @@ def test_sharded_matches_unsharded_on_two_devices():
     )
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env.pop("XLA_FLAGS", None)
+    env[hj.KERNEL_ENV] = "jax"  # sharding is the JAX kernel's; the native one threads on its own
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0 and "OK" in proc.stdout, proc.stderr[-3000:]
 

@@ -38,6 +38,9 @@
 #ifdef _OPENMP
 #include <omp.h>
 #endif
+#ifdef __linux__
+#include <sys/mman.h>
+#endif
 
 namespace ffi = xla::ffi;
 
@@ -239,17 +242,32 @@ struct Run {
         }
     }
 
-    // One iterate over a block: the residual at tv (its max into t0 on the first pass, into
-    // tn on the last), then the step, except on the last pass.
+    static inline bool finite(T a) { return std::fabs(a) <= std::numeric_limits<T>::max(); }  // vectorises
+
+    // One iterate over a block: the residual at tv (its max into t0 and the inputs'
+    // finiteness into tf on the first pass; the max into tn and x_N's finiteness into tf on
+    // the last), then the step, except on the last pass. tb marks exceptional samples.
     template <bool FIRST, bool LAST>
     void pass(T (&tl)[M][BLOCK], T (&tv)[M][BLOCK], T* __restrict t0, T* __restrict tn,
-              uint8_t* __restrict tb) const {
+              uint8_t* __restrict tb, uint8_t* __restrict tf) const {
 #pragma GCC ivdep
         for (int s = 0; s < BLOCK; s++) {
             T L[M], v[M], r[M];
             #pragma GCC unroll 8
             for (int i = 0; i < M; i++) L[i] = tl[i][s], v[i] = tv[i][s];
             tb[s] |= Mech::exceptional(v);
+            if (FIRST) {
+                bool f = true;
+                #pragma GCC unroll 8
+                for (int i = 0; i < M; i++) f = f & finite(L[i]) & finite(v[i]);
+                tf[s] = f;
+            }
+            if (LAST) {
+                bool f = true;
+                #pragma GCC unroll 8
+                for (int i = 0; i < M; i++) f = f & finite(v[i]);
+                tf[s] |= static_cast<uint8_t>(f << 1);
+            }
             Mech::residual(k, L, v, r);
             T a = std::fabs(r[0]);
             #pragma GCC unroll 8
@@ -272,44 +290,52 @@ struct Run {
     void block(int64_t n, int64_t start, const T* lm, const T* x0, T* x, T* res0, T* resn, uint8_t* flags) const {
         alignas(64) T tl[M][BLOCK];
         alignas(64) T tv[M][BLOCK];
-        alignas(64) T t0[BLOCK];
-        alignas(64) T tn[BLOCK];
         alignas(64) uint8_t tb[BLOCK];
         const int count = n - start < BLOCK ? static_cast<int>(n - start) : BLOCK;
-        for (int s = 0; s < BLOCK; s++) {
-            const int64_t src = start + (s < count ? s : count - 1);  // pad with the last sample
+        const T* lb = lm + M * start;
+        const T* xb = x0 + M * start;
+        for (int s = 0; s < count; s++) {
             #pragma GCC unroll 8
-            for (int i = 0; i < M; i++) tl[i][s] = lm[M * src + i], tv[i][s] = x0[M * src + i];
-            tb[s] = 0;
+            for (int i = 0; i < M; i++) tl[i][s] = lb[M * s + i], tv[i][s] = xb[M * s + i];
         }
+        for (int s = count; s < BLOCK; s++) {  // pad with the batch's last sample
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) tl[i][s] = tl[i][count - 1], tv[i][s] = tv[i][count - 1];
+        }
+        std::memset(tb, 0, sizeof(tb));
+        T* t0 = res0 + start;  // the residuals go straight to the outputs (padding: below)
+        T* tn = resn + start;
+        uint8_t* tf = flags + start;
+        alignas(64) T p0[BLOCK], pn[BLOCK];
+        alignas(64) uint8_t pf[BLOCK];
+        if (count < BLOCK) t0 = p0, tn = pn, tf = pf;
         if (iters == 0) {
-            pass<true, true>(tl, tv, t0, tn, tb);
+            pass<true, true>(tl, tv, t0, tn, tb, tf);
         } else {
-            pass<true, false>(tl, tv, t0, tn, tb);
-            for (int64_t it = 1; it < iters; it++) pass<false, false>(tl, tv, t0, tn, tb);
-            pass<false, true>(tl, tv, t0, tn, tb);
+            pass<true, false>(tl, tv, t0, tn, tb, tf);
+            for (int64_t it = 1; it < iters; it++) pass<false, false>(tl, tv, t0, tn, tb, tf);
+            pass<false, true>(tl, tv, t0, tn, tb, tf);
+        }
+        T* xo = x + M * start;
+        for (int s = 0; s < count; s++) {
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) xo[M * s + i] = tv[i][s];
+        }
+        if (count < BLOCK) {
+            std::memcpy(res0 + start, p0, count * sizeof(T));
+            std::memcpy(resn + start, pn, count * sizeof(T));
+            std::memcpy(flags + start, pf, count);
         }
         for (int s = 0; s < count; s++) {
-            const int64_t dst = start + s;
+            if (!tb[s]) continue;  // rare: re-solve with the exact residual
             T v[M];
             #pragma GCC unroll 8
-            for (int i = 0; i < M; i++) v[i] = tv[i][s];
-            T r0 = t0[s], rn = tn[s];
-            if (tb[s]) {
-                #pragma GCC unroll 8
-                for (int i = 0; i < M; i++) v[i] = x0[M * dst + i];
-                solve_one(&lm[M * dst], v, &r0, &rn);
-            }
-            bool fin_in = true, fin_out = true;
+            for (int i = 0; i < M; i++) v[i] = xb[M * s + i];
+            solve_one(&lb[M * s], v, &res0[start + s], &resn[start + s]);
+            bool fin = true;
             #pragma GCC unroll 8
-            for (int i = 0; i < M; i++) {
-                fin_in = fin_in && std::isfinite(lm[M * dst + i]) && std::isfinite(x0[M * dst + i]);
-                fin_out = fin_out && std::isfinite(v[i]);
-                x[M * dst + i] = v[i];
-            }
-            res0[dst] = r0;
-            resn[dst] = rn;
-            flags[dst] = static_cast<uint8_t>(fin_in | (fin_out << 1));
+            for (int i = 0; i < M; i++) fin = fin && finite(v[i]), xo[M * s + i] = v[i];
+            flags[start + s] = static_cast<uint8_t>((flags[start + s] & 1) | (fin << 1));
         }
     }
 
@@ -319,6 +345,21 @@ struct Run {
         for (int64_t b = 0; b < nblocks; b++) block(n, b * BLOCK, lm, x0, x, res0, resn, flags);
     }
 };
+
+// Fresh output buffers are first touched here: one page fault per 4 kB page was most of a
+// large call's time. Where the kernel offers transparent huge pages on request (Linux,
+// "madvise" mode), ask for them on the 2 MB-aligned interior of each large output.
+inline void advise_huge(void* data, size_t bytes) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    constexpr uintptr_t HUGE = uintptr_t(1) << 21;
+    if (bytes < 2 * HUGE) return;
+    const uintptr_t lo = (reinterpret_cast<uintptr_t>(data) + HUGE - 1) & ~(HUGE - 1);
+    const uintptr_t hi = (reinterpret_cast<uintptr_t>(data) + bytes) & ~(HUGE - 1);
+    if (hi > lo) madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_HUGEPAGE);  // advice only
+#else
+    (void)data, (void)bytes;
+#endif
+}
 
 template <typename Mech, ffi::DataType DT>
 ffi::Error solve(ffi::Buffer<DT> params, ffi::Buffer<DT> jinv, ffi::Buffer<DT> alpha, ffi::Buffer<DT> lm,
@@ -338,6 +379,10 @@ ffi::Error solve(ffi::Buffer<DT> params, ffi::Buffer<DT> jinv, ffi::Buffer<DT> a
     std::memcpy(run.J, jinv.typed_data(), sizeof(run.J));
     run.alpha = alpha.typed_data()[0];
     run.iters = iters;
+    advise_huge(x->untyped_data(), x->size_bytes());
+    advise_huge(res0->untyped_data(), res0->size_bytes());
+    advise_huge(resn->untyped_data(), resn->size_bytes());
+    advise_huge(flags->untyped_data(), flags->size_bytes());
     if (n > 0)
         run.all(n, lm.typed_data(), x0.typed_data(), x->typed_data(), res0->typed_data(), resn->typed_data(),
                 flags->typed_data());
@@ -439,6 +484,7 @@ ffi::Error top_vector(ffi::Buffer<DT> e, ffi::ResultBuffer<DT> v) {
     if (n == 0) return ffi::Error::Success();
     const T* in = e.typed_data();
     T* out = v->typed_data();
+    advise_huge(out, v->size_bytes());
     switch (k) {
         case 2: top_vectors<2>(n, in, out); break;
         case 3: top_vectors<3>(n, in, out); break;
