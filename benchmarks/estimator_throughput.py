@@ -868,9 +868,11 @@ def main(argv=None) -> int:
     env["load_average_1min_end"] = load_end[0] if load_end else None
     env["load_average_end"] = load_end
     if load_start and load_end:
-        worst = max(load_start[0], load_end[0])
-        env["machine_loaded"] = worst > 0.5 * CORES
-        env["machine_loaded_rule"] = "1-min load average above half the core count at the start or the end"
+        # The end figure includes this run's own threads (a busy benchmark ends near the core
+        # count), so only the start says whether something else was running; both are recorded.
+        env["machine_loaded"] = load_start[0] > 0.5 * CORES
+        env["machine_loaded_rule"] = ("1-min load average above half the core count at the start (the end figure "
+                                      "includes the benchmark's own threads)")
         if env["machine_loaded"]:
             result["notes"].append(
                 f"the machine was loaded (1-min load average {load_start[0]:.2f} at the start, {load_end[0]:.2f} at the end, "

@@ -238,6 +238,54 @@ def test_fallbacks(monkeypatch):
     assert hj.kernel_info()["path"] == "native"
 
 
+# --- the delta's feasibility test ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_delta_feasibility_equals_the_closed_form_test(dtype):
+    """The native feasibility test answers as Delta.feasible (its three-sphere closed form) on
+    angles inside and far outside the reachable set, and True for samples not asked about."""
+    m = hj.default_geometry("delta")
+    _, q, _, _ = _problem("delta", 4000, jnp.float64)
+    rng = np.random.default_rng(3)
+    q = np.asarray(q) * rng.uniform(0.0, 8.0, size=(4000, 1))  # about a third out of reach
+    q[:1000] = rng.uniform(-np.pi, np.pi, size=(1000, 3))
+    q = jnp.asarray(q, dtype)
+    md = m.astype(dtype)
+    ref = md.nominal.astype(dtype)
+    want = np.asarray(md.feasible(q, jnp.broadcast_to(ref, q.shape)))
+    assert 0.2 < want.mean() < 0.8
+    name = _native.feasible_target(_native.target(md, dtype), md)
+    assert name == f"hapjax_feasible_delta_{_native._DTYPES[np.dtype(dtype)]}"
+    asked = np.arange(4000) % 3 != 0
+    got = np.asarray(_native.feasible(name, md, q, ref, jnp.asarray(asked)))
+    np.testing.assert_array_equal(got[asked], want[asked])
+    assert got[~asked].all()
+
+
+def test_delta_feasibility_falls_back_for_a_subclass():
+    """A delta subclass with its own closed form keeps the estimator's native kernel but
+    takes its feasibility test in JAX, and its statuses follow its own test."""
+    m, q, x_init, _ = _mixed("delta", 64, jnp.float64)
+
+    @jax.tree_util.register_dataclass
+    @dataclasses.dataclass(frozen=True)
+    class Strict(type(m)):
+        def closed_form(self, q, reference=None):
+            x, ok, deg = super().closed_form(q, reference)
+            return x, jnp.zeros_like(ok), jnp.zeros_like(deg)  # nothing is reachable
+
+    strict = Strict(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
+    assert _native.target(strict, np.float64) is not None
+    assert _native.feasible_target(_native.target(strict, np.float64), strict) is None
+    a = _solve("native", strict, q, x_init, iters=8)
+    b = _solve("jax", strict, q, x_init, iters=8)
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    status = np.asarray(a.status)
+    assert Status.INFEASIBLE in status.tolist()
+    assert set(status.tolist()) <= {Status.OK, Status.INFEASIBLE, Status.NONFINITE_INPUT}
+
+
 # --- the top right singular vector (the design loops' sigma(E)) -----------------------------
 
 

@@ -26,6 +26,7 @@ import numpy as np
 KERNEL_ENV = "HAPJAX_KERNEL"
 _DTYPES = {np.dtype(np.float32): "f32", np.dtype(np.float64): "f64"}
 _MECHANISMS = ("stylus", "gough_stewart", "delta")
+_FEASIBLE = ("delta",)  # mechanisms whose feasibility test the library also holds
 
 
 def _library_path() -> str | None:
@@ -49,6 +50,7 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
         lib = ctypes.CDLL(path)
         names = [f"hapjax_fk_{mech}_{suffix}" for mech in _MECHANISMS for suffix in _DTYPES.values()]
         names += [f"hapjax_top_vector_{suffix}" for suffix in _DTYPES.values()]
+        names += [f"hapjax_feasible_{mech}_{suffix}" for mech in _FEASIBLE for suffix in _DTYPES.values()]
         for name in names:
             jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
         lib.hapjax_native_info.restype = ctypes.c_char_p
@@ -125,6 +127,31 @@ def top_vector(name: str, a: jax.Array) -> jax.Array:
     callers hold it constant (``jax.lax.stop_gradient``)."""
     out = jax.ShapeDtypeStruct(a.shape[:-1], a.dtype)
     return jax.ffi.ffi_call(name, out, vmap_method="broadcast_all")(a)
+
+
+def feasible_target(name: str, geometry) -> str | None:
+    """The FFI target of the feasibility test that goes with the estimator target ``name``
+    (:func:`target`), or ``None`` (the test runs in JAX): the delta's, while ``geometry``
+    keeps :class:`~hapjax.mechanisms.Delta`'s own ``feasible`` and ``closed_form``."""
+    from ..mechanisms._delta import Delta
+
+    kind = name.removeprefix("hapjax_fk_").rsplit("_", 1)[0]
+    if kind not in _FEASIBLE or not isinstance(geometry, Delta):
+        return None
+    cls = type(geometry)
+    if cls.feasible is not Delta.feasible or cls.closed_form is not Delta.closed_form:
+        return None
+    return name.replace("hapjax_fk_", "hapjax_feasible_")
+
+
+def feasible(name: str, geometry, lm, reference, undecided) -> jax.Array:
+    """``(n,)`` bool: ``geometry.feasible(lm, reference)`` for the ``undecided`` samples of
+    ``lm (n, m)``, ``True`` elsewhere (which the status table ignores), in the native
+    library (one sample at a time, so a sample's answer does not depend on its batch).
+    ``reference (m,)`` is shared."""
+    dt = lm.dtype
+    call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct(undecided.shape, jnp.uint8), vmap_method="sequential")
+    return call(geometry.native_params(dt), reference.astype(dt), lm, undecided.astype(jnp.uint8)) == 1
 
 
 def solve(name: str, geometry, lm, x, jinv, alpha, iters: int):

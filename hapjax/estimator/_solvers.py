@@ -246,14 +246,19 @@ def _fixed_jacobian_fast(geometry, lm, x, nominal, alpha, iters, tol):
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
 def _fixed_jacobian_native(name, iters, tol, geometry, lm, x, nominal, alpha):
     """:func:`_fixed_jacobian_fast` on the native kernel ``name`` (:mod:`._native`):
-    ``(x_N (n, m), status (n,), residual (n,))``. The status table and the feasibility test
-    (evaluated only when a sample did not converge) run here in JAX; derivatives are those
-    of the JAX kernel (:func:`_native_jvp`)."""
+    ``(x_N (n, m), status (n,), residual (n,))``. The status table runs here in JAX, and
+    the feasibility test (evaluated only when a sample did not converge) too, except the
+    delta's, which the native library holds; derivatives are those of the JAX kernel
+    (:func:`_native_jvp`)."""
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
     x_n, res0, res, finite_input, finite_it = _native.solve(name, geometry, lm, x, jinv, alpha, iters)
     finite_input &= jnp.all(jnp.isfinite(nominal))
     undecided = finite_input & ~(finite_it & (res <= tol))
-    ok = _feasible_where(geometry, lm, nominal, undecided)
+    feasible = _native.feasible_target(name, geometry)
+    if feasible is not None:
+        ok = _native.feasible(feasible, geometry, lm, nominal, undecided)
+    else:
+        ok = _feasible_where(geometry, lm, nominal, undecided)
     return x_n, _iterative_status(finite_input, res0, res, finite_it, ok, tol), res
 
 

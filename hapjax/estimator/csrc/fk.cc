@@ -389,6 +389,83 @@ ffi::Error solve(ffi::Buffer<DT> params, ffi::Buffer<DT> jinv, ffi::Buffer<DT> a
     return ffi::Error::Success();
 }
 
+// --- the delta's feasibility test ---------------------------------------------------------
+//
+// Delta.closed_form's test (hapjax/mechanisms/_delta.py), one sample at a time in the same
+// operations: the three spheres of radius l_f about the shifted elbows
+// c_i = R(phi_i) (R_b - R_e + l_a cos q_i, 0, -l_a sin q_i) meet (discriminant to round-off),
+// every arm reaches the root nearest the reference elbow-out, and the root is finite; or the
+// centres are (nearly) collinear. Only undecided samples are tested (the status table reads
+// no other), so the scalar libm calls cost little.
+
+template <typename T>
+bool delta_feasible(const T* p, const T* ref, const T* q) {
+    const T k0 = p[0] - p[1], la = p[2], lf = p[3];
+    const T eps = std::numeric_limits<T>::epsilon();
+    const T C[3] = {T(1), T(-0.5), T(-0.5)};
+    const T S[3] = {T(0), T(0.86602540378443864676), T(-0.86602540378443864676)};
+    T ct[3], st[3], c[3][3];
+    for (int i = 0; i < 3; i++) {
+        ct[i] = std::cos(q[i]), st[i] = std::sin(q[i]);
+        const T u = k0 + la * ct[i], w = -la * st[i];
+        c[i][0] = i ? C[i] * u : u, c[i][1] = i ? S[i] * u : T(0), c[i][2] = w;
+    }
+    T a[3], b[3];
+    for (int k = 0; k < 3; k++) a[k] = c[0][k] - c[2][k], b[k] = c[1][k] - c[2][k];
+    auto dot = [](const T* x, const T* y) { return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]; };
+    auto cross = [](const T* x, const T* y, T* z) {
+        z[0] = x[1] * y[2] - x[2] * y[1], z[1] = x[2] * y[0] - x[0] * y[2], z[2] = x[0] * y[1] - x[1] * y[0];
+    };
+    T n[3];
+    cross(a, b, n);
+    const T aa = dot(a, a), bb = dot(b, b), nn = dot(n, n);
+    const T e3 = T(1e3) * eps;
+    const bool degenerate = nn <= e3 * e3 * aa * bb;
+    const T nn_safe = degenerate ? T(1) : nn;
+    T v[3], m[3], oc[3], o[3];
+    for (int k = 0; k < 3; k++) v[k] = aa * b[k] - bb * a[k];
+    cross(v, n, m);
+    for (int k = 0; k < 3; k++) oc[k] = m[k] / (T(2) * nn_safe), o[k] = c[2][k] + oc[k];
+    const T r2 = lf * lf, circ2 = dot(oc, oc), z2 = r2 - circ2;
+    bool ok = z2 >= -T(256) * eps * (r2 + circ2);
+    const T Z = z2 > 0 ? std::sqrt(z2) : T(0);
+    const T scale = Z / std::sqrt(nn_safe);
+    const T d[3] = {ref[0] - o[0], ref[1] - o[1], ref[2] - o[2]};
+    const T side_dot = dot(d, n);
+    const T side = side_dot < 0 ? T(-1) : side_dot >= 0 ? T(1) : std::numeric_limits<T>::quiet_NaN();
+    T x[3];
+    for (int k = 0; k < 3; k++) x[k] = o[k] + side * scale * n[k];
+    for (int i = 0; i < 3; i++) {
+        const T px = i ? C[i] * x[0] + S[i] * x[1] : x[0], pz = x[2];
+        const T dx = k0 + la * ct[i] - px, dz = -la * st[i] - pz;
+        const T dg = -la * (st[i] * dx + ct[i] * dz);
+        const T sigma = pz <= 0 ? T(1) : T(-1);
+        ok = ok && sigma * dg <= T(1e3) * eps * la * lf;
+    }
+    for (int k = 0; k < 3; k++) ok = ok && std::isfinite(x[k]);
+    return ok || degenerate;
+}
+
+template <ffi::DataType DT>
+ffi::Error delta_feasibility(ffi::Buffer<DT> params, ffi::Buffer<DT> reference, ffi::Buffer<DT> lm,
+                             ffi::Buffer<ffi::U8> undecided, ffi::ResultBuffer<ffi::U8> ok) {
+    using T = ffi::NativeType<DT>;
+    if (params.element_count() != Delta::P) return ffi::Error::InvalidArgument("wrong number of mechanism constants");
+    if (reference.element_count() != 3) return ffi::Error::InvalidArgument("reference must be (3,)");
+    const auto dims = lm.dimensions();
+    if (dims.size() != 2 || dims[1] != 3 || undecided.element_count() != dims[0])
+        return ffi::Error::InvalidArgument("lm must be (n, 3) and undecided (n,)");
+    const int64_t n = dims[0];
+    const T* p = params.typed_data();
+    const T* r = reference.typed_data();
+    const T* q = lm.typed_data();
+    const uint8_t* u = undecided.typed_data();
+    uint8_t* out = ok->typed_data();
+#pragma omp parallel for schedule(static) if (n > 65536)
+    for (int64_t s = 0; s < n; s++) out[s] = u[s] ? static_cast<uint8_t>(delta_feasible(p, r, q + 3 * s)) : uint8_t(1);
+    return ffi::Error::Success();
+}
+
 // --- the top right singular vector of small matrices --------------------------------------
 //
 // v with |E v| = sigma_max(E), for a batch of (k, k) matrices E (k <= 8): the eigenvector of
@@ -520,6 +597,18 @@ HAPJAX_HANDLER(hapjax_fk_gough_stewart_f32, GoughStewart, ffi::F32)
 HAPJAX_HANDLER(hapjax_fk_gough_stewart_f64, GoughStewart, ffi::F64)
 HAPJAX_HANDLER(hapjax_fk_delta_f32, Delta, ffi::F32)
 HAPJAX_HANDLER(hapjax_fk_delta_f64, Delta, ffi::F64)
+
+#define HAPJAX_FEASIBLE(name, DT)                                                          \
+    XLA_FFI_DEFINE_HANDLER_SYMBOL(name, (delta_feasibility<DT>),                           \
+                                  ffi::Ffi::Bind()                                         \
+                                      .Arg<ffi::Buffer<DT>>()   /* params */               \
+                                      .Arg<ffi::Buffer<DT>>()   /* reference */            \
+                                      .Arg<ffi::Buffer<DT>>()   /* lm */                   \
+                                      .Arg<ffi::Buffer<ffi::U8>>() /* undecided */         \
+                                      .Ret<ffi::Buffer<ffi::U8>>() /* ok */);
+
+HAPJAX_FEASIBLE(hapjax_feasible_delta_f32, ffi::F32)
+HAPJAX_FEASIBLE(hapjax_feasible_delta_f64, ffi::F64)
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(hapjax_top_vector_f32, top_vector<ffi::F32>,
                               ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
