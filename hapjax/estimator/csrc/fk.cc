@@ -346,7 +346,7 @@ struct Run {
     }
 };
 
-// Fresh output buffers are first touched here: one page fault per 4 kB page was most of a
+// Fresh output buffers are first touched here: one page fault per 4 kB page was a large share of a
 // large call's time. Where the kernel offers transparent huge pages on request (Linux,
 // "madvise" mode), ask for them on the 2 MB-aligned interior of each large output.
 inline void advise_huge(void* data, size_t bytes) {
