@@ -15,6 +15,18 @@ SLOW = {
     "test_native.py::test_derivatives_equal_the_jax_kernel[gough_stewart]": "default: the stylus case (one jvp rule)",
     "test_native.py::test_derivatives_equal_the_jax_kernel[delta]": "default: the stylus case (one jvp rule)",
     "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[stylus-float64]": "default: the float32 case",
+    "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[gough_stewart-float32]":
+        "default: the stylus case (the blocking and padding are shared by every mechanism)",
+    "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[delta-float32]":
+        "default: the stylus case (the blocking and padding are shared by every mechanism)",
+    "test_native.py::test_native_equals_the_jax_kernel[stylus-float64]":
+        "default: test_status_codes_equal_the_jax_kernel (float64 values and statuses, every mechanism)",
+    "test_native.py::test_native_equals_the_jax_kernel[gough_stewart-float64]":
+        "default: test_status_codes_equal_the_jax_kernel (float64 values and statuses, every mechanism)",
+    "test_native.py::test_native_equals_the_jax_kernel[delta-float64]":
+        "default: test_status_codes_equal_the_jax_kernel (float64 values and statuses, every mechanism)",
+    "test_native.py::test_empty_batch_and_zero_iterations[gough_stewart]": "default: the stylus case (shared code)",
+    "test_native.py::test_empty_batch_and_zero_iterations[delta]": "default: the stylus case (shared code)",
     "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[gough_stewart-float64]": "default: the float32 case",
     "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[delta-float64]": "default: the float32 case",
     "test_protocol.py::test_maps_on_two_devices_match_one":

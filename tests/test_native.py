@@ -183,8 +183,9 @@ def test_derivatives_equal_the_jax_kernel(name):
                 return jnp.sum(hj.fk_fixed_jacobian(m, q, x_init, iters=6).x ** 2)
         return f
 
-    ga = jax.grad(loss("native"), argnums=(0, 1, 2))(m, q, x_init)
-    gb = jax.grad(loss("jax"), argnums=(0, 1, 2))(m, q, x_init)
+    # Jitted: tracing once is far cheaper than dispatching the blocked kernel op by op.
+    ga = jax.jit(jax.grad(loss("native"), argnums=(0, 1, 2)))(m, q, x_init)
+    gb = jax.jit(jax.grad(loss("jax"), argnums=(0, 1, 2)))(m, q, x_init)
     for a, b in zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
     dq = jnp.asarray(np.random.default_rng(0).normal(size=q.shape))
