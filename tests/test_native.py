@@ -277,7 +277,7 @@ def test_delta_feasibility_falls_back_for_a_subclass():
             return x, jnp.zeros_like(ok), jnp.zeros_like(deg)  # nothing is reachable
 
     strict = Strict(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
-    assert _native.target(strict, np.float64) is not None
+    assert _native.target(strict, np.float64) is not None and strict.native_feasibility() is None
     assert _native.feasible_target(_native.target(strict, np.float64), strict) is None
     a = _solve("native", strict, q, x_init, iters=8)
     b = _solve("jax", strict, q, x_init, iters=8)

@@ -131,17 +131,12 @@ def top_vector(name: str, a: jax.Array) -> jax.Array:
 
 def feasible_target(name: str, geometry) -> str | None:
     """The FFI target of the feasibility test that goes with the estimator target ``name``
-    (:func:`target`), or ``None`` (the test runs in JAX): the delta's, while ``geometry``
-    keeps :class:`~hapjax.mechanisms.Delta`'s own ``feasible`` and ``closed_form``."""
-    from ..mechanisms._delta import Delta
-
-    kind = name.removeprefix("hapjax_fk_").rsplit("_", 1)[0]
-    if kind not in _FEASIBLE or not isinstance(geometry, Delta):
+    (:func:`target`), or ``None`` (the test runs in JAX): the one the mechanism names
+    (:meth:`~hapjax.mechanisms.Mechanism.native_feasibility`), where the library holds it."""
+    kind = getattr(geometry, "native_feasibility", lambda: None)()
+    if kind not in _FEASIBLE:
         return None
-    cls = type(geometry)
-    if cls.feasible is not Delta.feasible or cls.closed_form is not Delta.closed_form:
-        return None
-    return name.replace("hapjax_fk_", "hapjax_feasible_")
+    return f"hapjax_feasible_{kind}_{name.rsplit('_', 1)[1]}"
 
 
 def feasible(name: str, geometry, lm, reference, undecided) -> jax.Array:

@@ -326,6 +326,13 @@ class Mechanism:
         """The flat constants the native kernel reads (see ``csrc/fk.cc``), ``dtype``."""
         raise NotImplementedError
 
+    def native_feasibility(self) -> str | None:
+        """The native test that evaluates this mechanism's :meth:`feasible` on the native
+        estimator path (``"delta"``), or ``None`` for the JAX test. A mechanism that returns
+        a name reads the constants of :meth:`native_params`; a subclass that changes
+        :meth:`feasible` or :meth:`closed_form` gets ``None``."""
+        return None
+
     def jacobian_lipschitz(self, x0, radius) -> float:
         """``H`` with ``‖J(x) - J(y)‖₂ ≤ H · distance(x, y)`` for ``x, y`` in the metric ball
         of ``radius`` about ``x0`` (per mm); used by the certified covering."""

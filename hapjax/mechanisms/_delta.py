@@ -217,6 +217,11 @@ class Delta(Mechanism):
     def native_kernel(self) -> str | None:
         return _native_kind(self, Delta, "delta")
 
+    def native_feasibility(self) -> str | None:
+        cls = type(self)
+        own = cls.feasible is Delta.feasible and cls.closed_form is Delta.closed_form
+        return "delta" if own and self.native_kernel() == "delta" else None
+
     def native_params(self, dtype) -> jax.Array:
         """``(R_b, R_e, l_a, l_f)``, ``(4,)`` mm."""
         return jnp.stack(self._dims(dtype))
