@@ -175,6 +175,9 @@ struct GoughStewart {
 struct Delta {
     static constexpr int M = 3;
     static constexpr int P = 4;
+    // cos and sin of the arms' azimuths phi_i = 0, 120, 240 degrees
+    static constexpr double COS[3] = {1.0, -0.5, -0.5};
+    static constexpr double SIN[3] = {0.0, 0.86602540378443864676, -0.86602540378443864676};
     template <typename T>
     struct Consts {
         T k0, la2, cc0, lf2;
@@ -195,7 +198,7 @@ struct Delta {
     }
     template <typename T>
     static inline void residual(const Consts<T>& k, const T* L, const T* v, T* r) {
-        const T c1 = T(-0.5), s1 = T(0.86602540378443864676), c2 = T(-0.5), s2 = T(-0.86602540378443864676);
+        const T c1 = T(COS[1]), s1 = T(SIN[1]), c2 = T(COS[2]), s2 = T(SIN[2]);
         r[0] = L[0] - arm(k, v[0], v[1], v[2]);
         r[1] = L[1] - arm(k, c1 * v[0] + s1 * v[1], c1 * v[1] - s1 * v[0], v[2]);
         r[2] = L[2] - arm(k, c2 * v[0] + s2 * v[1], c2 * v[1] - s2 * v[0], v[2]);
@@ -402,8 +405,8 @@ template <typename T>
 bool delta_feasible(const T* p, const T* ref, const T* q) {
     const T k0 = p[0] - p[1], la = p[2], lf = p[3];
     const T eps = std::numeric_limits<T>::epsilon();
-    const T C[3] = {T(1), T(-0.5), T(-0.5)};
-    const T S[3] = {T(0), T(0.86602540378443864676), T(-0.86602540378443864676)};
+    const T C[3] = {T(Delta::COS[0]), T(Delta::COS[1]), T(Delta::COS[2])};
+    const T S[3] = {T(Delta::SIN[0]), T(Delta::SIN[1]), T(Delta::SIN[2])};
     T ct[3], st[3], c[3][3];
     for (int i = 0; i < 3; i++) {
         ct[i] = std::cos(q[i]), st[i] = std::sin(q[i]);
