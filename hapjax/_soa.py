@@ -14,6 +14,10 @@ import numpy as np
 from jax.extend.random import threefry2x32_p
 
 
+#: Counter stream of sampled poses: the maps' (box and ball) and :func:`hapjax.sample_ball`'s.
+POSE_STREAM = 1
+
+
 def words(key_data, index, stream: int, n: int) -> list[jax.Array]:
     """``n`` uint32 words, each ``(len(index),)``, Threefry-2x32 of ``(index, stream·2^16 + b)``."""
     out = []

@@ -143,7 +143,9 @@ def test_gradients_match_finite_differences(geometry):
         return jnp.dot(w, hj.fk_fixed_jacobian(g, l, x_init, iters=4).x)
 
     g_geom, g_len = jax.grad(f, argnums=(0, 1))(geometry, lm)
-    h = 1e-6
+    # Central differences of f ~ 10^3 (poses ~ 400 mm): h = 1e-6 leaves a round-off of about
+    # 1e-6 relative, as large as the tolerance; at h = 1e-4 both error terms are ~1e-8.
+    h = 1e-4
     for i in range(6):
         e = jnp.zeros(6).at[i].set(h)
         fd = (f(geometry, lm + e) - f(geometry, lm - e)) / (2 * h)

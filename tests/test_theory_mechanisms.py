@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import hapjax as hj
 from hapjax import bounds
 from hapjax.mechanisms._base import Mechanism, safe_norm
 from hapjax.theory import _numerical_bounds as nb
@@ -87,7 +88,7 @@ D = 1.0
 
 @functools.partial(jax.jit, static_argnums=2)
 def _poses(m, r, n, key):
-    return _reproduce._ball_poses(m, key, m.nominal, r, n)
+    return hj.sample_ball(key, m.nominal, r, n, mechanism=m)
 
 
 @functools.partial(jax.jit, static_argnums=1)

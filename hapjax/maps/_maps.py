@@ -48,7 +48,7 @@ BLOCK_SAMPLES = 16384
 #: Largest aggregate, bytes per device, that a map accepts.
 MAX_AGGREGATE_BYTES = 256 * 2**20
 
-_STREAM_POSE, _STREAM_ERROR = 1, 2
+_STREAM_POSE, _STREAM_ERROR = _soa.POSE_STREAM, 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -659,8 +659,13 @@ def prepare(
 def run_map(spec: MapSpec, geometry: Mechanism, nominals=None, *, chunk_size: int = 2**20, block_samples_: int = BLOCK_SAMPLES,
             devices=None) -> dict[str, np.ndarray]:
     """Compute a whole map in memory and return its per-cell statistics
-    (:func:`hapjax.maps._aggregate.statistics`) with ``edges`` (a list per map axis)."""
-    run = prepare(spec, geometry, nominals, chunk_size=chunk_size, block_samples_=block_samples_, devices=devices)
+    (:func:`hapjax.maps._aggregate.statistics`) with ``edges`` (a list per map axis).
+    A later call with the same settings and block size reuses the compiled programs."""
+    from ._run import _prepare, map_fingerprint  # _run builds on this module
+
+    make_problem(spec, geometry, nominals)  # ValueError on bad input before the fingerprint
+    fp = map_fingerprint(spec, geometry, nominals)
+    run = _prepare(spec, geometry, nominals, fp, chunk_size, block_samples_, devices, None)
     for first in range(0, run.prob.spec.n_poses, run.chunk_poses):
         run.run_chunk(first)
     stats = agg_.statistics(run.merged(), run.prob.nominals.shape[0])

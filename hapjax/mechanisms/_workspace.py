@@ -1,20 +1,24 @@
 """Workspaces and pose sampling from explicit keys (docs/stylus.md#workspace-coordinates).
 
 A **workspace** is a box of stylus centres times ranges of azimuth and elevation. Random
-samples derive their randomness from ``fold_in(key, global_index)``, so sample ``i`` is the
-same whatever the batch it is drawn in (the maps rely on this for reproducibility).
+samples depend only on the key and their global index (:func:`sample_workspace` through
+``fold_in(key, index)``, :func:`sample_ball` through the maps' counter-based words), so sample
+``i`` is the same whatever the batch it is drawn in.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..mechanisms._stylus import DEFAULT_NOMINAL_CENTRE_MM, centre_direction, pose_from_centre
+from .. import _soa
+from .._checks import as_poses, is_concrete
+from ._stylus import BALL_WORDS, DEFAULT_NOMINAL_CENTRE_MM, ball_soa, centre_direction, pose_from_centre
 
 #: Names and units of the five workspace coordinates, in order.
 WORKSPACE_AXES = ("x", "y", "z", "azimuth", "elevation")
@@ -154,48 +158,83 @@ def random_directions(key, shape, d=1.0, dtype=None) -> jax.Array:
     return d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)
 
 
-@functools.partial(jax.jit, static_argnames=("n", "tries"))
-def sample_ball(key, nominal, r, n: int, *, start: int = 0, tries: int = 16) -> jax.Array:
-    """Poses with both end points within ``r`` of the nominal's: ``|p - p0| <= r``, ``|q - q0| <= r``
-    and ``|p - q| = |p0 - q0|`` (the Theorem's ball).
+@functools.partial(jax.jit, static_argnames="n")
+def _ball(key_data, nominal, r, start, mechanism, n: int) -> jax.Array:
+    dtype = nominal.dtype
+    index = jnp.arange(n, dtype=jnp.uint32) + start.astype(jnp.uint32)
+    r = jnp.asarray(r, dtype)
+    if mechanism is None:  # the stylus of the nominal's length
+        w = _soa.words(key_data, index, _soa.POSE_STREAM, BALL_WORDS)
+        x = ball_soa(w, nominal, r, _soa.norm([nominal[3 + i] - nominal[i] for i in range(3)]), dtype)
+    else:
+        mechanism = mechanism.astype(dtype)
+        w = _soa.words(key_data, index, _soa.POSE_STREAM, mechanism.ball_words)
+        x = mechanism.ball_soa(w, nominal, r, dtype)
+    return x.T
 
-    ``p`` is uniform in its ball; ``q`` is a point uniform in the ball about ``q0`` projected
-    radially onto the sphere ``|q - p| = L``, accepted if it stays within ``r`` of ``q0``
-    (``tries`` candidates; if all fail, the projection of ``q0`` itself, always within
-    ``|p - p0| <= r``). Pose ``i`` depends only on ``(key, start + i)``.
+
+def sample_ball(key, nominal, r, n: int, *, start: int = 0, mechanism=None) -> jax.Array:
+    """``n`` poses of the Theorem's metric ball of radius ``r`` about ``nominal``.
+
+    The one ball sampler of hapjax: the mechanism's ``ball_soa`` (the maps' ball poses) fed
+    with counter-based Threefry words of the key's data (``docs/maps.md#samples``). Pose
+    ``i`` depends only on ``(key, start + i)``, so a pose is the same whatever the batch it is
+    drawn in, and ``sample_ball(jax.random.key(s), ...)`` draws the poses of a ball map of
+    seed ``s``.
+
+    Without ``mechanism``, the stylus ball ``|p - p0| <= r``, ``|q - q0| <= r``,
+    ``|p - q| = L = |p0 - q0|`` (``docs/stylus.md#metric``): ``p`` uniform in its ball, ``q``
+    uniform by area on the cap of the sphere ``|q - p| = L`` within ``r`` of ``q0``, sampled
+    exactly (never empty; there is no rejection, hence no ``tries`` argument any more). With
+    a ``mechanism``, its ball ``distance(x, nominal) <= r`` by its ``ball_soa``: the same for
+    the stylus (with its ``stylus_length``), by default ``ball_from_normals`` (a chart
+    direction and the radius fraction ``u^(1/n)``, ``docs/mechanisms.md#metric``).
+
+    Jit-able with ``n`` static; the arguments are checked before tracing where concrete.
 
     Args:
-        key: a ``jax.random`` key.
-        nominal: ``(6,)`` nominal pose, mm.
-        r: radius, mm.
-        n: number of poses.
+        key: a ``jax.random`` key (the default ``threefry2x32`` implementation).
+        nominal: ``(n_dof,)`` nominal pose, mm (``(6,)`` for the stylus); ``None`` with a
+            ``mechanism``: its own nominal.
+        r: radius, mm, finite and positive.
+        n: number of poses, ``>= 0``.
+        start: global index of the first pose.
+        mechanism: a hapjax mechanism whose ball to sample; default the stylus.
 
     Returns:
-        ``(n, 6)`` poses, mm, in the nominal's dtype.
+        ``(n, n_dof)`` poses, mm, in the nominal's dtype (integers promoted to the default
+        float dtype).
     """
-    nominal = jnp.asarray(nominal)
-    dtype = nominal.dtype
-    p0, q0 = nominal[:3], nominal[3:]
-    L = jnp.linalg.norm(p0 - q0)
-    r = jnp.asarray(r, dtype)
+    from ._base import check_mechanism
 
-    def in_ball(k, centre):
-        z = jax.random.normal(k, (3,), dtype)
-        u = jax.random.uniform(jax.random.fold_in(k, 1), (), dtype)
-        return centre + r * jnp.cbrt(u) * z / jnp.linalg.norm(z)
-
-    def one(i):
-        k = jax.random.fold_in(key, i)
-        p = in_ball(jax.random.fold_in(k, 0), p0)
-
-        def project(c):
-            v = c - p
-            return p + L * v / jnp.linalg.norm(v)
-
-        cands = jax.vmap(lambda t: project(in_ball(jax.random.fold_in(k, t + 1), q0)))(jnp.arange(tries))
-        ok = jnp.linalg.norm(cands - q0, axis=-1) <= r
-        q = jnp.where(jnp.any(ok), cands[jnp.argmax(ok)], project(q0))
-        return jnp.concatenate([p, q])
-
-    idx = jnp.arange(n, dtype=jnp.uint32) + jnp.asarray(start).astype(jnp.uint32)
-    return jax.vmap(one)(idx)
+    if mechanism is not None:
+        check_mechanism(mechanism, "mechanism", validate=False)
+        if nominal is None:
+            nominal = mechanism.nominal
+    elif nominal is None:
+        raise ValueError("sample_ball needs a nominal pose (or a mechanism whose nominal to use)")
+    width = 6 if mechanism is None else mechanism.n
+    nominal = as_poses("nominal", nominal, width=width)
+    if nominal.shape != (width,):
+        raise ValueError(f"nominal must be one pose of shape ({width},), got {tuple(nominal.shape)}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"n must be a non-negative integer, got {n!r}")
+    if np.ndim(r) != 0:
+        raise ValueError(f"r must be a scalar radius (mm), got shape {np.shape(r)}")
+    if is_concrete(r) and not (math.isfinite(float(r)) and float(r) > 0):
+        raise ValueError(f"r must be finite and positive (mm), got {r!r}")
+    if isinstance(start, bool) or np.ndim(start) != 0:
+        raise ValueError(f"start must be a non-negative integer, got {start!r}")
+    if is_concrete(start):
+        if not (isinstance(start, (int, np.integer)) or jnp.issubdtype(jnp.result_type(start), jnp.integer)):
+            raise ValueError(f"start must be a non-negative integer, got {start!r}")
+        if not 0 <= int(start) <= 2**32 - int(n):
+            raise ValueError(f"start must satisfy 0 <= start and start + n <= 2**32, got start = {start!r}, n = {n}")
+    try:
+        key_data = jax.random.key_data(key)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"key must be a jax.random key, got {key!r}") from err
+    if key_data.shape != (2,) or key_data.dtype != jnp.uint32:
+        raise ValueError("key must be one jax.random key of the default threefry2x32 implementation "
+                         f"(jax.random.key(seed)), got key data of shape {tuple(key_data.shape)}")
+    return _ball(key_data, nominal, r, jnp.asarray(start), mechanism, int(n))

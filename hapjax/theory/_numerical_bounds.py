@@ -10,11 +10,11 @@ Two estimates of ``δ*(r) = sup σ(E(x))`` over the Theorem's ball ``B(r)`` of a
   best-first. Reported as ``min(that, δ)`` with the closed-form ``δ`` (Lemma 1 for the
   stylus, :func:`hapjax.bounds.delta_lipschitz` otherwise).
 
-So ``δ_num <= δ* <= δ_cert <= δ`` always. The stylus keeps its own sampler, exact projection
-and (centre, direction) covering (``docs/certified.md#ball``); every other mechanism takes
-the generic path through the protocol (``docs/certified.md#other-mechanisms``): its
-``ball_from_normals`` sampler, a radial retraction onto the ball (or its own
-``project_ball``), and a covering of its ``chart_box`` by chart boxes whose metric radius
+So ``δ_num <= δ* <= δ_cert <= δ`` always. Every mechanism's ball is sampled by
+:func:`hapjax.sample_ball` (its ``ball_soa``). The stylus keeps its own exact projection and
+(centre, direction) covering (``docs/certified.md#ball``); every other mechanism takes the
+generic path through the protocol (``docs/certified.md#other-mechanisms``): a radial
+retraction onto the ball (or its own ``project_ball``), and a covering of its ``chart_box`` by chart boxes whose metric radius
 comes from ``cell_metric_radius`` (or ``metric_lipschitz``), bounded with
 ``jacobian_lipschitz``. Both run host-side loops over jitted batches of fixed size (one
 compilation per mechanism type and dtype), take seconds, and are not differentiated.
@@ -159,7 +159,7 @@ def _ascend(geometry, nominal, x, s, starts, steps, learning_rate, scale, projec
 
 @functools.partial(jax.jit, static_argnames=("samples", "starts", "steps"))
 def _sampled(geometry, nominal, r, key, samples, starts, steps, learning_rate):
-    x = sample_ball(jax.random.fold_in(key, 0), nominal, r, samples)
+    x = sample_ball(jax.random.fold_in(key, 0), nominal, r, samples, mechanism=geometry)
     s = _bounds.sigma_e(geometry, x, nominal)
     return _ascend(geometry, nominal, x, s, starts, steps, learning_rate, jnp.maximum(r, 1e-3),
                    lambda xx: project_to_ball(xx, nominal, r))
@@ -191,11 +191,7 @@ def chart_scale(mechanism, nominal, r):
 
 @functools.partial(jax.jit, static_argnames=("samples", "starts", "steps"))
 def _sampled_generic(mechanism, nominal, r, key, samples, starts, steps, learning_rate):
-    n = nominal.shape[-1]
-    k = jax.random.fold_in(key, 0)
-    normals = jax.random.normal(jax.random.fold_in(k, 0), (samples, n), nominal.dtype)
-    uniform = jax.random.uniform(jax.random.fold_in(k, 1), (samples,), nominal.dtype)
-    x = mechanism.ball_from_normals(jnp.broadcast_to(nominal, (samples, n)), normals, uniform, r)
+    x = sample_ball(jax.random.fold_in(key, 0), nominal, r, samples, mechanism=mechanism)
     s = _bounds.sigma_e(mechanism, x, nominal)
     return _ascend(mechanism, nominal, x, s, starts, steps, learning_rate, chart_scale(mechanism, nominal, r),
                    lambda xx: retract_to_ball(mechanism, xx, nominal, r))
@@ -208,10 +204,10 @@ def delta_sampled(geometry, r, key, *, samples: int = 16384, starts: int = 64, s
 
     ``samples`` poses of the ball; from the ``starts`` best, ``steps`` of gradient ascent
     (``optax.sgd`` with momentum) on ``|E(x) v|`` over ``(x, |v| = 1)``, each step followed by
-    a map into the ball and ``v / |v|``. Stylus: poses from :func:`hapjax.sample_ball`, the
-    exact projection :func:`project_to_ball` (every iterate has ``|p - q| = L`` and lies in
-    the ball), coordinates scaled by ``r``. Other mechanisms: poses from their
-    ``ball_from_normals``, :func:`retract_to_ball`, and each chart axis scaled by ``r`` times
+    a map into the ball and ``v / |v|``. Poses from :func:`hapjax.sample_ball` (the
+    mechanism's ``ball_soa``). Stylus: the exact projection :func:`project_to_ball` (every
+    iterate has ``|p - q| = L`` and lies in the ball), coordinates scaled by ``r``. Other
+    mechanisms: :func:`retract_to_ball`, and each chart axis scaled by ``r`` times
     its :meth:`Mechanism.metric_scale` (so that one learning rate fits every radius and unit).
 
     Args:

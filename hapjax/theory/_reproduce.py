@@ -41,15 +41,6 @@ _worst = jax.jit(_bounds.worst_linear_direction)
 
 
 @functools.partial(jax.jit, static_argnames="n")
-def _ball_poses(mechanism, key, nominal, r, n: int):
-    """``n`` poses of the metric ball from the mechanism's ``ball_from_normals``."""
-    dim = nominal.shape[-1]
-    normals = jax.random.normal(jax.random.fold_in(key, 0), (n, dim), nominal.dtype)
-    uniform = jax.random.uniform(jax.random.fold_in(key, 1), (n,), nominal.dtype)
-    return mechanism.ball_from_normals(jnp.broadcast_to(nominal, (n, dim)), normals, uniform, r)
-
-
-@functools.partial(jax.jit, static_argnames="n")
 def _directions(mechanism, key, d, n: int):
     """``n`` chart errors ``e = d W^{-1} u`` with ``u`` uniform on the unit sphere: uniform on
     the sphere ``|W e| = d`` of the error norm (``W = I`` without ``error_weights``)."""
@@ -140,8 +131,7 @@ def measured_rates(geometry, r: float, d: float, samples: int, iters: int, key) 
     """Measured per-sample contraction ``ρ̂ = max_k ρ_k`` (``docs/theory.md#measured-contraction``)
     on the ball of radius ``r``, any mechanism.
 
-    ``samples`` poses of the ball (stylus: :func:`hapjax.sample_ball`; others: their
-    ``ball_from_normals``), each run twice: initial error of size ``d`` (in the error norm) in
+    ``samples`` poses of the ball (:func:`hapjax.sample_ball`), each run twice: initial error of size ``d`` (in the error norm) in
     a random direction and in the worst linear direction. Only runs with at least one step
     above the round-off floor give a ``ρ̂`` (no ratio of round-off is reported).
 
@@ -151,12 +141,11 @@ def measured_rates(geometry, r: float, d: float, samples: int, iters: int, key) 
     """
     k_pose, k_dir = jax.random.split(key)
     dtype = geometry.nominal.dtype
+    x = _sample_ball(k_pose, geometry.nominal, jnp.asarray(r, dtype), samples, mechanism=geometry)
     if _numerical_bounds.is_stylus(geometry):
-        x = _sample_ball(k_pose, geometry.nominal, jnp.asarray(r, dtype), samples)
         e_rand = random_directions(k_dir, (samples,), d, x.dtype)
         measure = _measure
     else:
-        x = _ball_poses(geometry, k_pose, geometry.nominal, jnp.asarray(r, dtype), samples)
         e_rand = _directions(geometry, k_dir, jnp.asarray(d, dtype), samples)
         measure = measure_contraction
     e = jnp.concatenate([e_rand, _worst(geometry, x, jnp.asarray(d, x.dtype))])
