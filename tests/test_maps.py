@@ -1,5 +1,6 @@
 """Convergence maps: per-sample metrics, aggregates against NumPy, invariances, bounds, CLI errors."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -191,6 +192,25 @@ def test_chunk_and_block_size_do_not_change_the_map():
             if k != "edges" and np.issubdtype(np.asarray(ref[k]).dtype, np.integer):
                 np.testing.assert_array_equal(out[k], ref[k], err_msg=k)
         np.testing.assert_allclose(out["rho_max"], ref["rho_max"], rtol=1e-9, atol=0)
+
+
+def test_a_second_map_of_the_same_settings_reuses_the_compiled_program(monkeypatch):
+    from hapjax.maps import _run
+
+    monkeypatch.setattr(_run, "_PREPARED", {})
+    calls = []
+    prepare = _maps.prepare
+    monkeypatch.setattr(_maps, "prepare", lambda *a, **k: calls.append(1) or prepare(*a, **k))
+    g = hj.default_geometry()
+    spec = _maps.MapSpec(samples=600, errors_per_pose=2, axes=("x",), bins=2, seed=4)
+    first = _maps.run_map(spec, g, block_samples_=200)
+    again = _maps.run_map(spec, g, chunk_size=400, block_samples_=200)  # the chunk size is a runtime value
+    assert len(calls) == 1
+    for k in first:
+        if k != "edges":
+            np.testing.assert_array_equal(again[k], first[k], err_msg=k)
+    _maps.run_map(dataclasses.replace(spec, seed=5), g, block_samples_=200)  # other settings: compiled anew
+    assert len(calls) == 2
 
 
 def test_ball_map_lies_below_the_guarantee():

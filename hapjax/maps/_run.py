@@ -263,7 +263,8 @@ def _prepare(spec, geometry, nominals, fp, chunk_size, block_samples, devices, i
     """:func:`hapjax.maps._maps.prepare`, reusing the compiled programs of an earlier run of
     the same settings and block size in this process (the chunk size is a runtime value)."""
     devs = list(jax.devices() if devices is None else devices)
-    key = (fp, block_samples, tuple(str(d) for d in devs), jax.process_index())
+    # The class too: a subclass may change the kinematics without changing the JSON form.
+    key = (fp, type(geometry), block_samples, tuple(str(d) for d in devs), jax.process_index())
     cached = _PREPARED.pop(key, None)
     if cached is None:
         run = _maps.prepare(spec, geometry, nominals, chunk_size=chunk_size, block_samples_=block_samples,
