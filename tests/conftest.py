@@ -29,6 +29,9 @@ SLOW = {
     "test_native.py::test_empty_batch_and_zero_iterations[delta]": "default: the stylus case (shared code)",
     "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[gough_stewart-float64]": "default: the float32 case",
     "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[delta-float64]": "default: the float32 case",
+    "test_tables.py::test_certificate_is_never_below_sampled_plus_ascent[gough_stewart]":
+        "default: the delta case (the same generic sub-cell certificate) and the Gough-Stewart Lipschitz bound "
+        "on sampled and ascended pairs (test_gough_stewart)",
     "test_protocol.py::test_maps_on_two_devices_match_one":
         "two subprocess maps per mechanism (default: test_maps device-count invariance)",
     "test_kernel.py::test_sharded_matches_unsharded_on_two_devices":

@@ -183,14 +183,15 @@ def test_derivatives_equal_the_jax_kernel(name):
                 return jnp.sum(hj.fk_fixed_jacobian(m, q, x_init, iters=6).x ** 2)
         return f
 
-    # Jitted: tracing once is far cheaper than dispatching the blocked kernel op by op.
+    # Jitted (gradients and tangents): tracing once is far cheaper than dispatching the
+    # blocked kernel op by op.
     ga = jax.jit(jax.grad(loss("native"), argnums=(0, 1, 2)))(m, q, x_init)
     gb = jax.jit(jax.grad(loss("jax"), argnums=(0, 1, 2)))(m, q, x_init)
     for a, b in zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
     dq = jnp.asarray(np.random.default_rng(0).normal(size=q.shape))
-    ta = jax.jvp(lambda q: loss("native")(m, q, x_init), (q,), (dq,))
-    tb = jax.jvp(lambda q: loss("jax")(m, q, x_init), (q,), (dq,))
+    ta = jax.jit(lambda q, dq: jax.jvp(lambda q: loss("native")(m, q, x_init), (q,), (dq,)))(q, dq)
+    tb = jax.jit(lambda q, dq: jax.jvp(lambda q: loss("jax")(m, q, x_init), (q,), (dq,)))(q, dq)
     np.testing.assert_allclose(np.asarray(ta[1]), np.asarray(tb[1]), rtol=1e-12)
     assert abs(float(ta[0]) - float(tb[0])) <= 1e-9 * abs(float(tb[0]))
 
