@@ -364,3 +364,36 @@ def test_two_processes_with_jax_distributed_match_one(tmp_path):
     with np.load(tmp_path / "multi" / "map.npz") as a, np.load(tmp_path / "single" / "map.npz") as b:
         for k in a.files:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_heatmaps_and_reproduce_outputs_are_written_whole(small, tmp_path):
+    """The figures and ``reproduce.json`` go through unique temporary files: afterwards only
+    the outputs are there, and a failing writer leaves an earlier output as it was."""
+    pytest.importorskip("matplotlib")
+    from hapjax.plots import _plot_maps
+    from hapjax.theory import _reproduce
+
+    g, noms, spec, stats, per = small
+    paths = _plot_maps.write_heatmaps(stats, stats["edges"], spec.axes, str(tmp_path), "test")
+    assert paths and sorted(os.listdir(tmp_path)) == sorted(os.path.basename(p) for p in paths)
+    for p in paths:
+        with open(p, "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    before = open(paths[0], "rb").read()
+    import matplotlib.figure
+
+    def broken(self, path, **kw):  # a writer that dies half-way through its file
+        with open(path, "wb") as f:
+            f.write(b"partial")
+        raise OSError("disk full")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(matplotlib.figure.Figure, "savefig", broken)
+        with pytest.raises(OSError, match="disk full"):
+            _plot_maps.write_heatmaps(stats, stats["edges"], spec.axes, str(tmp_path), "test")
+    assert open(paths[0], "rb").read() == before
+    assert sorted(os.listdir(tmp_path)) == sorted(os.path.basename(p) for p in paths)
+    out = tmp_path / "r"
+    with pytest.raises(Exception):
+        _reproduce.write_outputs({"rows": float("nan")}, str(out))  # the figure fails: no temporary file stays
+    assert os.listdir(out) == ["reproduce.json"]

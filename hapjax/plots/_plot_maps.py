@@ -13,6 +13,7 @@ import os
 
 import numpy as np
 
+from .. import _files
 from ..mechanisms._workspace import WORKSPACE_AXES, WORKSPACE_UNITS
 from ..plots._plots import pyplot
 
@@ -113,8 +114,10 @@ def write_heatmaps(stats: dict, edges: list, axes: tuple, outdir: str, subtitle:
             note += f"; dashed: ρ̂ = 1 (black), ρ̂ = {rho_target:g} (orange)"
         ax.set_title("\n".join([title, *(part.strip() for part in subtitle.split(";")), note]), fontsize=8)
         path = os.path.join(outdir, f"{stem}.png")
-        fig.savefig(f"{path}.tmp.png", dpi=110)
-        plt.close(fig)
-        os.replace(f"{path}.tmp.png", path)
+        try:
+            with _files.staged(path, ".png") as tmp:  # a unique temporary file, moved over ``path``
+                fig.savefig(tmp, dpi=110)
+        finally:
+            plt.close(fig)
         paths.append(path)
     return paths

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import os
 import time
@@ -22,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _files
+from ..plots import _plots
 from ..theory import _bounds
 
 from ..theory import _numerical_bounds
@@ -405,9 +406,10 @@ def write_outputs(result: dict, out_dir: str) -> dict:
     (``figure`` is ``None`` when matplotlib is missing)."""
     os.makedirs(out_dir, exist_ok=True)
     json_path = os.path.join(out_dir, "reproduce.json")
-    with open(json_path + ".tmp", "w") as fh:
-        json.dump(to_json(result), fh, indent=2, allow_nan=False)
-        fh.write("\n")
-    os.replace(json_path + ".tmp", json_path)
+    _files.write_json(json_path, to_json(result))  # atomically, through a unique temporary file
     fig_path = os.path.join(out_dir, "figure5.png")
-    return {"json": json_path, "figure": fig_path if plot_figure5(result, fig_path) else None}
+    if _plots.pyplot() is None:
+        return {"json": json_path, "figure": None}
+    with _files.staged(fig_path, ".png") as tmp:
+        plot_figure5(result, tmp)
+    return {"json": json_path, "figure": fig_path}
