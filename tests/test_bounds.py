@@ -24,9 +24,10 @@ SAMPLED = dict(samples=4096, starts=64, steps=200)  # one compilation of the asc
 #: Float64 figures of the default geometry's sampled and certified bounds, recorded before the
 #: bounds went through the mechanism protocol: the stylus keeps its own paths, and these values.
 STYLUS_FIGURES = {
-    # delta_sampled(r = 6, key 0, SAMPLED); re-pinned when hj.sample_ball took the maps' ball
-    # distribution (q uniform by area on its cap; before: 0.13433785088048877).
-    "delta_sampled_6": 0.13433857642499322,
+    # delta_sampled(r = 6, key 0, SAMPLED). Re-pinned when hj.sample_ball took the maps' ball
+    # distribution (q uniform by area on its cap; before: 0.13433785088048877, then
+    # 0.13433857642499322), and when the ascent kept its best iterate, not its last.
+    "delta_sampled_6": 0.134423081214501,
     "rho_certified_6": 0.2697120585578905,  # rho_certified(r = 6, d = 1, budget 16384)
     "r_star_certified_8192": 11.857079134567657,  # r_star_certified(0.5, 1, budget 8192, tol 0.1)
 }

@@ -116,7 +116,8 @@ def _ascend(geometry, nominal, x, s, starts, steps, learning_rate, scale, projec
     projected momentum ascent on ``|E(x) v|`` over ``(x, |v| = 1)`` in coordinates scaled by
     ``scale`` (scalar or ``(n,)``); ``project`` maps poses into the ball. ``E`` is taken in
     the mechanism's error norm (:func:`hapjax.bounds.error_matrix`). Returns the largest
-    ``σ(E)`` seen (samples and ascent end points; NaN values are skipped) and its pose."""
+    ``σ(E)`` seen (the samples and every iterate of the ascent, which need not end at its
+    best; NaN values are skipped) and its pose."""
     best = jnp.argsort(-jnp.where(jnp.isnan(s), -jnp.inf, s))[:starts]
     x_start = x[best]
     _, _, vt = jnp.linalg.svd(_bounds.error_matrix(geometry, x_start, nominal))
@@ -139,17 +140,25 @@ def _ascend(geometry, nominal, x, s, starts, steps, learning_rate, scale, projec
     # the constraint's normal and the projection undoes it), SGD's steps project cleanly.
     opt = optax.sgd(learning_rate, momentum=0.5)
 
+    def value(prm):
+        s = _bounds.sigma_e(geometry, nominal + scale * prm["z"], nominal)
+        return jnp.where(jnp.isnan(s), -jnp.inf, s)
+
     def step(carry, _):
-        prm, state = carry
+        prm, state, z_best, s_best = carry
         g = jax.grad(lambda p: -objective(p))(prm)
         upd, state = opt.update(g, state, prm)
         prm = proj(optax.apply_updates(prm, upd))
-        return (prm, state), None
+        # Keep each start's best iterate: the ascent is not monotone (the retraction onto the
+        # ball and the momentum can lose what a step gained).
+        s_k = value(prm)
+        better = s_k > s_best
+        return (prm, state, jnp.where(better[:, None], prm["z"], z_best), jnp.where(better, s_k, s_best)), None
 
     params = proj(params)
-    (params, _), _ = jax.lax.scan(step, (params, opt.init(params)), length=steps)
-    x_end = nominal + scale * params["z"]
-    x_end = project(x_end)
+    carry = (params, opt.init(params), params["z"], value(params))
+    (_, _, z_best, _), _ = jax.lax.scan(step, carry, length=steps)
+    x_end = project(nominal + scale * z_best)
     s_end = _bounds.sigma_e(geometry, x_end, nominal)
     x_all = jnp.concatenate([x, x_end])
     s_all = jnp.concatenate([s, s_end])
