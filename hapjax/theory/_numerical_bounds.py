@@ -14,10 +14,11 @@ So ``δ_num <= δ* <= δ_cert <= δ`` always. Every mechanism's ball is sampled 
 :func:`hapjax.sample_ball` (its ``ball_soa``). The stylus keeps its own exact projection and
 (centre, direction) covering (``docs/certified.md#ball``); every other mechanism takes the
 generic path through the protocol (``docs/certified.md#other-mechanisms``): a radial
-retraction onto the ball (or its own ``project_ball``), and a covering of its ``chart_box`` by chart boxes whose metric radius
-comes from ``cell_metric_radius`` (or ``metric_lipschitz``), bounded with
-``jacobian_lipschitz``. Both run host-side loops over jitted batches of fixed size (one
-compilation per mechanism type and dtype), take seconds, and are not differentiated.
+retraction onto the ball (or its own ``project_ball``), and a covering of its ``chart_box``
+by chart boxes whose metric radius comes from ``cell_metric_radius`` (or
+``metric_lipschitz``), bounded with ``jacobian_lipschitz``. Both run host-side loops over
+jitted batches of fixed size (one compilation per mechanism type and dtype), take seconds,
+and are not differentiated.
 """
 
 from __future__ import annotations

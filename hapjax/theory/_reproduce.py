@@ -132,9 +132,10 @@ def measured_rates(geometry, r: float, d: float, samples: int, iters: int, key) 
     """Measured per-sample contraction ``ρ̂ = max_k ρ_k`` (``docs/theory.md#measured-contraction``)
     on the ball of radius ``r``, any mechanism.
 
-    ``samples`` poses of the ball (:func:`hapjax.sample_ball`), each run twice: initial error of size ``d`` (in the error norm) in
-    a random direction and in the worst linear direction. Only runs with at least one step
-    above the round-off floor give a ``ρ̂`` (no ratio of round-off is reported).
+    ``samples`` poses of the ball (:func:`hapjax.sample_ball`), each run twice: initial error
+    of size ``d`` (in the error norm) in a random direction and in the worst linear
+    direction. Only runs with at least one step above the round-off floor give a ``ρ̂`` (no
+    ratio of round-off is reported).
 
     Returns:
         ``{"max", "median", "geo_median", "runs", "counted", "diverged"}``; ``max``/``median``
