@@ -83,7 +83,7 @@ SLOW = {
     "test_solvers.py::test_bad_samples_get_status_and_leave_the_others_untouched":
         "default: test_protocol bad samples on every mechanism",
     "test_solvers.py::test_fixed_jacobian_one_step_equals_the_formula": "default: test_protocol step formula",
-    "test_maps.py::test_lean_contraction_matches_contraction_soa[float32]": "default: the float64 case",
+    "test_maps.py::test_contraction_metrics_follow_their_definitions[float32]": "default: the float64 case",
     "test_kernel.py::test_one_bad_sample_changes_no_other": "default: test_protocol bad samples",
     "test_design.py::test_objective_gradients_match_finite_differences[rho]": "default: the sigma case",
     "test_examples_theory.py::test_reproduce_paper_runs": "default: test_reproduce end to end",

@@ -308,26 +308,55 @@ def test_bad_nominal_files(monkeypatch, capsys, tmp_path):
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
-def test_lean_contraction_matches_contraction_soa(dtype):
-    """_maps.contract keeps contraction_soa's definitions (ρ̂, geometric mean, floor, tol)."""
+def test_contraction_metrics_follow_their_definitions(dtype):
+    """The one contraction loop (``_contraction.contract``, which maps, ``contraction_soa`` and
+    ``measure_contraction`` run) against the definitions applied to the estimator's stored
+    iterates: ρ̂ the largest counted ratio, the geometric mean of the counted ratios, the
+    round-off floor, the first iteration within ``tol``, divergence, the final residual."""
     from hapjax.estimator import _contraction
 
     g = hj.default_geometry().astype(dtype)
     x = hj.sample_workspace(jax.random.key(0), hj.default_workspace(), 2000, 145.0, dtype=jnp.dtype(dtype)).T
     e = hj.random_directions(jax.random.key(1), (2000,), 1.0, dtype=jnp.dtype(dtype)).T
     jinv = jnp.linalg.inv(g.jacobian(g.nominal))
-    one, tol = jnp.asarray(1.0, dtype), jnp.asarray(1e-6, dtype)
-    a, res = jax.jit(lambda x, xi: _maps.contract(g.lengths_soa, x, xi, jinv, one, 12, tol))(x, x + e)
-    b = jax.jit(lambda x, xi: _contraction.contraction_soa(g.lengths_soa, x, xi, jinv, one, 12, tol=tol))(x, x + e)
-    rtol = 1e-12 if dtype == "float64" else 1e-5
-    for name in ("counted", "iters_to_tol", "diverged"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
-    for name in ("rho_max", "rho_geo", "e0", "e_final"):
-        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=rtol, err_msg=name)
-    # The residual is that of the final estimate.
-    x12 = hj.fk_fixed_jacobian(g, g.lengths(x.T), (x + e).T, iters=12).x
-    np.testing.assert_allclose(res, jnp.max(jnp.abs(g.lengths(x12) - g.lengths(x.T)), axis=-1),
-                               rtol=1e-6 if dtype == "float64" else 1e-2, atol=1e-12 if dtype == "float64" else 1e-4)
+    iters, one, tol = 6, jnp.asarray(1.0, dtype), jnp.asarray(1e-6 if dtype == "float64" else 0.2, dtype)
+    a, res = jax.jit(lambda x, xi: _contraction.contract(g.lengths_soa, x, xi, jinv, one, iters, tol))(x, x + e)
+    b = jax.jit(lambda x, xi: _contraction.contraction_soa(g.lengths_soa, x, xi, jinv, one, iters, tol=tol, block=512))(
+        x, x + e)
+    for name in ("rho_max", "rho_geo", "counted", "e0", "e_final", "iters_to_tol", "diverged"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)  # blocking changes nothing
+    # The definitions, in NumPy float64, on the estimator's own iterates.
+    hist = np.asarray(hj.fk_fixed_jacobian(g, g.lengths(x.T), (x + e).T, iters=iters, return_history=True).history,
+                      np.float64)  # (n, iters + 1, 6)
+    err = np.linalg.norm(hist - np.asarray(x.T, np.float64)[:, None], axis=-1)
+    floor = 1e3 * np.finfo(dtype).eps * np.max(np.abs(np.asarray(x, np.float64)), axis=0)
+    use = (err[:, :-1] > floor[:, None]) & np.isfinite(err[:, 1:])
+    ratio = np.where(use, err[:, 1:] / np.where(use, err[:, :-1], 1.0), 0.0)
+    count = use.sum(axis=1)
+    within = err <= float(tol)
+    first = np.where(within.any(axis=1), np.argmax(within, axis=1), iters + 1)
+    # Samples whose last counted error is near the floor may count one step more or less in
+    # another program's rounding; elsewhere the counts are exact.
+    clear = np.all(np.abs(np.log(err[:, :-1] / floor[:, None])) > 0.01, axis=1)
+    assert clear.mean() > 0.9
+    np.testing.assert_array_equal(np.asarray(a.counted)[clear], count[clear])
+    # Iterates from another program differ by round-off, about eps·|x| in each error: a
+    # ratio's relative error is bounded by that over the smallest error it involves.
+    emin = np.min(np.maximum(err, floor[:, None]), axis=1)
+    rtol = 1e-9 + 100 * np.finfo(dtype).eps * np.max(np.abs(np.asarray(x, np.float64)), axis=0) / emin
+    np.testing.assert_allclose(np.asarray(a.e0), err[:, 0], rtol=float(np.finfo(dtype).eps) * 10)
+    assert np.all(np.abs(np.asarray(a.rho_max) - ratio.max(axis=1))[clear] <= (rtol * ratio.max(axis=1))[clear])
+    logs = np.where(use & (ratio > 0), np.log(np.where(ratio > 0, ratio, 1.0)), 0.0).sum(axis=1)
+    geo = np.where(count > 0, np.exp(logs / np.maximum(count, 1)), 0.0)
+    assert np.all(np.abs(np.asarray(a.rho_geo) - geo)[clear] <= (rtol * geo)[clear])
+    settled = clear & np.all(np.abs(err - float(tol)) > 0.01 * float(tol), axis=1)
+    np.testing.assert_array_equal(np.asarray(a.iters_to_tol)[settled], first[settled])
+    np.testing.assert_array_equal(np.asarray(a.diverged), ~np.isfinite(err[:, -1]) | (err[:, -1] > err[:, 0]))
+    # The residual of the final estimate; iterates that differ by round-off change it by a
+    # few units in the last place of the lengths.
+    q = np.asarray(g.lengths(x.T), np.float64)
+    ref = np.max(np.abs(np.asarray(g.lengths(jnp.asarray(hist[:, -1], dtype)), np.float64) - q), axis=-1)
+    np.testing.assert_allclose(res, ref, rtol=1e-6, atol=8 * float(np.finfo(dtype).eps) * float(q.max()))
 
 
 def test_float32_map_has_no_nan():

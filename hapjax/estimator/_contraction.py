@@ -16,6 +16,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..estimator import _kernel
 
@@ -62,11 +63,69 @@ def _norm_soa(a: jax.Array, weights=None) -> jax.Array:
     return jnp.sqrt(sum((w[i] * a[i]) ** 2 for i in range(a.shape[0])))
 
 
+def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol,
+             weights=None) -> tuple[Contraction, jax.Array]:
+    """Run the estimator on exact lengths of ``xt`` and measure its contraction, for one block
+    ``(m, n)`` of SoA poses (``docs/theory.md#measured-contraction``): the one loop behind
+    :func:`contraction_soa`, :func:`measure_contraction` and the maps.
+
+    Each counted step (``e_{k-1}`` above the round-off floor, ``e_k`` finite) gives a ratio
+    ``e_k / e_{k-1}``; ``ρ̂`` is their maximum and the geometric mean accumulates their
+    product (rescaled by ``2^500``, float32 ``2^60``, when it gets small, the rescalings
+    counted in an integer) with one logarithm at the end, which costs far less than a
+    logarithm per step.
+
+    Args:
+        lengths_soa: the mechanism's SoA inverse kinematics.
+        xt, xi: ``(m, n)`` true poses and initial estimates.
+        jinv: ``(m, m)`` or ``(m, m, n)`` inverse nominal Jacobian(s).
+        alpha: step size; iters: ``N`` (static); tol: error for ``iters_to_tol``.
+        weights: the error norm's per-coordinate weights (``Mechanism.error_weights``).
+
+    Returns:
+        ``(contraction, residual)``: ``residual (n,)`` is ``max_i |q_i - q_i(x̂_N)|``, the
+        actuator residual of the final estimate (actuator units), computed after the loop.
+    """
+    dtype = xt.dtype
+    lm = jnp.stack(lengths_soa(xt))
+    floor = roundoff_floor(xt)
+    e0 = _norm_soa(xi - xt, weights)
+    n = xt.shape[-1]
+    big = 2.0 ** (500 if dtype == jnp.float64 else 60)
+
+    def body(k, carry):
+        x, e_prev, rmax, prod, rescales, count, first = carry
+        x_next, _ = _kernel.soa_step(lengths_soa, lm, x, jinv, alpha)
+        e_next = _norm_soa(x_next - xt, weights)
+        use = (e_prev > floor) & jnp.isfinite(e_next)
+        # Guard the division on uncounted steps so it never makes NaNs.
+        ratio = jnp.where(use, e_next / jnp.where(use, e_prev, 1.0), 0.0)
+        rmax = jnp.maximum(rmax, ratio)
+        prod = prod * jnp.where(use & (ratio > 0), ratio, 1.0)
+        small = prod < 1.0 / big
+        prod = jnp.where(small, prod * big, prod)
+        first = jnp.where((first > iters) & (e_next <= tol), k + 1, first)
+        return x_next, e_next, rmax, prod, rescales + small.astype(jnp.int32), count + use.astype(jnp.int32), first
+
+    zeros = jnp.zeros(n, dtype)
+    first0 = jnp.where(e0 <= tol, 0, iters + 1).astype(jnp.int32)
+    init = (xi, e0, zeros, jnp.ones(n, dtype), jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32), first0)
+    out = jax.lax.fori_loop(0, iters, body, init)
+    # ``lm`` reaches the residual through a barrier: a plain second use of it changes how XLA
+    # fuses (and rounds) the loop. One inverse kinematics more per sample, about 10 % of a map.
+    (x_n, e_n, rmax, prod, rescales, count, first), lm_ = jax.lax.optimization_barrier((out, lm))
+    res = _kernel.soa_residual(lengths_soa, lm_, x_n)
+    log_prod = jnp.log(prod) - rescales.astype(dtype) * jnp.asarray(np.log(big), dtype)
+    geo = jnp.where(count > 0, jnp.exp(log_prod / jnp.maximum(count, 1).astype(dtype)), 0.0)
+    diverged = ~jnp.isfinite(e_n) | (e_n > e0)
+    return Contraction(rmax, geo, count, e0, e_n, first, diverged), res
+
+
 def contraction_soa(
     lengths_soa: Callable, x_true, x_init, jinv, alpha, iters: int, *, tol=1e-6, block: int = _kernel.BLOCK,
     weights=None,
 ) -> Contraction:
-    """Run the estimator on exact lengths of ``x_true`` and measure its contraction.
+    """:func:`contract` over a batch of any size, in blocks of ``block`` samples.
 
     Args:
         lengths_soa: the mechanism's SoA inverse kinematics (``Geometry.lengths_soa``).
@@ -85,31 +144,7 @@ def contraction_soa(
 
     def run(xt, xi, *maybe_jinv):
         j = maybe_jinv[0] if per_sample else jinv
-        lm = jnp.stack(lengths_soa(xt))
-        floor = roundoff_floor(xt)
-        n = xt.shape[-1]
-        e0 = _norm_soa(xi - xt, weights)
-        zeros = jnp.zeros(n, xt.dtype)
-
-        def body(k, carry):
-            x, e_prev, rmax, logsum, count, first = carry
-            x_next, _ = _kernel.soa_step(lengths_soa, lm, x, j, alpha)
-            e_next = _norm_soa(x_next - xt, weights)
-            use = (e_prev > floor) & jnp.isfinite(e_next)
-            # Guard the division and the log on uncounted steps so they never make NaNs.
-            ratio = jnp.where(use, e_next / jnp.where(use, e_prev, 1.0), 0.0)
-            rmax = jnp.maximum(rmax, ratio)
-            logsum = logsum + jnp.where(use & (ratio > 0), jnp.log(jnp.where(ratio > 0, ratio, 1.0)), 0.0)
-            count = count + use.astype(jnp.int32)
-            first = jnp.where((first > iters) & (e_next <= tol), k + 1, first)
-            return x_next, e_next, rmax, logsum, count, first
-
-        first0 = jnp.where(e0 <= tol, 0, iters + 1).astype(jnp.int32)
-        init = (xi, e0, zeros, zeros, jnp.zeros(n, jnp.int32), first0)
-        _, e_n, rmax, logsum, count, first = jax.lax.fori_loop(0, iters, body, init)
-        geo = jnp.where(count > 0, jnp.exp(logsum / jnp.maximum(count, 1).astype(logsum.dtype)), 0.0)
-        diverged = ~jnp.isfinite(e_n) | (e_n > e0)
-        return Contraction(rmax, geo, count, e0, e_n, first, diverged)
+        return contract(lengths_soa, xt, xi, j, alpha, iters, tol, weights)[0]
 
     args = (x_true, x_init, jinv) if per_sample else (x_true, x_init)
     return _kernel.blocked(run, *args, block=block)

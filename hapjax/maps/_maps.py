@@ -261,54 +261,6 @@ def _box_poses(spec: MapSpec, g: Mechanism, key_data, pose, dtype) -> jax.Array:
     return g.poses_soa(coords)
 
 
-# --------------------------------------------------------------- measured contraction
-
-
-def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol,
-             weights=None) -> tuple[_contraction.Contraction, jax.Array]:
-    """The metrics of :func:`hapjax.estimator._contraction.contraction_soa` (docs/theory.md#measured-contraction), same
-    definitions and round-off floor, for one block ``(m, n)`` without re-blocking, at the
-    cost of the raw estimator: the geometric mean accumulates the product of the counted
-    ratios (rescaled by ``2^500`` when it gets small, counted in an integer) and takes one
-    logarithm at the end, instead of a logarithm per step.
-
-    Returns ``(contraction, residual)``: ``residual (n,)`` is ``max_i |q_i - q_i(x̂_N)|``, the
-    actuator residual of the final estimate (actuator units), computed after the loop."""
-    dtype = xt.dtype
-    lm = jnp.stack(lengths_soa(xt))
-    floor = _contraction.roundoff_floor(xt)
-    e0 = _contraction._norm_soa(xi - xt, weights)
-    n = xt.shape[-1]
-    big = 2.0 ** (500 if dtype == jnp.float64 else 60)
-
-    def body(k, carry):
-        x, e_prev, rmax, prod, rescales, count, first = carry
-        x_next, _ = _kernel.soa_step(lengths_soa, lm, x, jinv, alpha)
-        e_next = _contraction._norm_soa(x_next - xt, weights)
-        use = (e_prev > floor) & jnp.isfinite(e_next)
-        # Guard the division on uncounted steps so it never makes NaNs.
-        ratio = jnp.where(use, e_next / jnp.where(use, e_prev, 1.0), 0.0)
-        rmax = jnp.maximum(rmax, ratio)
-        prod = prod * jnp.where(use & (ratio > 0), ratio, 1.0)
-        small = prod < 1.0 / big
-        prod = jnp.where(small, prod * big, prod)
-        first = jnp.where((first > iters) & (e_next <= tol), k + 1, first)
-        return x_next, e_next, rmax, prod, rescales + small.astype(jnp.int32), count + use.astype(jnp.int32), first
-
-    zeros = jnp.zeros(n, dtype)
-    first0 = jnp.where(e0 <= tol, 0, iters + 1).astype(jnp.int32)
-    init = (xi, e0, zeros, jnp.ones(n, dtype), jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32), first0)
-    out = jax.lax.fori_loop(0, iters, body, init)
-    # ``lm`` reaches the residual through a barrier: a plain second use of it changes how XLA
-    # fuses (and rounds) the loop. One inverse kinematics more per sample, about 10 % of a map.
-    (x_n, e_n, rmax, prod, rescales, count, first), lm_ = jax.lax.optimization_barrier((out, lm))
-    res = _kernel.soa_residual(lengths_soa, lm_, x_n)
-    log_prod = jnp.log(prod) - rescales.astype(dtype) * jnp.asarray(np.log(big), dtype)
-    geo = jnp.where(count > 0, jnp.exp(log_prod / jnp.maximum(count, 1).astype(dtype)), 0.0)
-    diverged = ~jnp.isfinite(e_n) | (e_n > e0)
-    return _contraction.Contraction(rmax, geo, count, e0, e_n, first, diverged), res
-
-
 # ---------------------------------------------------------------------- per-sample block
 
 
@@ -442,7 +394,7 @@ def block_samples(prob: _Problem, key_data, pose) -> dict[str, jax.Array]:
         e0 = jnp.where(last, wd[:, :, None], e0.reshape(n, -1, k)).reshape(n, -1)
     jinv = jinv_pose if jinv_pose.ndim == 2 else jnp.repeat(jinv_pose, k, axis=2)
     xi = xs + e0
-    c, residual = contract(g.lengths_soa, xs, xi, jinv, jnp.asarray(spec.alpha, dtype), spec.iters,
+    c, residual = _contraction.contract(g.lengths_soa, xs, xi, jinv, jnp.asarray(spec.alpha, dtype), spec.iters,
                            jnp.asarray(spec.tol, dtype), weights)
     finite_in = jnp.all(jnp.isfinite(xs), axis=0) & jnp.all(jnp.isfinite(xi), axis=0)
     # Settled (final actuator residual within tol) far from the true pose: another assembly mode.
