@@ -60,7 +60,7 @@ def _chunk_figures(geometry, nominals, x, idx, key, d, iters, random_directions)
     r = obj.metric(geometry, x, nominals[idx])
     jinv_all = jnp.linalg.inv(geometry.jacobian(nominals))
     e = obj.weigh(geometry, jnp.eye(x.shape[-1], dtype=x.dtype) - jinv_all[idx] @ geometry.jacobian(x))
-    v = obj.top_right_singular_vector(e)
+    v = obj.held_top_vector(e)  # native Jacobi sweeps where they run: a batched eigh is 4x slower
     jinv = jnp.moveaxis(jinv_all[idx], 0, -1)
     w = obj.weights(geometry, x.dtype)
     dirs = [d * v if w is None else d * v / w]

@@ -138,13 +138,14 @@ def top_singular_value(a: jax.Array) -> jax.Array:
     ``v`` is the top eigenvector of ``a^T a`` (half the cost of an SVD; squaring the matrix
     costs no accuracy at the top of the spectrum).
     """
-    return safe_norm(jnp.einsum("...ij,...j->...i", a, _held_top_vector(a)))
+    return safe_norm(jnp.einsum("...ij,...j->...i", a, held_top_vector(a)))
 
 
-def _held_top_vector(a: jax.Array) -> jax.Array:
-    """:func:`top_right_singular_vector` of ``a`` held constant, from the native kernel's
-    vectorised Jacobi sweeps where it runs (:func:`hapjax.estimator._native.top_vector`: a
-    batched ``eigh`` on the CPU costs one LAPACK call per matrix), else from ``eigh``."""
+def held_top_vector(a: jax.Array) -> jax.Array:
+    """:func:`top_right_singular_vector` of ``a`` held constant (sign arbitrary), from the
+    native kernel's vectorised Jacobi sweeps where it runs
+    (:func:`hapjax.estimator._native.top_vector`: a batched ``eigh`` on the CPU costs one
+    LAPACK call per matrix), else from ``eigh``."""
     a = jax.lax.stop_gradient(a)
     name = _native.top_vector_target(a.dtype, a.shape[-1]) if a.ndim > 2 else None
     return top_right_singular_vector(a) if name is None else _native.top_vector(name, a)

@@ -546,7 +546,7 @@ def _error_directions(geometry, nominals, x, key, d, k):
     ``W^{-1}``) and ``k`` random ones."""
     e = jax.lax.stop_gradient(obj.error_matrix_assigned(geometry, nominals, x))
     w = obj.weights(geometry, x.dtype)
-    worst = obj.top_right_singular_vector(e) * d
+    worst = obj.held_top_vector(e) * d
     z = jax.random.normal(key, (x.shape[0], k, x.shape[-1]), x.dtype)
     if w is None:
         rand = d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)

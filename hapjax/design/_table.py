@@ -482,7 +482,7 @@ def sampled_table(mechanism, nominals, x, table_shape, workspace=None) -> Nomina
 def _all_sigmas_chunk(mechanism, nominals, x):
     jinv = jnp.linalg.inv(mechanism.jacobian(nominals))
     e = obj.weigh(mechanism, jnp.eye(x.shape[-1], dtype=x.dtype) - jinv[None] @ mechanism.jacobian(x)[:, None])
-    return jnp.linalg.svd(e, compute_uv=False)[..., 0]
+    return obj.top_singular_value(e)  # a sampled ranking: |E v| with the native top vector, not an SVD
 
 
 def _all_sigmas(mechanism, nominals, x, chunk: int = 8192):
@@ -613,7 +613,7 @@ def _grid_of(label: str, mechanism):
 def _assigned_sigma_chunk(mechanism, nominals, x, idx):
     jinv = jnp.linalg.inv(mechanism.jacobian(nominals))[idx]
     e = obj.weigh(mechanism, jnp.eye(x.shape[-1], dtype=x.dtype) - jinv @ mechanism.jacobian(x))
-    return jnp.linalg.svd(e, compute_uv=False)[..., 0]
+    return obj.top_singular_value(e)  # sampled figures: the native top vector, not an SVD
 
 
 def sigma_e_table(mechanism, nominals, table: NominalTable, x, chunk: int = 65536) -> np.ndarray:
