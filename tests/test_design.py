@@ -236,6 +236,20 @@ def test_placement_is_never_worse_than_the_best_baseline_on_the_selection_set(ge
     assert float(jnp.max(pl.hard_values_fn(geometry)(p.nominals, sel))) <= p.selection_worst + 1e-12
 
 
+def test_held_out_figures_do_not_depend_on_the_eigensolver(geometry, monkeypatch):
+    """The worst linear direction's sign is arbitrary (the native Jacobi sweeps and ``eigh``
+    pick differently): the held-out ρ̂ takes both signs, so its figures do not move."""
+    x = hj.sample_workspace(jax.random.key(3), WS, 600, 145.0)
+    noms = np.stack([np.asarray(geometry.nominal), np.asarray(geometry.nominal) + np.array([0, 0, 10.0, 0, 0, 10.0])])
+    monkeypatch.setenv(hj.KERNEL_ENV, "native")
+    a = de.evaluate_nominals(geometry, noms, x, jax.random.key(4), chunk=200)
+    monkeypatch.setenv(hj.KERNEL_ENV, "jax")
+    b = de.evaluate_nominals(geometry, noms, x, jax.random.key(4), chunk=150)  # another shape: traced anew
+    for k in ("worst", "p99", "median"):
+        assert a["sigma_e"][k] == pytest.approx(b["sigma_e"][k], rel=1e-12)
+        assert a["rho"][k] == pytest.approx(b["rho"][k], rel=1e-9)
+
+
 @pytest.mark.slow
 def test_evaluate_nominals_is_finite_and_consistent(geometry):
     x = hj.sample_workspace(jax.random.key(3), WS, 300, 145.0)

@@ -63,7 +63,10 @@ def _chunk_figures(geometry, nominals, x, idx, key, d, iters, random_directions)
     v = obj.held_top_vector(e)  # native Jacobi sweeps where they run: a batched eigh is 4x slower
     jinv = jnp.moveaxis(jinv_all[idx], 0, -1)
     w = obj.weights(geometry, x.dtype)
-    dirs = [d * v if w is None else d * v / w]
+    # The worst linear direction in both signs: its sign is arbitrary, and ρ̂ of +v and -v
+    # differ at second order.
+    v0 = d * v if w is None else d * v / w
+    dirs = [v0, -v0]
     for k in range(random_directions):
         z = jax.random.normal(jax.random.fold_in(key, k), x.shape, x.dtype)
         dirs.append(d * z / jnp.linalg.norm(z if w is None else z * w, axis=-1, keepdims=True))
@@ -100,8 +103,8 @@ def evaluate_nominals(
     ``ValueError`` for a pose outside every cell). ``σ(E)`` is exact (SVD), in the error
     norm. ``ρ̂`` is the measured contraction of
     :func:`hapjax.estimator._contraction.contraction_soa` (α = 1, ``iters`` iterations) from
-    initial errors of size ``d`` (mm in the error norm): the worst linear direction and
-    ``random_directions`` random ones from ``key``, the worst of them per pose. A non-finite
+    initial errors of size ``d`` (mm in the error norm): the worst linear direction in both
+    signs and ``random_directions`` random ones from ``key``, the worst of them per pose. A non-finite
     ``ρ̂`` (divergence) counts as ``inf``: worst becomes ``inf`` and the pose fails the target.
 
     Returns:
