@@ -211,6 +211,17 @@ def test_a_second_map_of_the_same_settings_reuses_the_compiled_program(monkeypat
             np.testing.assert_array_equal(again[k], first[k], err_msg=k)
     _maps.run_map(dataclasses.replace(spec, seed=5), g, block_samples_=200)  # other settings: compiled anew
     assert len(calls) == 2
+    # A grid map of the default workspace (resolved from the mechanism) hits the cache too.
+    grid = dataclasses.replace(spec, poses="grid", samples=2 * 3**5)
+    first = _maps.run_map(grid, g, block_samples_=200)
+    again = _maps.run_map(grid, g, block_samples_=200)
+    assert len(calls) == 3
+    np.testing.assert_array_equal(again["count"], first["count"])
+    # The sizes are checked on a cache hit as well, and no aggregate stays held by the cache.
+    for bad in (0, -3, 2.5):
+        with pytest.raises(ValueError, match="chunk size must be a positive integer"):
+            _maps.run_map(grid, g, chunk_size=bad, block_samples_=200)
+    assert all(not run.aggs for run in _run._PREPARED.values())
 
 
 def test_ball_map_lies_below_the_guarantee():
@@ -423,6 +434,6 @@ def test_heatmaps_and_reproduce_outputs_are_written_whole(small, tmp_path):
     assert open(paths[0], "rb").read() == before
     assert sorted(os.listdir(tmp_path)) == sorted(os.path.basename(p) for p in paths)
     out = tmp_path / "r"
-    with pytest.raises(Exception):
+    with pytest.raises(TypeError):
         _reproduce.write_outputs({"rows": float("nan")}, str(out))  # the figure fails: no temporary file stays
     assert os.listdir(out) == ["reproduce.json"]

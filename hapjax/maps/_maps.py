@@ -6,17 +6,17 @@ errors per pose (+1 for the worst linear direction). Sample ``s`` belongs to pos
 ``s // k``; everything about it is a function of ``(seed, s)`` alone:
 
 - randomness is counter based: Threefry-2x32 of the key on the counter
-  ``(global index, stream · 2^16 + word block)`` (:func:`_words`), so no key is split per
+  ``(global index, stream · 2^16 + word block)`` (:func:`hapjax._soa.words`), so no key is split per
   sample and a sample's numbers do not depend on the chunk or device that draws it;
 - the per-sample arithmetic is elementwise in the structure-of-arrays layout of
   :mod:`hapjax.estimator._kernel` (including the worst direction, by an elementwise power iteration
   instead of a batched SVD), computed in blocks of a fixed size;
 - the per-cell aggregates (:mod:`hapjax.maps._aggregate`) are integer sums and maxima.
 
-Hence the aggregates are bit-identical whatever the chunk size and device count. A chunk
-is one jitted ``shard_map`` over every device of ``jax.devices()`` (several CPU devices, a
-GPU, or the devices of several hosts under ``jax.distributed``): each device folds its
-blocks into its own aggregate, merged only when read.
+Hence the aggregates are bit-identical whatever the chunk size and device count. Each
+device of ``jax.devices()`` (several CPU devices, a GPU, or the devices of several hosts
+under ``jax.distributed``) runs the same single-device program on its part of a chunk and
+folds its blocks into its own aggregate, merged only when read (:class:`MapRun`).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .. import _soa
-from ..estimator import _contraction, _kernel
+from ..estimator import _contraction
 from ..estimator._status import Status
 from ..mechanisms._base import Mechanism, check_mechanism
 from ..theory import _bounds
@@ -559,6 +559,13 @@ def _reduce_fn(mesh, name):
     return jax.jit((lambda a: a.max(0)) if name == "fmax" else (lambda a: a.sum(0)), out_shardings=rep)
 
 
+def check_sizes(chunk_size, block_samples_) -> None:
+    """``ValueError`` unless the chunk and block sizes are positive integers."""
+    for name, v in (("chunk size", chunk_size), ("block size", block_samples_)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+
+
 def prepare(
     spec: MapSpec,
     geometry: Mechanism,
@@ -578,9 +585,7 @@ def prepare(
         initial: a merged aggregate to resume from (from :meth:`MapRun.merged`).
         devices: the devices to spread the work over (default ``jax.devices()``).
     """
-    for name, v in (("chunk size", chunk_size), ("block size", block_samples_)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    check_sizes(chunk_size, block_samples_)
     prob = make_problem(spec, geometry, nominals)
     spec = prob.spec
     k = spec.per_pose
@@ -613,11 +618,11 @@ def run_map(spec: MapSpec, geometry: Mechanism, nominals=None, *, chunk_size: in
     """Compute a whole map in memory and return its per-cell statistics
     (:func:`hapjax.maps._aggregate.statistics`) with ``edges`` (a list per map axis).
     A later call with the same settings and block size reuses the compiled programs."""
-    from ._run import _prepare, map_fingerprint  # _run builds on this module
+    from ._run import _plan, _prepare  # _run builds on this module
 
-    make_problem(spec, geometry, nominals)  # ValueError on bad input before the fingerprint
-    fp = map_fingerprint(spec, geometry, nominals)
-    run = _prepare(spec, geometry, nominals, fp, chunk_size, block_samples_, devices, None)
+    check_sizes(chunk_size, block_samples_)
+    prob, noms, fp, _ = _plan(spec, geometry, nominals)  # every check, nothing compiled
+    run = _prepare(prob.spec, geometry, noms, fp, chunk_size, block_samples_, devices, None)
     for first in range(0, run.prob.spec.n_poses, run.chunk_poses):
         run.run_chunk(first)
     stats = agg_.statistics(run.merged(), run.prob.nominals.shape[0])

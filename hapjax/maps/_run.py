@@ -262,6 +262,7 @@ _PREPARED_KEEP = 4
 def _prepare(spec, geometry, nominals, fp, chunk_size, block_samples, devices, initial) -> _maps.MapRun:
     """:func:`hapjax.maps._maps.prepare`, reusing the compiled programs of an earlier run of
     the same settings and block size in this process (the chunk size is a runtime value)."""
+    _maps.check_sizes(chunk_size, block_samples)
     devs = list(jax.devices() if devices is None else devices)
     # The class too: a subclass may change the kinematics without changing the JSON form.
     key = (fp, type(geometry), block_samples, tuple(str(d) for d in devs), jax.process_index())
@@ -272,13 +273,13 @@ def _prepare(spec, geometry, nominals, fp, chunk_size, block_samples, devices, i
     else:
         ident = _aggregate.empty(cached.prob.cells, cached.prob.nominals.shape[0])
         aggs = {d: jax.device_put(initial if (initial is not None and i == 0) else ident, d) for d, i in cached.local}
-        nd, bp = len(devs), cached.block_poses
-        blocks = max(1, -(-chunk_size // (spec.per_pose * bp * nd)))  # as prepare plans them
-        blocks = min(blocks, max(1, -(-spec.n_poses // (bp * nd))))
+        nd, bp, resolved = len(devs), cached.block_poses, cached.prob.spec
+        blocks = max(1, -(-chunk_size // (resolved.per_pose * bp * nd)))  # as prepare plans them
+        blocks = min(blocks, max(1, -(-resolved.n_poses // (bp * nd))))
         run = dataclasses.replace(cached, aggs=aggs, blocks=blocks, compile_s=0.0)
-    _PREPARED[key] = run
+    _PREPARED[key] = dataclasses.replace(run, aggs={})  # the programs only: no aggregate stays held
     while len(_PREPARED) > _PREPARED_KEEP:
-        _PREPARED.pop(next(iter(_PREPARED)))
+        _PREPARED.pop(next(iter(_PREPARED)), None)
     return run
 
 
