@@ -237,17 +237,28 @@ def test_placement_is_never_worse_than_the_best_baseline_on_the_selection_set(ge
 
 
 def test_held_out_figures_do_not_depend_on_the_eigensolver(geometry, monkeypatch):
-    """The worst linear direction's sign is arbitrary (the native Jacobi sweeps and ``eigh``
-    pick differently): the held-out ρ̂ takes both signs, so its figures do not move."""
+    """The native Jacobi sweeps and ``eigh`` give the top singular vector with different
+    signs; the held-out figures (the worst direction in both signs, a fixed sign for the
+    vector) are the same with either."""
+    from hapjax.estimator import _native
+
+    if _native.top_vector_target(jnp.float64, 6) is None:
+        pytest.skip("the native library is not built: only the eigh path runs")
     x = hj.sample_workspace(jax.random.key(3), WS, 600, 145.0)
     noms = np.stack([np.asarray(geometry.nominal), np.asarray(geometry.nominal) + np.array([0, 0, 10.0, 0, 0, 10.0])])
+    out = {}
+    for mode in ("native", "jax"):
+        monkeypatch.setenv(hj.KERNEL_ENV, mode)
+        de._chunk_figures.clear_cache()  # the path is chosen when the chunk is traced
+        out[mode] = de.evaluate_nominals(geometry, noms, x, jax.random.key(4), chunk=200, random_directions=0)
+    e = jnp.eye(6) - jnp.linalg.inv(geometry.jacobian(geometry.nominal)) @ geometry.jacobian(x[:64])
     monkeypatch.setenv(hj.KERNEL_ENV, "native")
-    a = de.evaluate_nominals(geometry, noms, x, jax.random.key(4), chunk=200)
+    native = obj.held_top_vector(e)
     monkeypatch.setenv(hj.KERNEL_ENV, "jax")
-    b = de.evaluate_nominals(geometry, noms, x, jax.random.key(4), chunk=150)  # another shape: traced anew
+    np.testing.assert_allclose(native, obj.held_top_vector(e), atol=1e-9)  # the same sign on both paths
     for k in ("worst", "p99", "median"):
-        assert a["sigma_e"][k] == pytest.approx(b["sigma_e"][k], rel=1e-12)
-        assert a["rho"][k] == pytest.approx(b["rho"][k], rel=1e-9)
+        assert out["native"]["sigma_e"][k] == pytest.approx(out["jax"]["sigma_e"][k], rel=1e-12)
+        assert out["native"]["rho"][k] == pytest.approx(out["jax"]["rho"][k], rel=1e-9)
 
 
 @pytest.mark.slow

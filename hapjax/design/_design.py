@@ -63,8 +63,8 @@ def _chunk_figures(geometry, nominals, x, idx, key, d, iters, random_directions)
     v = obj.held_top_vector(e)  # native Jacobi sweeps where they run: a batched eigh is 4x slower
     jinv = jnp.moveaxis(jinv_all[idx], 0, -1)
     w = obj.weights(geometry, x.dtype)
-    # The worst linear direction in both signs: its sign is arbitrary, and ρ̂ of +v and -v
-    # differ at second order.
+    # The worst linear direction in both signs: either is the worst linear direction, and ρ̂
+    # of +v and -v differ at second order.
     v0 = d * v if w is None else d * v / w
     dirs = [v0, -v0]
     for k in range(random_directions):
@@ -100,8 +100,8 @@ def evaluate_nominals(
 
     Each pose uses its nearest nominal (Theorem metric), or with ``table``
     (:class:`hapjax.design._table.NominalTable`) the nominal of its cell (the true pose's:
-    ``ValueError`` for a pose outside every cell). ``σ(E)`` is exact (SVD), in the error
-    norm. ``ρ̂`` is the measured contraction of
+    ``ValueError`` for a pose outside every cell). ``σ(E) = |E v|`` with ``v`` the top right
+    singular vector (:func:`hapjax.design._objectives.held_top_vector`), in the error norm. ``ρ̂`` is the measured contraction of
     :func:`hapjax.estimator._contraction.contraction_soa` (α = 1, ``iters`` iterations) from
     initial errors of size ``d`` (mm in the error norm): the worst linear direction in both
     signs and ``random_directions`` random ones from ``key``, the worst of them per pose. A non-finite

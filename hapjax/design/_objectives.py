@@ -142,13 +142,16 @@ def top_singular_value(a: jax.Array) -> jax.Array:
 
 
 def held_top_vector(a: jax.Array) -> jax.Array:
-    """:func:`top_right_singular_vector` of ``a`` held constant (sign arbitrary), from the
-    native kernel's vectorised Jacobi sweeps where it runs
-    (:func:`hapjax.estimator._native.top_vector`: a batched ``eigh`` on the CPU costs one
-    LAPACK call per matrix), else from ``eigh``."""
+    """:func:`top_right_singular_vector` of ``a`` held constant, from the native kernel's
+    vectorised Jacobi sweeps where it runs (:func:`hapjax.estimator._native.top_vector`: a
+    batched ``eigh`` on the CPU costs one LAPACK call per matrix), else from ``eigh``. The
+    sign is fixed (the entry of largest magnitude is positive), so both paths give the same
+    vector to round-off."""
     a = jax.lax.stop_gradient(a)
     name = _native.top_vector_target(a.dtype, a.shape[-1]) if a.ndim > 2 else None
-    return top_right_singular_vector(a) if name is None else _native.top_vector(name, a)
+    v = top_right_singular_vector(a) if name is None else _native.top_vector(name, a)
+    lead = jnp.take_along_axis(v, jnp.argmax(jnp.abs(v), axis=-1)[..., None], axis=-1)
+    return jnp.where(lead < 0, -v, v)
 
 
 def top_right_singular_vector(a: jax.Array) -> jax.Array:
