@@ -12,7 +12,8 @@ from hapjax import _soa
 from hapjax.maps._maps import MapSpec, map_sample_metrics
 
 R = 6.0
-#: Jitted once for the module (the arguments are still checked outside the trace).
+#: Jitted once for the module (under jit only the static and shape checks run; the eager
+#: calls below check the values).
 sample = jax.jit(hj.sample_ball, static_argnums=3)
 
 

@@ -185,7 +185,7 @@ def sample_ball(key, nominal, r, n: int, *, start: int = 0, mechanism=None) -> j
     Without ``mechanism``, the stylus ball ``|p - p0| <= r``, ``|q - q0| <= r``,
     ``|p - q| = L = |p0 - q0|`` (``docs/stylus.md#metric``): ``p`` uniform in its ball, ``q``
     uniform by area on the cap of the sphere ``|q - p| = L`` within ``r`` of ``q0``, sampled
-    exactly (never empty; there is no rejection, hence no ``tries`` argument any more). With
+    exactly (never empty, no rejection). With
     a ``mechanism``, its ball ``distance(x, nominal) <= r`` by its ``ball_soa``: the same for
     the stylus (with its ``stylus_length``), by default ``ball_from_normals`` (a chart
     direction and the radius fraction ``u^(1/n)``, ``docs/mechanisms.md#metric``).
