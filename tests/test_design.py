@@ -416,3 +416,19 @@ def test_pareto_front_points_meet_their_limits_and_none_on_the_front_is_dominate
         assert not any(q["K_workspace"] >= p["K_workspace"] and q["worst_cond_j"] < p["worst_cond_j"] for q in pts)
     with pytest.raises(ValueError, match="Lemma constants"):
         hj.pareto_front(jax.random.key(0), hj.default_geometry("delta"))
+
+
+def test_starts_side_by_side_give_what_one_after_the_other_gives(geometry, monkeypatch):
+    """place_nominals runs its starts on several threads; each start's run, the choice and the
+    trace count are those of the starts run one after the other."""
+    settings = pl.PlacementSettings(steps=4, batch=128, probes=16)
+    args = (jax.random.key(5), geometry, WS, 2)
+    side = de.place_nominals(*args, samples=SMALL, settings=settings, starts=3)
+    monkeypatch.setattr(de.os, "cpu_count", lambda: 1)
+    alone = de.place_nominals(*args, samples=SMALL, settings=settings, starts=3)
+    assert side.starts == alone.starts and side.chosen == alone.chosen
+    np.testing.assert_array_equal(np.asarray(side.nominals), np.asarray(alone.nominals))
+    for label in side.starts:
+        assert side.history[label]["loss"] == alone.history[label]["loss"]
+        assert side.history[label]["selection_worst"] == alone.history[label]["selection_worst"]
+    assert side.history["trace_count"] == alone.history["trace_count"] == 1

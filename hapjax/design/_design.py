@@ -12,9 +12,12 @@ the optimiser looked at. ``σ(E)`` and ``ρ̂`` are measured in the mechanism's 
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import math
+import os
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -197,6 +200,31 @@ def baseline_candidates(key, geometry, workspace, x_train, count: int, *, grids:
     return out
 
 
+def _side_by_side(run, n: int, step) -> list:
+    """``[run(i, step) for i in range(n)]`` on up to ``os.cpu_count()`` threads (a placement
+    keeps about one core busy). The first run goes alone until ``step`` has compiled, so the
+    others reuse its program instead of tracing it again; each run's result is the same as
+    alone (its own key and state)."""
+    workers = max(1, min(n, os.cpu_count() or 1))
+    if workers == 1:
+        return [run(i, step) for i in range(n)]
+    compiled = threading.Event()
+
+    def first_step(*args, **kwargs):
+        out = step(*args, **kwargs)
+        compiled.set()
+        return out
+
+    for name in ("hard_values", "ascend", "trace_count"):
+        setattr(first_step, name, getattr(step, name))
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        futures = [pool.submit(run, 0, first_step)]
+        while not compiled.wait(0.05) and not futures[0].done():
+            pass
+        futures += [pool.submit(run, i, step) for i in range(1, n)]
+        return [f.result() for f in futures]
+
+
 def place_nominals(
     key, geometry, workspace, count: int, *, samples: pl.TrainingSamples = pl.TrainingSamples(),
     settings: pl.PlacementSettings = pl.PlacementSettings(), starts: int = 3, grids: bool = True,
@@ -240,12 +268,14 @@ def place_nominals(
     optimizer = optax.adam(settings.learning_rate)
     step = pl.make_step(settings, geometry, workspace, optimizer)
     bar = progress(starts * settings.steps) if progress is not None else None
+    labels = start_order[:starts]
+    if bar is not None:
+        bar.set_description(f"M={count}, {len(labels)} start{'s' * (len(labels) > 1)}")
+    runs = _side_by_side(lambda i, st: pl.run_placement(jax.random.fold_in(key, 100 + i), geometry, workspace, samples,
+                                                        cands[labels[i]], settings, step=st, progress=bar),
+                         len(labels), step)
     best, history = None, {}
-    for i, label in enumerate(start_order[:starts]):
-        if bar is not None:
-            bar.set_description(f"M={count} from {label}")
-        run = pl.run_placement(jax.random.fold_in(key, 100 + i), geometry, workspace, samples, cands[label], settings,
-                               step=step, progress=bar)
+    for label, run in zip(labels, runs):  # in start order, as one after the other would
         history[label] = {**run.history, "selection_worst": run.best_worst}
         if best is None or run.best_worst < best.best_worst:
             best, best_label = run, label
