@@ -104,11 +104,12 @@ def evaluate_nominals(
     Each pose uses its nearest nominal (Theorem metric), or with ``table``
     (:class:`hapjax.design._table.NominalTable`) the nominal of its cell (the true pose's:
     ``ValueError`` for a pose outside every cell). ``σ(E) = |E v|`` with ``v`` the top right
-    singular vector (:func:`hapjax.design._objectives.held_top_vector`), in the error norm. ``ρ̂`` is the measured contraction of
-    :func:`hapjax.estimator._contraction.contraction_soa` (α = 1, ``iters`` iterations) from
-    initial errors of size ``d`` (mm in the error norm): the worst linear direction in both
-    signs and ``random_directions`` random ones from ``key``, the worst of them per pose. A non-finite
-    ``ρ̂`` (divergence) counts as ``inf``: worst becomes ``inf`` and the pose fails the target.
+    singular vector (:func:`hapjax.design._objectives.held_top_vector`), in the error norm.
+    ``ρ̂`` is the measured contraction of :func:`hapjax.estimator._contraction.contraction_soa`
+    (α = 1, ``iters`` iterations) from initial errors of size ``d`` (mm in the error norm):
+    the worst linear direction in both signs and ``random_directions`` random ones from
+    ``key``, the worst of them per pose. A non-finite ``ρ̂`` (divergence) counts as ``inf``:
+    worst becomes ``inf`` and the pose fails the target.
 
     Returns:
         ``{"sigma_e": {worst, p99, median, non_finite}, "rho": {...}, "fraction_rho_le_target",
@@ -208,7 +209,7 @@ def _side_by_side(run, n: int, step) -> list:
     workers = max(1, min(n, os.cpu_count() or 1))
     if workers == 1:
         return [run(i, step) for i in range(n)]
-    compiled = threading.Event()
+    compiled = threading.Event()  # set after the first step, or when the first run ends early
 
     def first_step(*args, **kwargs):
         out = step(*args, **kwargs)
@@ -217,10 +218,16 @@ def _side_by_side(run, n: int, step) -> list:
 
     for name in ("hard_values", "ascend", "trace_count"):
         setattr(first_step, name, getattr(step, name))
+
+    def first_run():
+        try:
+            return run(0, first_step)
+        finally:
+            compiled.set()
+
     with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-        futures = [pool.submit(run, 0, first_step)]
-        while not compiled.wait(0.05) and not futures[0].done():
-            pass
+        futures = [pool.submit(first_run)]
+        compiled.wait()
         futures += [pool.submit(run, i, step) for i in range(1, n)]
         return [f.result() for f in futures]
 

@@ -620,7 +620,6 @@ def run_map(spec: MapSpec, geometry: Mechanism, nominals=None, *, chunk_size: in
     A later call with the same settings and block size reuses the compiled programs."""
     from ._run import _plan, _prepare  # _run builds on this module
 
-    check_sizes(chunk_size, block_samples_)
     prob, noms, fp, _ = _plan(spec, geometry, nominals)  # every check, nothing compiled
     run = _prepare(prob.spec, geometry, noms, fp, chunk_size, block_samples_, devices, None)
     for first in range(0, run.prob.spec.n_poses, run.chunk_poses):

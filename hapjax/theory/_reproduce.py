@@ -36,7 +36,6 @@ from ..mechanisms._workspace import random_directions, sample_ball
 DEFAULT_RADII_MM = (0.5, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 15.0, 20.0, 30.0, 40.0)
 
 # Jitted once per module: called eagerly these re-trace (and recompile) on every call.
-_sample_ball = jax.jit(sample_ball, static_argnums=3)
 _measure = jax.jit(measure_contraction, static_argnames="iters")
 _worst = jax.jit(_bounds.worst_linear_direction)
 
@@ -143,7 +142,7 @@ def measured_rates(geometry, r: float, d: float, samples: int, iters: int, key) 
     """
     k_pose, k_dir = jax.random.split(key)
     dtype = geometry.nominal.dtype
-    x = _sample_ball(k_pose, geometry.nominal, jnp.asarray(r, dtype), samples, mechanism=geometry)
+    x = sample_ball(k_pose, geometry.nominal, jnp.asarray(r, dtype), samples, mechanism=geometry)  # jitted inside
     if _numerical_bounds.is_stylus(geometry):
         e_rand = random_directions(k_dir, (samples,), d, x.dtype)
         measure = _measure
