@@ -340,3 +340,101 @@ def test_sigma_e_and_its_gradient_match_the_eigh_path():
     (va, ga), (vb, gb) = value_and_grad("native"), value_and_grad("jax")
     np.testing.assert_allclose(float(va), float(vb), rtol=1e-13)
     np.testing.assert_allclose(np.asarray(ga), np.asarray(gb), rtol=1e-9, atol=1e-12)
+
+
+# --- the measured contraction's native loop ------------------------------------------------
+
+def _contraction_problem(name, n, seed=0):
+    """SoA true poses and initial estimates: the default workspace (for the Gough-Stewart a
+    quarter of the samples rotated 0.55-0.7 rad, where the native loop re-runs the closed
+    forms), initial errors of 1 mm in the error norm; with 4 iterations every counted ratio
+    stays far above the round-off floor, so both loops' figures must agree to round-off."""
+    m = hj.default_geometry(name)
+    x = np.array(hj.sample_poses(jax.random.key(seed), m, n), np.float64)
+    rng = np.random.default_rng(seed)
+    if name == "gough_stewart":
+        d = rng.normal(size=(n // 4, 3))
+        x[: n // 4, 3:] = rng.uniform(0.55, 0.7, size=(n // 4, 1)) * d / np.linalg.norm(d, axis=1, keepdims=True)
+    w = np.ones(m.n) if m.error_weights is None else np.asarray(m.error_weights)
+    z = rng.normal(size=x.shape)
+    e = z / np.linalg.norm(z * w, axis=1, keepdims=True)
+    return m, jnp.asarray(x.T), jnp.asarray((x + e).T)
+
+
+def _contractions(m, xt, xi, jinv, iters=4):
+    from hapjax.estimator import _contraction as C
+
+    dt = xt.dtype
+    one, tol = jnp.ones((), dt), jnp.asarray(1e-3, dt)
+    name = _native.contract_target(m, dt)
+    table = jinv[None] if jinv.ndim == 2 else jnp.moveaxis(jinv, -1, 0)
+    idx = jnp.zeros(xt.shape[1], jnp.int32) if jinv.ndim == 2 else jnp.arange(xt.shape[1], dtype=jnp.int32)
+    jx = jax.jit(lambda a, b: C.contract(m.lengths_soa, a, b, jinv, one, iters, tol, m.error_weights))(xt, xi)
+    nat = jax.jit(lambda a, b: C.contract_native(name, m, a, b, table, idx, one, iters, tol, m.error_weights))(xt, xi)
+    return jx, nat
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_native_contraction_equals_the_jax_loop(name):
+    """Same counts, first hits and divergence flags; ρ̂, geometric mean, |e_N| and residual
+    equal to round-off (the delta's atan2 and the loops' multiply-add contractions round
+    differently in the last bits)."""
+    m, xt, xi = _contraction_problem(name, 1000)
+    jinv = jnp.linalg.inv(m.jacobian(m.nominal))
+    (a, ra), (b, rb) = _contractions(m, xt, xi, jinv)
+    for f in ("counted", "iters_to_tol", "diverged"):
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), err_msg=f)
+    np.testing.assert_array_equal(np.asarray(a.e0), np.asarray(b.e0))  # no iterate yet: the same norm
+    assert int(np.sum(np.asarray(a.counted))) == 4 * 1000
+    # Round-off: iterates are good to a few units of eps·max|x|, so a ratio's relative error
+    # is bounded by that over the smallest error |e_N| (10x the maps' round-off floor over it).
+    from hapjax.estimator import _contraction as C
+
+    rel = 10 * np.asarray(C.roundoff_floor(xt)) / np.asarray(a.e_final)
+    assert np.median(rel) < 1e-4  # not vacuous: below the figures' printed digits for most samples
+    for f in ("rho_max", "rho_geo", "e_final"):
+        u, v = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+        diff = np.abs(v - u) / np.abs(u)
+        assert np.all(diff <= rel), (f, diff.max())
+        assert np.median(diff) < 1e-9, f  # typically a few units in the last place
+    np.testing.assert_allclose(np.asarray(rb), np.asarray(ra), rtol=0, atol=float(np.max(np.asarray(C.roundoff_floor(xt)))))
+
+
+def test_native_contraction_bits_do_not_depend_on_the_batch_or_the_table():
+    """A sample's metrics are the same bits alone in a short batch (padded), in a long one,
+    and with its inverse Jacobian given per sample instead of shared; non-finite samples
+    leave the others unchanged."""
+    m, xt, xi = _contraction_problem("stylus", 700)
+    jinv = jnp.linalg.inv(m.jacobian(m.nominal))
+    _, (full, rf) = _contractions(m, xt, xi, jinv)
+    _, (part, rp) = _contractions(m, xt[:, :300], xi[:, :300], jinv)
+    _, (per, rper) = _contractions(m, xt, xi, jnp.broadcast_to(jinv[:, :, None], (6, 6, 700)))
+    bad = xi.at[:, 5].set(jnp.nan).at[2, 9].set(jnp.inf)
+    _, (poisoned, _) = _contractions(m, xt, bad, jinv)
+    keep = np.setdiff1d(np.arange(700), [5, 9])
+    for f in ("rho_max", "rho_geo", "counted", "e_final", "iters_to_tol"):
+        u = np.asarray(getattr(full, f))
+        np.testing.assert_array_equal(u[:300], np.asarray(getattr(part, f)), err_msg=f)
+        np.testing.assert_array_equal(u, np.asarray(getattr(per, f)), err_msg=f)
+        np.testing.assert_array_equal(u[keep], np.asarray(getattr(poisoned, f))[keep], err_msg=f)
+    np.testing.assert_array_equal(np.asarray(rf)[:300], np.asarray(rp))
+    np.testing.assert_array_equal(np.asarray(rf), np.asarray(rper))
+    assert bool(np.asarray(poisoned.diverged)[5]) and bool(np.asarray(poisoned.diverged)[9])
+    assert int(np.asarray(poisoned.counted)[5]) == 0
+
+
+def test_held_out_figures_are_those_of_the_jax_loop(monkeypatch):
+    """evaluate_nominals on the native loop gives the JAX loop's figures (to round-off)."""
+    from hapjax.design import _design
+
+    g = hj.default_geometry()
+    x = hj.sample_workspace(jax.random.key(3), hj.default_workspace(), 512, 145.0)
+    noms = jnp.stack([g.nominal, g.nominal + jnp.array([8.0, 0, 0, 8.0, 0, 0])])
+    assert _native.contract_target(g, jnp.float64) is not None
+    a = _design.evaluate_nominals(g, noms, x, jax.random.key(1), chunk=512)
+    monkeypatch.setattr(_native, "contract_target", lambda *args: None)
+    b = _design.evaluate_nominals(g, noms, x, jax.random.key(1), chunk=512)
+    for k in ("worst", "p99", "median"):
+        assert a["rho"][k] == pytest.approx(b["rho"][k], rel=1e-9)
+        assert a["sigma_e"][k] == b["sigma_e"][k]
+    assert a["fraction_rho_le_target"] == b["fraction_rho_le_target"]

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..estimator import _contraction
+from ..estimator import _contraction, _native
 from ..design import _objectives as obj
 from ..design import _placement as pl
 from ..theory import _bounds
@@ -53,11 +53,12 @@ def _pad(a: jax.Array, size: int) -> jax.Array:
     return jnp.concatenate([a, jnp.repeat(a[-1:], size - a.shape[0], axis=0)]) if a.shape[0] < size else a
 
 
-@functools.partial(jax.jit, static_argnames=("iters", "random_directions"))
-def _chunk_figures(geometry, nominals, x, idx, key, d, iters, random_directions):
+@functools.partial(jax.jit, static_argnames=("iters", "random_directions", "native"))
+def _chunk_figures(geometry, nominals, x, idx, key, d, iters, random_directions, native=None):
     """``σ(E) (s,)``, worst-direction ``ρ̂ (s,)`` (inf where it diverged) and ``r (s,)`` of a
     chunk, each pose with nominal ``idx`` (``-1``: its nearest), in the error norm ``|W e|``
-    (initial errors of size ``d`` in it)."""
+    (initial errors of size ``d`` in it). ``native``: the native contraction's target
+    (:func:`hapjax.estimator._native.contract_target`) or ``None`` for the JAX loop."""
     near, _ = obj.nearest(geometry, x, nominals)
     idx = jnp.where(idx < 0, near, idx)
     r = obj.metric(geometry, x, nominals[idx])
@@ -75,8 +76,12 @@ def _chunk_figures(geometry, nominals, x, idx, key, d, iters, random_directions)
         dirs.append(d * z / jnp.linalg.norm(z if w is None else z * w, axis=-1, keepdims=True))
     worst = jnp.zeros(x.shape[0], x.dtype)
     for e0 in dirs:
-        out = _contraction.contraction_soa(geometry.lengths_soa, x.T, (x + e0).T, jinv, jnp.ones((), x.dtype), iters,
-                                           weights=w)
+        if native is None:
+            out = _contraction.contraction_soa(geometry.lengths_soa, x.T, (x + e0).T, jinv, jnp.ones((), x.dtype),
+                                               iters, weights=w)
+        else:  # the table of inverse Jacobians and each pose's row, without a per-pose copy
+            out = _contraction.contract_native(native, geometry, x.T, (x + e0).T, jinv_all, idx, jnp.ones((), x.dtype),
+                                               iters, jnp.asarray(1e-6, x.dtype), w)[0]
         worst = jnp.maximum(worst, jnp.where(out.diverged | ~jnp.isfinite(out.rho_max), jnp.inf, out.rho_max))
     return jnp.linalg.norm(jnp.einsum("nij,nj->ni", e, v), axis=-1), worst, r
 
@@ -105,8 +110,9 @@ def evaluate_nominals(
     (:class:`hapjax.design._table.NominalTable`) the nominal of its cell (the true pose's:
     ``ValueError`` for a pose outside every cell). ``σ(E) = |E v|`` with ``v`` the top right
     singular vector (:func:`hapjax.design._objectives.held_top_vector`), in the error norm.
-    ``ρ̂`` is the measured contraction of :func:`hapjax.estimator._contraction.contraction_soa`
-    (α = 1, ``iters`` iterations) from initial errors of size ``d`` (mm in the error norm):
+    ``ρ̂`` is the measured contraction of :func:`hapjax.estimator._contraction.contract`
+    (α = 1, ``iters`` iterations; the native loop where it runs, whose last bits may differ
+    from the JAX loop's) from initial errors of size ``d`` (mm in the error norm):
     the worst linear direction in both signs and ``random_directions`` random ones from
     ``key``, the worst of them per pose. A non-finite ``ρ̂`` (divergence) counts as ``inf``:
     worst becomes ``inf`` and the pose fails the target.
@@ -121,6 +127,7 @@ def evaluate_nominals(
     if x.ndim != 2 or x.shape[1] != geometry.n:
         raise ValueError(f"poses must be (s, {geometry.n}), got {tuple(x.shape)}")
     g = geometry.astype(x.dtype)
+    native = _native.contract_target(g, x.dtype)
     n = x.shape[0]
     size = min(chunk, n)
     sig, rho, rmax = [], [], []
@@ -133,7 +140,7 @@ def evaluate_nominals(
 
             idx = jnp.asarray(table_indices(g, table, xc), jnp.int32)
         s, w, r = _chunk_figures(g, nominals, xc, idx, jax.random.fold_in(key, c), jnp.asarray(d, x.dtype),
-                                 iters=iters, random_directions=random_directions)
+                                 iters=iters, random_directions=random_directions, native=native)
         sig.append(np.asarray(s)[: b - a])
         rho.append(np.asarray(w)[: b - a])
         rmax.append(float(jnp.max(r[: b - a])))

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..estimator import _kernel
+from ..estimator import _kernel, _native
 
 #: The round-off floor is ``FLOOR_FACTOR * eps * max|x|``.
 FLOOR_FACTOR = 1e3
@@ -115,17 +115,40 @@ def contract(lengths_soa: Callable, xt, xi, jinv, alpha, iters: int, tol,
     # fuses (and rounds) the loop. One inverse kinematics more per sample, about 10 % of a map.
     (x_n, e_n, rmax, prod, rescales, count, first), lm_ = jax.lax.optimization_barrier((out, lm))
     res = _kernel.soa_residual(lengths_soa, lm_, x_n)
+    return _assemble(rmax, prod, rescales, count, first, e0, e_n), res
+
+
+def _assemble(rmax, prod, rescales, count, first, e0, e_n) -> Contraction:
+    """The :class:`Contraction` of the loop's running quantities (one logarithm per sample)."""
+    dtype = e0.dtype
+    big = 2.0 ** (500 if dtype == jnp.float64 else 60)
     log_prod = jnp.log(prod) - rescales.astype(dtype) * jnp.asarray(np.log(big), dtype)
     geo = jnp.where(count > 0, jnp.exp(log_prod / jnp.maximum(count, 1).astype(dtype)), 0.0)
     diverged = ~jnp.isfinite(e_n) | (e_n > e0)
-    return Contraction(rmax, geo, count, e0, e_n, first, diverged), res
+    return Contraction(rmax, geo, count, e0, e_n, first, diverged)
+
+
+def contract_native(name: str, geometry, xt, xi, table, idx, alpha, iters: int, tol, weights=None, *,
+                    parallel: bool = True) -> tuple[Contraction, jax.Array]:
+    """:func:`contract` in the native library (target ``name`` of
+    :func:`hapjax.estimator._native.contract_target`): the same loop in the same operations
+    (bit-identical where the mechanism's native inverse kinematics is; the delta's native
+    ``atan2`` rounds differently). ``table (T, m, m)`` and ``idx (n,)`` give each sample's
+    inverse nominal Jacobian ``table[idx]``; ``parallel``: the library's threads (off
+    where the caller runs one call per core)."""
+    lm = jnp.stack(geometry.lengths_soa(xt))
+    e0, e_n, rmax, prod, rescales, count, first, res = _native.contract(
+        name, geometry, lm, xt, xi, table, idx, alpha, tol, weights, roundoff_floor(xt), iters, parallel=parallel)
+    return _assemble(rmax, prod, rescales, count, first, e0, e_n), res
 
 
 def contraction_soa(
     lengths_soa: Callable, x_true, x_init, jinv, alpha, iters: int, *, tol=1e-6, block: int = _kernel.BLOCK,
-    weights=None,
+    weights=None, native=None,
 ) -> Contraction:
-    """:func:`contract` over a batch of any size, in blocks of ``block`` samples.
+    """:func:`contract` over a batch of any size, in blocks of ``block`` samples; with
+    ``native = (target, geometry)`` (:func:`hapjax.estimator._native.contract_target`) the
+    native loop :func:`contract_native` over the whole batch instead.
 
     Args:
         lengths_soa: the mechanism's SoA inverse kinematics (``Geometry.lengths_soa``).
@@ -141,6 +164,12 @@ def contraction_soa(
         A :class:`Contraction`.
     """
     per_sample = jinv.ndim == 3
+    if native is not None:
+        name, geometry = native
+        n = x_true.shape[-1]
+        table = jnp.moveaxis(jinv, -1, 0) if per_sample else jinv[None]
+        idx = jnp.arange(n, dtype=jnp.int32) if per_sample else jnp.zeros(n, jnp.int32)
+        return contract_native(name, geometry, x_true, x_init, table, idx, alpha, iters, tol, weights)[0]
 
     def run(xt, xi, *maybe_jinv):
         j = maybe_jinv[0] if per_sample else jinv
@@ -166,11 +195,12 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     check_mechanism(geometry)
     x_true = as_poses("x_true", x_true, width=geometry.n)
     e0 = as_poses("e0", e0, x_true.dtype, width=geometry.n)
-    return _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol)
+    native = _native.contract_target(geometry, x_true.dtype)
+    return _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native)
 
 
-@functools.partial(jax.jit, static_argnames=("iters", "tol"))
-def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol):
+@functools.partial(jax.jit, static_argnames=("iters", "tol", "native"))
+def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native):
     dtype = x_true.dtype
     g = geometry.astype(dtype)
     e0 = jnp.asarray(e0, dtype)
@@ -183,5 +213,5 @@ def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol):
     if nominal.ndim > 1:
         jinv = jnp.moveaxis(jnp.broadcast_to(jinv, shape + (m, m)).reshape(-1, m, m), 0, -1)
     out = contraction_soa(g.lengths_soa, xt.T, xi.T, jinv, jnp.asarray(alpha, dtype), iters, tol=tol,
-                          weights=g.error_weights)
+                          weights=g.error_weights, native=None if native is None else (native, g))
     return jax.tree_util.tree_map(lambda a: a.reshape(shape), out)

@@ -49,6 +49,7 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
     try:
         lib = ctypes.CDLL(path)
         names = [f"hapjax_fk_{mech}_{suffix}" for mech in _MECHANISMS for suffix in _DTYPES.values()]
+        names += [f"hapjax_contract_{mech}_{suffix}" for mech in _MECHANISMS for suffix in _DTYPES.values()]
         names += [f"hapjax_top_vector_{suffix}" for suffix in _DTYPES.values()]
         names += [f"hapjax_feasible_{mech}_{suffix}" for mech in _FEASIBLE for suffix in _DTYPES.values()]
         for name in names:
@@ -162,3 +163,29 @@ def solve(name: str, geometry, lm, x, jinv, alpha, iters: int):
     params = geometry.native_params(dt)
     x_n, res0, resn, flags = call(params, jinv.astype(dt), jnp.asarray(alpha, dt), lm, x, iters=np.int64(iters))
     return x_n, res0, resn, (flags & 1) == 1, (flags & 2) == 2
+
+
+def contract_target(geometry, dtype) -> str | None:
+    """The FFI target of the measured contraction (:func:`contract`) for ``geometry`` in
+    ``dtype``, or ``None`` (the JAX loop of :mod:`hapjax.estimator._contraction`): the
+    estimator's decision (:func:`target`), made outside any trace."""
+    name = target(geometry, dtype)
+    return None if name is None else name.replace("hapjax_fk_", "hapjax_contract_", 1)
+
+
+def contract(name: str, geometry, lm, xt, xi, table, idx, alpha, tol, weights, floor, iters: int, *,
+             parallel: bool = True):
+    """The measured contraction's loop in the native library (``csrc/fk.cc``) on SoA arrays
+    ``(m, n)``: ``(e0, e_N, rho_max, product, rescales, counted, first, residual_N)``, each
+    ``(n,)``, the quantities of :func:`hapjax.estimator._contraction.contract` before its
+    logarithm. ``table (T, m, m)`` holds the inverse nominal Jacobians and ``idx (n,)`` each
+    sample's row (read only when ``T > 1``); ``weights (m,)`` or ``None``; ``parallel``: run
+    the blocks on the library's threads (off where the caller already runs one call per core)."""
+    m, n = xt.shape
+    dt = xt.dtype
+    w = jnp.ones(m, dt) if weights is None else jnp.asarray(weights, dt)
+    vec, ivec = jax.ShapeDtypeStruct((n,), dt), jax.ShapeDtypeStruct((n,), jnp.int32)
+    call = jax.ffi.ffi_call(name, (vec, vec, vec, vec, ivec, ivec, ivec, vec), vmap_method="sequential")
+    return call(geometry.native_params(dt), table.astype(dt), idx.astype(jnp.int32), jnp.asarray(alpha, dt),
+                jnp.asarray(tol, dt), w, lm, xt, xi, floor.astype(dt), iters=np.int64(iters),
+                parallel=np.int64(bool(parallel)))

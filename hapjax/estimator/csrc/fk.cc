@@ -392,6 +392,227 @@ ffi::Error solve(ffi::Buffer<DT> params, ffi::Buffer<DT> jinv, ffi::Buffer<DT> a
     return ffi::Error::Success();
 }
 
+// --- the measured contraction (docs/theory.md#measured-contraction) -------------------------
+//
+// The loop of hapjax.estimator._contraction.contract, in the same operations and order: from
+// x_0 = xi, iterate x_{k+1} = x_k + alpha * Jinv (q(xt) - q(x_k)) and track e_k = |w (x_k - xt)|.
+// Each handler takes
+//   params, alpha, tol   as the estimator's; tol the error of `first`;
+//   table    (T, m, m) inverse nominal Jacobians, row-major; idx (n,) int32 the row of each
+//            sample (read only when T > 1);
+//   weights  (m,) the error norm's weights (ones for the Euclidean norm: multiplying by 1 is exact);
+//   lm, xt, xi (m, n) structure of arrays: q(xt), true poses, initial estimates;
+//   floor    (n,) the round-off floor;
+// and writes, each (n,): e0 = |e_0|, en = |e_N|, rmax (largest counted ratio), prod (their
+// product, rescaled by `big` when below 1/big), rescales, count (counted steps), first (first
+// k with e_k <= tol, N + 1 if never), resn (max_i |q(xt) - q(x_N)|_i, NaN propagating). The
+// logarithm of the geometric mean and the statuses are computed in JAX.
+
+template <typename T>
+inline T big_scale() {  // the product's rescaling, 2^500 (float32: 2^60)
+    if constexpr (sizeof(T) == 8) return T(0x1p500);
+    else return T(0x1p60);
+}
+
+// One counted-or-not step of a sample's running metrics: the error e (updated to e_next), the
+// largest ratio, the rescaled product, its rescalings, the count and the first k with e <= tol.
+// Unconditional arithmetic and selects (as the JAX loop's `where`s), so that the loop
+// vectorises: a conditional division is not if-converted under trapping math.
+template <typename T, typename C>
+inline void metric_step(T& e, T& rmax, T& prod, C& rescales, C& count, C& first, T e_next, T floor, T tol, C k,
+                        C never) {
+    const bool use = (e > floor) & (std::fabs(e_next) <= std::numeric_limits<T>::max());
+    const T q = e_next / (use ? e : T(1));
+    const T ratio = use ? q : T(0);
+    rmax = ratio > rmax ? ratio : rmax;  // ratios are never NaN
+    prod = prod * ((use & (ratio > T(0))) ? ratio : T(1));
+    const bool small = prod < T(1) / big_scale<T>();
+    const T scaled = prod * big_scale<T>();
+    prod = small ? scaled : prod;
+    rescales = rescales + (small ? C(1) : C(0));
+    count = count + (use ? C(1) : C(0));
+    first = ((first == never) & (e_next <= tol)) ? k + C(1) : first;
+    e = e_next;
+}
+
+template <int M, typename T>
+inline T weighted_norm(const T* w, const T* a, const T* b) {  // |w (a - b)| as _norm_soa sums it
+    T d = w[0] * (a[0] - b[0]);
+    T acc = d * d;
+    #pragma GCC unroll 8
+    for (int i = 1; i < M; i++) {
+        d = w[i] * (a[i] - b[i]);
+        acc = acc + d * d;
+    }
+    return std::sqrt(acc);
+}
+
+template <typename Mech, typename T>
+struct Contract {
+    static constexpr int M = Mech::M;
+    typename Mech::template Consts<T> k;
+    const T* table;
+    int64_t tables;
+    const int32_t* idx;
+    T w[M];
+    T alpha, tol;
+    int64_t iters;
+
+    inline const T* jinv_of(int64_t s) const { return table + (tables > 1 ? int64_t(idx[s]) * M * M : 0); }
+
+    // One sample with the exact residual (the rare samples the vector path cannot take).
+    void one(const T* L, const T* xt, T* v, const T* J, T floor, T& e, T& rmax, T& prod, T& rescales, T& count,
+             T& first, T* resn) const {
+        T r[M];
+        for (int64_t it = 0; it < iters; it++) {
+            Mech::residual_exact(k, L, v, r);
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) {
+                T acc = J[M * i] * r[0];
+                #pragma GCC unroll 8
+                for (int j = 1; j < M; j++) acc += J[M * i + j] * r[j];
+                v[i] = v[i] + alpha * acc;
+            }
+            metric_step(e, rmax, prod, rescales, count, first, weighted_norm<M>(w, v, xt), floor, tol,
+                        static_cast<T>(it), static_cast<T>(iters + 1));
+        }
+        Mech::residual_exact(k, L, v, r);
+        T a = std::fabs(r[0]);
+        #pragma GCC unroll 8
+        for (int i = 1; i < M; i++) a = nan_max(a, std::fabs(r[i]));
+        *resn = a;
+    }
+
+    template <bool SHARED>
+    void block(int64_t n, int64_t start, const T* lm, const T* xt, const T* xi, const T* floor, T* e0, T* en,
+               T* rmax, T* prod, int32_t* rescales, int32_t* count, int32_t* first, T* resn) const {
+        constexpr int B = BLOCK;
+        alignas(64) T tl[M][B], tv[M][B], tx[M][B];
+        alignas(64) T te[B], tr[B], tp[B], tf[B], tn[B], tq[B];
+        alignas(64) T tc[B], ts[B], t1[B];  // integer counters, exact in T: one vector width
+        alignas(64) uint8_t tb[B];
+        alignas(64) T tj[SHARED ? 1 : M * M][SHARED ? 1 : B];
+        const int count_ = n - start < B ? static_cast<int>(n - start) : B;
+        const T never = static_cast<T>(iters + 1);
+        for (int i = 0; i < M; i++) {
+            for (int s = 0; s < count_; s++)
+                tl[i][s] = lm[i * n + start + s], tv[i][s] = xi[i * n + start + s], tx[i][s] = xt[i * n + start + s];
+            for (int s = count_; s < B; s++)  // pad with the batch's last sample
+                tl[i][s] = tl[i][count_ - 1], tv[i][s] = tv[i][count_ - 1], tx[i][s] = tx[i][count_ - 1];
+        }
+        for (int s = 0; s < B; s++) tf[s] = floor[start + (s < count_ ? s : count_ - 1)];
+        if (!SHARED)
+            for (int s = 0; s < B; s++) {
+                const T* J = jinv_of(start + (s < count_ ? s : count_ - 1));
+                for (int i = 0; i < M * M; i++) tj[i][s] = J[i];
+            }
+        const T* J0 = table;
+#pragma GCC ivdep
+        for (int s = 0; s < B; s++) {
+            T v[M], x[M];
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) v[i] = tv[i][s], x[i] = tx[i][s];
+            const T e = weighted_norm<M>(w, v, x);
+            te[s] = e, tr[s] = T(0), tp[s] = T(1), tc[s] = T(0), ts[s] = T(0);
+            t1[s] = e <= tol ? T(0) : never;
+            tb[s] = Mech::exceptional(v);
+        }
+        if (count_ == B) std::memcpy(e0 + start, te, sizeof(te));
+        else std::memcpy(e0 + start, te, count_ * sizeof(T));
+        for (int64_t it = 0; it < iters; it++) {
+#pragma GCC ivdep
+            for (int s = 0; s < B; s++) {
+                T L[M], v[M], r[M], x[M];
+                #pragma GCC unroll 8
+                for (int i = 0; i < M; i++) L[i] = tl[i][s], v[i] = tv[i][s], x[i] = tx[i][s];
+                Mech::residual(k, L, v, r);
+                #pragma GCC unroll 8
+                for (int i = 0; i < M; i++) {
+                    T acc = (SHARED ? J0[M * i] : tj[M * i][s]) * r[0];
+                    #pragma GCC unroll 8
+                    for (int j = 1; j < M; j++) acc += (SHARED ? J0[M * i + j] : tj[M * i + j][s]) * r[j];
+                    v[i] = v[i] + alpha * acc;
+                    tv[i][s] = v[i];
+                }
+                tb[s] |= Mech::exceptional(v);
+                tq[s] = weighted_norm<M>(w, v, x);
+            }
+            const T k = static_cast<T>(it);
+#pragma GCC ivdep
+            for (int s = 0; s < B; s++) {
+                T e = te[s], rm = tr[s], pr = tp[s], rs = ts[s], ct = tc[s], fi = t1[s];
+                metric_step(e, rm, pr, rs, ct, fi, tq[s], tf[s], tol, k, never);
+                te[s] = e, tr[s] = rm, tp[s] = pr, ts[s] = rs, tc[s] = ct, t1[s] = fi;
+            }
+        }
+#pragma GCC ivdep
+        for (int s = 0; s < B; s++) {
+            T L[M], v[M], r[M];
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) L[i] = tl[i][s], v[i] = tv[i][s];
+            Mech::residual(k, L, v, r);
+            T a = std::fabs(r[0]);
+            #pragma GCC unroll 8
+            for (int i = 1; i < M; i++) a = nan_max(a, std::fabs(r[i]));
+            tn[s] = a;
+        }
+        for (int s = 0; s < count_; s++) {
+            if (tb[s]) {  // rare: again with the exact residual
+                T L[M], v[M], x[M];
+                for (int i = 0; i < M; i++) L[i] = tl[i][s], x[i] = tx[i][s], v[i] = xi[i * n + start + s];
+                te[s] = weighted_norm<M>(w, v, x), tr[s] = T(0), tp[s] = T(1), ts[s] = T(0), tc[s] = T(0);
+                t1[s] = te[s] <= tol ? T(0) : never;
+                one(L, x, v, jinv_of(start + s), tf[s], te[s], tr[s], tp[s], ts[s], tc[s], t1[s], &tn[s]);
+            }
+            en[start + s] = te[s], rmax[start + s] = tr[s], prod[start + s] = tp[s];
+            rescales[start + s] = static_cast<int32_t>(ts[s]), count[start + s] = static_cast<int32_t>(tc[s]);
+            first[start + s] = static_cast<int32_t>(t1[s]), resn[start + s] = tn[s];
+        }
+    }
+};
+
+template <typename Mech, ffi::DataType DT>
+ffi::Error contract(ffi::Buffer<DT> params, ffi::Buffer<DT> table, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> alpha,
+                    ffi::Buffer<DT> tol, ffi::Buffer<DT> weights, ffi::Buffer<DT> lm, ffi::Buffer<DT> xt,
+                    ffi::Buffer<DT> xi, ffi::Buffer<DT> floor, ffi::ResultBuffer<DT> e0, ffi::ResultBuffer<DT> en,
+                    ffi::ResultBuffer<DT> rmax, ffi::ResultBuffer<DT> prod, ffi::ResultBuffer<ffi::S32> rescales,
+                    ffi::ResultBuffer<ffi::S32> count, ffi::ResultBuffer<ffi::S32> first, ffi::ResultBuffer<DT> resn,
+                    int64_t iters, int64_t parallel) {
+    using T = ffi::NativeType<DT>;
+    constexpr int M = Mech::M;
+    if (params.element_count() != Mech::P) return ffi::Error::InvalidArgument("wrong number of mechanism constants");
+    const auto tdims = table.dimensions();
+    if (tdims.size() != 3 || tdims[1] != M || tdims[2] != M || tdims[0] < 1)
+        return ffi::Error::InvalidArgument("table must be (T, m, m) with T >= 1");
+    const auto dims = lm.dimensions();
+    if (dims.size() != 2 || dims[0] != M || xt.element_count() != lm.element_count() ||
+        xi.element_count() != lm.element_count())
+        return ffi::Error::InvalidArgument("lm, xt and xi must be (m, n)");
+    const int64_t n = dims[1];
+    if (idx.element_count() != n || floor.element_count() != n || weights.element_count() != M)
+        return ffi::Error::InvalidArgument("idx and floor must be (n,), weights (m,)");
+    if (iters < 0 || iters > (int64_t(1) << 24)) return ffi::Error::InvalidArgument("iters must be 0 .. 2^24");
+    if (n == 0) return ffi::Error::Success();
+    Contract<Mech, T> c;
+    Mech::constants(params.typed_data(), c.k);
+    c.table = table.typed_data(), c.tables = tdims[0], c.idx = idx.typed_data();
+    for (int i = 0; i < M; i++) c.w[i] = weights.typed_data()[i];
+    c.alpha = alpha.typed_data()[0], c.tol = tol.typed_data()[0], c.iters = iters;
+    const int32_t* ix = idx.typed_data();
+    for (int64_t s = 0; c.tables > 1 && s < n; s++)
+        if (ix[s] < 0 || ix[s] >= c.tables) return ffi::Error::InvalidArgument("idx out of the table's range");
+    const int64_t nblocks = (n + BLOCK - 1) / BLOCK;
+    auto run = [&](int64_t b) {
+        auto f = c.tables > 1 ? &Contract<Mech, T>::template block<false> : &Contract<Mech, T>::template block<true>;
+        (c.*f)(n, b * BLOCK, lm.typed_data(), xt.typed_data(), xi.typed_data(), floor.typed_data(), e0->typed_data(),
+               en->typed_data(), rmax->typed_data(), prod->typed_data(), rescales->typed_data(), count->typed_data(),
+               first->typed_data(), resn->typed_data());
+    };
+#pragma omp parallel for schedule(dynamic, 8) if (parallel && nblocks > 16)
+    for (int64_t b = 0; b < nblocks; b++) run(b);
+    return ffi::Error::Success();
+}
+
 // --- the delta's feasibility test ---------------------------------------------------------
 //
 // Delta.closed_form's test (hapjax/mechanisms/_delta.py), one sample at a time in the same
@@ -600,6 +821,37 @@ HAPJAX_HANDLER(hapjax_fk_gough_stewart_f32, GoughStewart, ffi::F32)
 HAPJAX_HANDLER(hapjax_fk_gough_stewart_f64, GoughStewart, ffi::F64)
 HAPJAX_HANDLER(hapjax_fk_delta_f32, Delta, ffi::F32)
 HAPJAX_HANDLER(hapjax_fk_delta_f64, Delta, ffi::F64)
+
+#define HAPJAX_CONTRACT(name, Mech, DT)                                                    \
+    XLA_FFI_DEFINE_HANDLER_SYMBOL(name, (contract<Mech, DT>),                              \
+                                  ffi::Ffi::Bind()                                         \
+                                      .Arg<ffi::Buffer<DT>>()   /* params */               \
+                                      .Arg<ffi::Buffer<DT>>()   /* table */                \
+                                      .Arg<ffi::Buffer<ffi::S32>>() /* idx */              \
+                                      .Arg<ffi::Buffer<DT>>()   /* alpha */                \
+                                      .Arg<ffi::Buffer<DT>>()   /* tol */                  \
+                                      .Arg<ffi::Buffer<DT>>()   /* weights */              \
+                                      .Arg<ffi::Buffer<DT>>()   /* lm */                   \
+                                      .Arg<ffi::Buffer<DT>>()   /* xt */                   \
+                                      .Arg<ffi::Buffer<DT>>()   /* xi */                   \
+                                      .Arg<ffi::Buffer<DT>>()   /* floor */                \
+                                      .Ret<ffi::Buffer<DT>>()   /* e0 */                   \
+                                      .Ret<ffi::Buffer<DT>>()   /* en */                   \
+                                      .Ret<ffi::Buffer<DT>>()   /* rmax */                 \
+                                      .Ret<ffi::Buffer<DT>>()   /* prod */                 \
+                                      .Ret<ffi::Buffer<ffi::S32>>() /* rescales */         \
+                                      .Ret<ffi::Buffer<ffi::S32>>() /* count */            \
+                                      .Ret<ffi::Buffer<ffi::S32>>() /* first */            \
+                                      .Ret<ffi::Buffer<DT>>()   /* resn */                 \
+                                      .Attr<int64_t>("iters")                              \
+                                      .Attr<int64_t>("parallel"));
+
+HAPJAX_CONTRACT(hapjax_contract_stylus_f32, Stylus, ffi::F32)
+HAPJAX_CONTRACT(hapjax_contract_stylus_f64, Stylus, ffi::F64)
+HAPJAX_CONTRACT(hapjax_contract_gough_stewart_f32, GoughStewart, ffi::F32)
+HAPJAX_CONTRACT(hapjax_contract_gough_stewart_f64, GoughStewart, ffi::F64)
+HAPJAX_CONTRACT(hapjax_contract_delta_f32, Delta, ffi::F32)
+HAPJAX_CONTRACT(hapjax_contract_delta_f64, Delta, ffi::F64)
 
 #define HAPJAX_FEASIBLE(name, DT)                                                          \
     XLA_FFI_DEFINE_HANDLER_SYMBOL(name, (delta_feasibility<DT>),                           \
