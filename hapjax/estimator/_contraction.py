@@ -187,7 +187,8 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     flattens the batch, forms ``J_0^{-1}`` at ``nominal`` (``(n,)`` or one per sample) and
     returns metrics of shape ``(...)``. Errors are measured in the mechanism's error norm
     (``Mechanism.error_weights``; Euclidean in the chart by default). Follows the dtype of
-    ``x_true``.
+    ``x_true``. Runs the native loop (:func:`contract_native`) where the native estimator
+    runs (``hapjax.kernel_info``), whose last bits may differ from the JAX loop's.
     """
     from .._checks import as_poses
     from ..mechanisms._base import check_mechanism
