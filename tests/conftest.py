@@ -84,6 +84,8 @@ SLOW = {
         "default: test_protocol bad samples on every mechanism",
     "test_solvers.py::test_fixed_jacobian_one_step_equals_the_formula": "default: test_protocol step formula",
     "test_maps.py::test_contraction_metrics_follow_their_definitions[float32]": "default: the float64 case",
+    "test_maps.py::test_native_loop_map_equals_the_jax_loop_map[gough_stewart]":
+        "default: the stylus and delta cases and test_native's loop comparison on Gough-Stewart samples",
     "test_kernel.py::test_one_bad_sample_changes_no_other": "default: test_protocol bad samples",
     "test_design.py::test_objective_gradients_match_finite_differences[rho]": "default: the sigma case",
     "test_examples_theory.py::test_reproduce_paper_runs": "default: test_reproduce end to end",

@@ -2,7 +2,9 @@
 before the mechanism protocol existed. A change that alters any per-sample arithmetic,
 random draw or aggregate of the stylus fails here. XLA compiles different CPU code for
 different instruction sets, so each map has one digest per CPU type it was recorded on
-(three so far: two AVX2 machines and an AVX-512 one); a code change moves every one of them."""
+(three so far: two AVX2 machines and an AVX-512 one); a code change moves every one of them.
+The pins are of the JAX contraction loop (``HAPJAX_KERNEL=jax``); the native loop, which
+maps run where it is built, rounds differently in the last bits (tests/test_maps.py)."""
 
 import hashlib
 
@@ -49,6 +51,11 @@ CASES = {
                  ("7b2efe20a09a0fe813c4feac04833e7efd739caf8b3657678205aa441a673d77",
                   "761a73cdee4bc86d814b266b0b58417c92453ca2e1b75d7e5a92a5541d3ef726")),
 }
+
+
+@pytest.fixture(autouse=True)
+def jax_loop(monkeypatch):
+    monkeypatch.setenv(hj.KERNEL_ENV, "jax")
 
 
 @pytest.mark.parametrize("name", sorted(CASES))

@@ -437,3 +437,35 @@ def test_heatmaps_and_reproduce_outputs_are_written_whole(small, tmp_path):
     with pytest.raises(TypeError):
         _reproduce.write_outputs({"rows": float("nan")}, str(out))  # the figure fails: no temporary file stays
     assert os.listdir(out) == ["reproduce.json"]
+
+
+@pytest.mark.parametrize("name", ("stylus", "gough_stewart", "delta"))
+def test_native_loop_map_equals_the_jax_loop_map(name, monkeypatch):
+    """A map on the native contraction loop (where it is built) against the same map on
+    the JAX loop: per-cell counts, statuses and histogram bins within a few samples (a
+    round-off difference can move a sample across a bin edge or the tolerance), figures to
+    round-off; the fingerprint names the native loop."""
+    from hapjax.estimator import _native
+    from hapjax.maps import _run
+
+    g = hj.default_geometry(name)
+    if _native.contract_target(g, jnp.float64) is None:
+        pytest.skip("no native contraction loop here")
+    spec = _maps.MapSpec(samples=12000, bins=3)
+    native = _maps.run_map(spec, g, chunk_size=8192)
+    fp_native = _run.map_fingerprint(spec, g)
+    monkeypatch.setenv(hj.KERNEL_ENV, "jax")
+    assert _maps.make_problem(spec, g).native is None
+    ref = _maps.run_map(spec, g, chunk_size=8192)
+    assert _run.map_fingerprint(spec, g) != fp_native
+    assert "contraction_loop" not in _run.settings(spec.for_mechanism(g), g, None)
+    for k in sorted(ref):
+        if k == "edges":
+            continue
+        u, v = np.asarray(ref[k]), np.asarray(native[k])
+        if u.dtype.kind in "iu":
+            assert np.abs(u.astype(np.int64) - v).sum() <= 6, k
+        else:
+            np.testing.assert_array_equal(np.isfinite(u), np.isfinite(v), err_msg=k)
+            ok = np.isfinite(u)
+            np.testing.assert_allclose(v[ok], u[ok], rtol=1e-9, atol=1e-12, err_msg=k)

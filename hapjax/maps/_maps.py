@@ -34,7 +34,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .. import _soa
-from ..estimator import _contraction
+from ..estimator import _contraction, _native
 from ..estimator._status import Status
 from ..mechanisms._base import Mechanism, check_mechanism
 from ..theory import _bounds
@@ -275,10 +275,19 @@ class _Problem:
     jinv: np.ndarray  # (M, n, n) float64
     lmin: np.ndarray  # (M,) min nominal rod length per nominal, mm (Lemma mechanisms), else inf
     edges: tuple  # per map axis, (bins + 1,) float64
+    native: str | None = None  # the native contraction loop's target, or None for the JAX loop
 
     @property
     def cells(self) -> int:
         return self.spec.bins ** len(self.spec.axes)
+
+
+def contraction_loop(geometry: Mechanism, dtype) -> str | None:
+    """The native contraction loop's target that a map of ``geometry`` in ``dtype`` runs
+    (:func:`hapjax.estimator._native.contract_target`: wherever the native estimator runs,
+    unless ``HAPJAX_KERNEL=jax``), or ``None`` for the JAX loop. The two round differently
+    in the last bits, so a map's fingerprint names the native one."""
+    return _native.contract_target(geometry, jnp.dtype(dtype))
 
 
 def make_problem(spec: MapSpec, geometry: Mechanism, nominals=None) -> _Problem:
@@ -314,7 +323,9 @@ def make_problem(spec: MapSpec, geometry: Mechanism, nominals=None) -> _Problem:
         table.check_covers(spec.workspace, "the map's workspace")
     jinv = np.linalg.inv(np.asarray(geometry.astype(jnp.float64).jacobian(jnp.asarray(nominals))))
     edges = tuple(cell_edges(spec, geometry, nominals))
-    return _Problem(spec, geometry.astype(spec.dtype), geometry.astype(jnp.float64), nominals, jinv, lmin, edges)
+    native = contraction_loop(geometry, spec.dtype)
+    return _Problem(spec, geometry.astype(spec.dtype), geometry.astype(jnp.float64), nominals, jinv, lmin, edges,
+                    native)
 
 
 def _analytic_rate(prob: _Problem, r, nearest) -> jax.Array:
@@ -392,10 +403,15 @@ def block_samples(prob: _Problem, key_data, pose) -> dict[str, jax.Array]:
         wd = jax.lax.optimization_barrier(wd)
         last = (jnp.arange(k) == k - 1)[None, None, :]
         e0 = jnp.where(last, wd[:, :, None], e0.reshape(n, -1, k)).reshape(n, -1)
-    jinv = jinv_pose if jinv_pose.ndim == 2 else jnp.repeat(jinv_pose, k, axis=2)
     xi = xs + e0
-    c, residual = _contraction.contract(g.lengths_soa, xs, xi, jinv, jnp.asarray(spec.alpha, dtype), spec.iters,
-                           jnp.asarray(spec.tol, dtype), weights)
+    if prob.native is None:
+        jinv = jinv_pose if jinv_pose.ndim == 2 else jnp.repeat(jinv_pose, k, axis=2)
+        c, residual = _contraction.contract(g.lengths_soa, xs, xi, jinv, jnp.asarray(spec.alpha, dtype), spec.iters,
+                                            jnp.asarray(spec.tol, dtype), weights)
+    else:  # the table of inverse Jacobians and each sample's row (one call per device: no threads)
+        c, residual = _contraction.contract_native(prob.native, g, xs, xi, jtab, jnp.repeat(nearest, k),
+                                                   jnp.asarray(spec.alpha, dtype), spec.iters,
+                                                   jnp.asarray(spec.tol, dtype), weights, parallel=False)
     finite_in = jnp.all(jnp.isfinite(xs), axis=0) & jnp.all(jnp.isfinite(xi), axis=0)
     # Settled (final actuator residual within tol) far from the true pose: another assembly mode.
     other = (residual <= jnp.asarray(spec.tol, dtype)) & (c.e_final > jnp.asarray(spec.other_pose, dtype))

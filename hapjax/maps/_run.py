@@ -135,9 +135,14 @@ class MapInterrupted(Exception):
 
 def settings(spec: _maps.MapSpec, geometry, nominals) -> dict:
     """Everything that determines a map's result (the fingerprint's content); ``spec``
-    with its workspace resolved (:meth:`hapjax.maps._maps.MapSpec.for_mechanism`)."""
+    with its workspace resolved (:meth:`hapjax.maps._maps.MapSpec.for_mechanism`). A map
+    on the native contraction loop says so (``"contraction_loop"``): its last bits differ
+    from the JAX loop's, so a checkpoint of one never resumes on the other."""
     noms = None if nominals is None else np.asarray(nominals, np.float64).tolist()
-    return {"spec": spec.to_dict(), "geometry": geometry_to_dict(geometry), "nominals": noms}
+    out = {"spec": spec.to_dict(), "geometry": geometry_to_dict(geometry), "nominals": noms}
+    if _maps.contraction_loop(geometry, spec.dtype) is not None:
+        out["contraction_loop"] = "native"
+    return out
 
 
 def map_fingerprint(spec: _maps.MapSpec, geometry, nominals=None) -> str:
