@@ -79,7 +79,8 @@ def child(n: int, chunk: int) -> dict:
         jax.block_until_ready([raw(*inputs[d]) for _ in range(calls) for d in devs])
         t2, c2 = time.perf_counter(), time.process_time()
         if target is not None:
-            jax.block_until_ready([raw_native(lm_aos, xi_aos) for _ in range(calls * len(devs))])
+            for _ in range(calls * len(devs)):  # one output alive at a time, so that the peak RSS stays the map's
+                jax.block_until_ready(raw_native(lm_aos, xi_aos))
         t3 = time.perf_counter()
         t_map, c_map = t_map + t1 - t0, c_map + c1 - c0
         t_raw, c_raw = t_raw + t2 - t1, c_raw + c2 - c1
@@ -91,7 +92,8 @@ def child(n: int, chunk: int) -> dict:
     if target is not None:
         for first in range(0, spec.n_poses, run.chunk_poses):
             t2 = time.perf_counter()
-            jax.block_until_ready([raw_native(lm_aos, xi_aos) for _ in range(calls * len(devs))])
+            for _ in range(calls * len(devs)):
+                jax.block_until_ready(raw_native(lm_aos, xi_aos))
             t_nat_alone += time.perf_counter() - t2
         t_nat = min(t_nat, t_nat_alone)
     merged = run.merged()
