@@ -3,11 +3,13 @@ and the inverse kinematics and Jacobian of any mechanism."""
 
 from __future__ import annotations
 
+import functools
 import importlib
 import json
 import os
 
 import jax
+import jax.numpy as jnp
 
 from .._checks import as_poses
 from . import _base
@@ -92,6 +94,12 @@ def inverse_kinematics(mechanism, x) -> jax.Array:
     dtype of ``x`` (rod lengths in mm, motor angles in rad)."""
     _base.check_mechanism(mechanism, "mechanism", validate=False)
     x = as_poses("x", x, width=mechanism.n)
+    return _lengths_jit(mechanism, x)
+
+
+@jax.jit
+def _lengths_jit(mechanism, x):
+    # One compiled program per shape, not one per primitive as op-by-op dispatch would.
     return mechanism.astype(x.dtype).lengths(x)
 
 
@@ -245,6 +253,11 @@ def sample_poses(key, mechanism, n: int, workspace=None) -> jax.Array:
     if lo.shape != (len(mechanism.workspace_axes),):
         raise ValueError(f"the {mechanism.name} workspace has {len(mechanism.workspace_axes)} coordinates, "
                          f"got a box of {lo.size}")
+    return _sample_box_jit(key, mechanism, lo, hi - lo, n)
+
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def _sample_box_jit(key, mechanism, lo, span, n):
     dtype = jnp.asarray(mechanism.nominal).dtype
     u = jax.random.uniform(key, (n, lo.size), dtype)
-    return mechanism.poses_from_coordinates(jnp.asarray(lo, dtype) + u * jnp.asarray(hi - lo, dtype))
+    return mechanism.poses_from_coordinates(jnp.asarray(lo, dtype) + u * jnp.asarray(span, dtype))
