@@ -220,9 +220,15 @@ def memory_bytes(table: NominalTable, count: int, n: int) -> dict:
 def _candidates(mechanism, nominals, centres, k: int) -> np.ndarray:
     """``(C, k)`` the ``k`` nominals nearest each cell centre pose (Theorem metric)."""
     k = min(k, nominals.shape[0])
-    x = pl.poses_from_map(mechanism, jnp.asarray(centres))
-    r = np.asarray(obj.metric(mechanism, x[:, None, :], jnp.asarray(nominals)[None]))
+    r = np.asarray(_centre_metric(mechanism, jnp.asarray(centres), jnp.asarray(nominals)))
     return np.argsort(r, axis=1, kind="stable")[:, :k]
+
+
+@jax.jit
+def _centre_metric(mechanism, centres, nominals):
+    """``(C, M)`` Theorem metric from each cell centre's pose to each nominal (one program)."""
+    x = pl.poses_from_map(mechanism, centres)
+    return obj.metric(mechanism, x[:, None, :], nominals[None])
 
 
 @jax.jit
@@ -282,15 +288,21 @@ def _epsilon(mechanism, nominals, r, d) -> np.ndarray:
     """``ε(r, d)`` of each nominal ``(C, c, n)`` at radius ``r (C, c)``; ``inf`` where the bound
     does not hold (the stylus: ``r`` at or beyond a nominal rod length)."""
     if _bounds.has_lemma_constants(mechanism):
-        l0 = np.asarray(_bounds.nominal_rod_lengths(mechanism, jnp.asarray(nominals)))
-        ok = np.isfinite(r) & (r < l0.min(axis=-1))
-        eps = np.asarray(_bounds.epsilon(mechanism, np.where(ok, r, 0.0), d, jnp.asarray(nominals)))
-        return np.where(ok, eps, np.inf)
+        return np.asarray(_lemma_epsilon(mechanism, jnp.asarray(nominals), jnp.asarray(r), jnp.asarray(d, r.dtype)))
     out = np.full(r.shape, np.inf)
     for idx in np.ndindex(r.shape):
         if np.isfinite(r[idx]):
             out[idx] = _bounds.epsilon_lipschitz(mechanism, float(r[idx]), d, nominals[idx])
     return out
+
+
+@jax.jit
+def _lemma_epsilon(mechanism, nominals, r, d):
+    # One program per shape (op-by-op dispatch compiled each primitive on its own).
+    l0 = _bounds.nominal_rod_lengths(mechanism, nominals)
+    ok = jnp.isfinite(r) & (r < l0.min(axis=-1))
+    eps = _bounds.epsilon(mechanism, jnp.where(ok, r, 0.0), d, nominals)
+    return jnp.where(ok, eps, jnp.inf)
 
 
 @dataclasses.dataclass

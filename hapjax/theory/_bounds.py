@@ -188,6 +188,12 @@ def sigma_e(geometry, x, nominal=None) -> jax.Array:
     """``σ(E(x))``, the local linear contraction of the estimator at ``α = 1``, ``(...)``;
     any mechanism, in its error norm (``σ(W E W^{-1})`` with ``error_weights``;
     ``docs/theory.md#error-dynamics``)."""
+    return _sigma_e_jit(geometry, jnp.asarray(x), None if nominal is None else jnp.asarray(nominal))
+
+
+@jax.jit
+def _sigma_e_jit(geometry, x, nominal):
+    # One program per shape, not one per primitive (op-by-op dispatch outside a trace).
     return jnp.linalg.svd(error_matrix(geometry, x, nominal), compute_uv=False)[..., 0]
 
 
