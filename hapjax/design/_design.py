@@ -81,7 +81,7 @@ def _chunk_figures(geometry, nominals, x, idx, key, d, iters, random_directions,
                                                iters, weights=w)
         else:  # the table of inverse Jacobians and each pose's row, without a per-pose copy
             out = _contraction.contract_native(native, geometry, x.T, (x + e0).T, jinv_all, idx, jnp.ones((), x.dtype),
-                                               iters, jnp.asarray(1e-6, x.dtype), w)[0]
+                                               iters, jnp.asarray(_contraction.TOL, x.dtype), w)[0]
         worst = jnp.maximum(worst, jnp.where(out.diverged | ~jnp.isfinite(out.rho_max), jnp.inf, out.rho_max))
     return jnp.linalg.norm(jnp.einsum("nij,nj->ni", e, v), axis=-1), worst, r
 

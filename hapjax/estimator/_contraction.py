@@ -22,6 +22,8 @@ from ..estimator import _kernel, _native
 
 #: The round-off floor is ``FLOOR_FACTOR * eps * max|x|``.
 FLOOR_FACTOR = 1e3
+#: Default error (mm) for ``iters_to_tol``.
+TOL = 1e-6
 
 
 def roundoff_floor(x_true_soa: jax.Array) -> jax.Array:
@@ -131,9 +133,9 @@ def _assemble(rmax, prod, rescales, count, first, e0, e_n) -> Contraction:
 def contract_native(name: str, geometry, xt, xi, table, idx, alpha, iters: int, tol, weights=None, *,
                     parallel: bool = True) -> tuple[Contraction, jax.Array]:
     """:func:`contract` in the native library (target ``name`` of
-    :func:`hapjax.estimator._native.contract_target`): the same loop in the same operations
-    (bit-identical where the mechanism's native inverse kinematics is; the delta's native
-    ``atan2`` rounds differently). ``table (T, m, m)`` and ``idx (n,)`` give each sample's
+    :func:`hapjax.estimator._native.contract_target`): the same loop in the same operations,
+    equal to round-off but not bit for bit (the two loops contract multiply-adds
+    differently, and the delta's native ``atan2`` is glibc's). ``table (T, m, m)`` and ``idx (n,)`` give each sample's
     inverse nominal Jacobian ``table[idx]``; ``parallel``: the library's threads (off
     where the caller runs one call per core)."""
     lm = jnp.stack(geometry.lengths_soa(xt))
@@ -143,7 +145,7 @@ def contract_native(name: str, geometry, xt, xi, table, idx, alpha, iters: int, 
 
 
 def contraction_soa(
-    lengths_soa: Callable, x_true, x_init, jinv, alpha, iters: int, *, tol=1e-6, block: int = _kernel.BLOCK,
+    lengths_soa: Callable, x_true, x_init, jinv, alpha, iters: int, *, tol=TOL, block: int = _kernel.BLOCK,
     weights=None, native=None,
 ) -> Contraction:
     """:func:`contract` over a batch of any size, in blocks of ``block`` samples; with
@@ -179,7 +181,7 @@ def contraction_soa(
     return _kernel.blocked(run, *args, block=block)
 
 
-def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: int = 8, *, tol=1e-6) -> Contraction:
+def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: int = 8, *, tol=TOL) -> Contraction:
     """Measured contraction for poses ``x_true (..., n)`` and initial errors ``e0 (..., n)``
     of any mechanism.
 
