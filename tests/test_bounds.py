@@ -99,14 +99,18 @@ def _fd(f, x, h):
 
 
 def test_gradients_match_finite_differences(geometry):
+    # Each function and its gradient jitted: one program each instead of one per primitive.
+    def check(f, x, h, rel=1e-6):
+        f = jax.jit(f)
+        assert float(jax.jit(jax.grad(f))(x)) == pytest.approx(float(_fd(f, x, h)), rel=rel)
+
     h = 1e-5
     for f in (lambda r: bounds.gamma(geometry, r), lambda r: bounds.epsilon(geometry, r, 1.0),
               lambda r: bounds.delta(geometry, r)):
-        assert float(jax.grad(f)(6.0)) == pytest.approx(float(_fd(f, 6.0, h)), rel=1e-6)
-    f = lambda d: bounds.epsilon(geometry, 6.0, d)  # noqa: E731
-    assert float(jax.grad(f)(1.0)) == pytest.approx(float(_fd(f, 1.0, h)), rel=1e-6)
-    for f, x in ((lambda t: bounds.r_star(geometry, t, 1.0), 0.5), (lambda d: bounds.r_star(geometry, 0.5, d), 1.0)):
-        assert float(jax.grad(f)(x)) == pytest.approx(float(_fd(f, x, 1e-6)), rel=1e-6)
+        check(f, 6.0, h)
+    check(lambda d: bounds.epsilon(geometry, 6.0, d), 1.0, h)
+    check(lambda t: bounds.r_star(geometry, t, 1.0), 0.5, 1e-6)
+    check(lambda d: bounds.r_star(geometry, 0.5, d), 1.0, 1e-6)
     # Geometry: move the base points along a fixed random direction.
     direction = jax.random.normal(jax.random.key(3), (5, 3), jnp.float64)
 
@@ -114,8 +118,8 @@ def test_gradients_match_finite_differences(geometry):
         return lambda s: fn(dataclasses.replace(geometry, base_points=geometry.base_points + s * direction))
 
     for fn in (lambda g: bounds.gamma(g, 6.0), lambda g: bounds.epsilon(g, 6.0, 1.0), lambda g: bounds.r_star(g, 0.5, 1.0)):
-        grad = jax.grad(fn)(geometry).base_points
-        assert float(jnp.sum(grad * direction)) == pytest.approx(float(_fd(along(fn), 0.0, 1e-4)), rel=1e-6)
+        grad = jax.jit(jax.grad(fn))(geometry).base_points
+        assert float(jnp.sum(grad * direction)) == pytest.approx(float(_fd(jax.jit(along(fn)), 0.0, 1e-4)), rel=1e-6)
 
 
 def _measured(geometry, r, d, n, key, iters=8):

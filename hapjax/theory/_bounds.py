@@ -69,7 +69,8 @@ def _check_radius(geometry, r, nominal, name="r"):
     r_np = np.asarray(r)
     if not np.all(np.isfinite(r_np)) or np.any(r_np < 0):
         raise ValueError(f"{name} must be finite and non-negative (mm), got {r!r}")
-    lmin = float(np.min(np.asarray(nominal_rod_lengths(geometry, nominal))))
+    with jax.ensure_compile_time_eval():  # concrete inputs inside a caller's trace (jit of another argument)
+        lmin = float(np.min(np.asarray(nominal_rod_lengths(geometry, nominal))))
     if np.any(r_np >= lmin):
         raise ValueError(f"the bounds assume {name} < min nominal rod length = {lmin:.6g} mm, got max {np.max(r_np):.6g}")
 
@@ -202,6 +203,12 @@ def worst_linear_direction(geometry, x, d=1.0, nominal=None) -> jax.Array:
     (``docs/theory.md#measured-contraction``), ``(..., n)`` in chart units: the initial error
     the linearised iteration shrinks least. Any mechanism; with ``error_weights`` the vector
     ``v`` of ``W E W^{-1}``, mapped back as ``W^{-1} v`` (so ``|W e| = d``)."""
+    return _worst_direction_jit(geometry, x, d, nominal)
+
+
+@jax.jit
+def _worst_direction_jit(geometry, x, d, nominal):
+    # One program per shape, not one per primitive (op-by-op dispatch outside a trace).
     _, _, vt = jnp.linalg.svd(error_matrix(geometry, x, nominal))
     v = d * vt[..., 0, :]
     w = _weights(geometry, v.dtype)
