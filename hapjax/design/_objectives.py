@@ -172,6 +172,7 @@ def jacobian_error_assigned(geometry, nominals: jax.Array, x: jax.Array) -> jax.
     return jnp.eye(x.shape[-1], dtype=x.dtype) - jinv[idx] @ geometry.jacobian(x)
 
 
+@jax.jit  # one program per shape, not one per primitive
 def error_matrix_assigned(geometry, nominals: jax.Array, x: jax.Array) -> jax.Array:
     """``W E(x) W^{-1}`` (:func:`jacobian_error_assigned` in the error norm), ``(s, n, n)``."""
     return weigh(geometry, jacobian_error_assigned(geometry, nominals, x))

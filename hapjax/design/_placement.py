@@ -393,6 +393,7 @@ def robust_sigma_e(geometry, nominals, x, tau, k: int) -> jax.Array:
     return jnp.max(s - (r - r[:, :1]) / tau, axis=-1)
 
 
+@functools.partial(jax.jit, static_argnames="k")  # one program per shape, not one per primitive
 def sigma_e_best(geometry, nominals, x, k: int = BEST_OF) -> jax.Array:
     """``(s,)`` ``min_j σ(E(x; x0_j))`` over the ``k`` nominals nearest each pose (all of them
     when ``M <= k``): the value of a pose under a nominal table fine enough that its cell takes
@@ -442,6 +443,7 @@ def table_nominals(geometry, table: CellTable, x: jax.Array) -> jax.Array:
     return table.assignment[table_cells(table.edges, map_coordinates(geometry, x))]
 
 
+@jax.jit  # one program per shape, not one per primitive
 def table_sigma_e(geometry, nominals, x, table: CellTable) -> jax.Array:
     """``(s,)`` ``σ(E(x; x0_{a(C(x))}))``: each pose with the nominal of its cell ``C(x)``
     (:func:`table_nominals`), in the error norm. One nominal per pose; differentiable in the

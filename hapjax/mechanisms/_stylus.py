@@ -28,6 +28,7 @@ def _rod_vectors(base_points: jax.Array, stylus_length: jax.Array, x: jax.Array)
     return jnp.concatenate([p - q, p - base_points[:2], q - base_points[2:]], axis=-2)
 
 
+@jax.jit  # one program per shape when called outside a trace, not one per primitive
 def lengths(base_points: jax.Array, stylus_length: jax.Array, x: jax.Array) -> jax.Array:
     """``l(x) = (|p - q|, |p - c_2|, |p - c_3|, |q - c_4|, |q - c_5|, |q - c_6|)``, mm.
 
@@ -39,6 +40,7 @@ def lengths(base_points: jax.Array, stylus_length: jax.Array, x: jax.Array) -> j
     return safe_norm(_rod_vectors(base_points, None, x))
 
 
+@jax.jit  # one program per shape when called outside a trace, not one per primitive
 def jacobian(base_points: jax.Array, stylus_length: jax.Array, x: jax.Array) -> jax.Array:
     """Closed-form ``J(x) = ∂l/∂x``, ``(..., 6, 6)``, dimensionless (docs/stylus.md#jacobian).
 

@@ -80,6 +80,7 @@ def poses_from_coordinates(coords, stylus_length) -> jax.Array:
     return pose_from_centre(coords[..., :3], jnp.deg2rad(coords[..., 3]), jnp.deg2rad(coords[..., 4]), stylus_length)
 
 
+@jax.jit  # one program per shape, not one per primitive
 def workspace_coordinates(x) -> jax.Array:
     """``(..., 6)`` poses -> ``(..., 5)`` (centre x, y, z mm; azimuth, elevation deg)."""
     m, az, el = centre_direction(x)
