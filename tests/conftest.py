@@ -12,6 +12,15 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 SLOW = {
+    "test_design.py::test_pareto_front_points_meet_their_limits_and_none_on_the_front_is_dominated":
+        "a geometry optimisation per front point (default: "
+        "test_k_workspace_objective_keeps_dexterity_and_raises_the_smallest_r_star, the objective of every point)",
+    "test_table_placement.py::test_table_run_never_returns_worse_than_its_start":
+        "whole placement runs (default: test_reassignment_never_raises_a_cells_sampled_worst, "
+        "test_table_step_compiles_once_across_reassignments and the command's end-to-end run in test_optimize_cli)",
+    "test_optimize_cli.py::test_nearest_selection_writes_nominals_without_a_table":
+        "a second optimiser run (default: test_table_selection_writes_a_certified_table_that_map_reads and the "
+        "nearest rule's placement in test_design)",
     "test_native.py::test_derivatives_equal_the_jax_kernel[gough_stewart]": "default: the stylus case (one jvp rule)",
     "test_native.py::test_derivatives_equal_the_jax_kernel[delta]": "default: the stylus case (one jvp rule)",
     "test_native.py::test_a_sample_gets_the_same_bits_in_every_batch[stylus-float64]": "default: the float32 case",

@@ -184,7 +184,12 @@ def test_table_selection_writes_a_certified_table_that_map_reads(tmp_path, capsy
     code, out, err = run(["map", "--nominals", path, "--samples", "400", "--bins", "2", "--out", tmp_path / "m",
                           "--no-plot"], capsys)
     assert code == 0, err
+
+
+def test_nearest_selection_writes_nominals_without_a_table(tmp_path, capsys):
     code, out, err = run(["optimize", "nominals", "--count", "2", "--selection", "nearest", "--out", tmp_path / "k",
                           *SMALL_N], capsys)
     assert code == 0, err
-    assert "table" not in json.loads((tmp_path / "k" / "nominals.json").read_text())
+    data = json.loads((tmp_path / "k" / "nominals.json").read_text())
+    assert "table" not in data and np.asarray(data["nominal_poses_mm"]).shape == (2, 6)
+    assert json.loads((tmp_path / "k" / "result.json").read_text())["held_out"]["optimised"]["rule"] == "nearest"
