@@ -85,6 +85,11 @@ def gamma(geometry, r, nominal=None) -> jax.Array:
     (Dunkl-Williams: ``<= 2r/(2 l_i0 - r)``); the stylus row's is at most ``2√2 r/L``.
     """
     _check_radius(geometry, r, _nominal(geometry, nominal))
+    return _gamma(geometry, r, nominal)
+
+
+@jax.jit  # the bounds' formulas: one program per shape outside a trace, not one per primitive
+def _gamma(geometry, r, nominal):
     l0 = nominal_rod_lengths(geometry, nominal)
     r = jnp.asarray(r, l0.dtype)
     s = jnp.sum(4.0 / (2.0 * l0 - r[..., None]) ** 2, axis=-1) + 8.0 / geometry.stylus_length**2
@@ -111,6 +116,11 @@ def epsilon(geometry, r, d, nominal=None) -> jax.Array:
     _check_radius(geometry, r, nominal_)
     if is_concrete(d) and (not np.all(np.isfinite(np.asarray(d))) or np.any(np.asarray(d) < 0)):
         raise ValueError(f"d must be finite and non-negative (mm), got {d!r}")
+    return _epsilon(geometry, r, d, nominal)
+
+
+@jax.jit
+def _epsilon(geometry, r, d, nominal):
     l0 = nominal_rod_lengths(geometry, nominal)
     r = jnp.asarray(r, l0.dtype)
     m = l0 - r[..., None]
