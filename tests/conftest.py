@@ -12,6 +12,10 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 SLOW = {
+    "test_native.py::test_tangents_equal_the_jax_kernel[stylus]":
+        "default: test_derivatives_equal_the_jax_kernel[stylus] (reverse mode through the same jvp rule)",
+    "test_native.py::test_tangents_equal_the_jax_kernel[gough_stewart]": "default: the reverse-mode stylus case",
+    "test_native.py::test_tangents_equal_the_jax_kernel[delta]": "default: the reverse-mode stylus case",
     "test_design.py::test_pareto_front_points_meet_their_limits_and_none_on_the_front_is_dominated":
         "a geometry optimisation per front point (default: "
         "test_k_workspace_objective_keeps_dexterity_and_raises_the_smallest_r_star, the objective of every point)",

@@ -171,24 +171,34 @@ def test_a_sample_gets_the_same_bits_in_every_batch(name, dtype):
         np.testing.assert_array_equal(np.asarray(part.residual), np.asarray(whole.residual[lo:hi]))
 
 
+def loss(mode):
+    """``sum(x_6^2)`` of the estimator's iterates on the ``mode`` kernel (a scalar to differentiate)."""
+    def f(m, q, x_init):
+        with kernel(mode):
+            return jnp.sum(hj.fk_fixed_jacobian(m, q, x_init, iters=6).x ** 2)
+    return f
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_derivatives_equal_the_jax_kernel(name):
-    """``jax.grad`` (reverse) and ``jax.jvp`` (forward) through the native path give the
-    JAX kernel's derivatives, in the measurements, the initial estimates and the geometry."""
+    """``jax.grad`` (reverse) through the native path gives the JAX kernel's derivatives, in
+    the measurements, the initial estimates and the geometry."""
     m, q, x_init, _ = _problem(name, 64, jnp.float64, seed=5)
 
-    def loss(mode):
-        def f(m, q, x_init):
-            with kernel(mode):
-                return jnp.sum(hj.fk_fixed_jacobian(m, q, x_init, iters=6).x ** 2)
-        return f
-
-    # Jitted (gradients and tangents): tracing once is far cheaper than dispatching the
+    # Jitted: tracing once is far cheaper than dispatching the
     # blocked kernel op by op.
     ga = jax.jit(jax.grad(loss("native"), argnums=(0, 1, 2)))(m, q, x_init)
     gb = jax.jit(jax.grad(loss("jax"), argnums=(0, 1, 2)))(m, q, x_init)
     for a, b in zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_tangents_equal_the_jax_kernel(name):
+    """``jax.jvp`` (forward) through the native path gives the JAX kernel's tangents in the
+    measurements."""
+    m, q, x_init, _ = _problem(name, 64, jnp.float64, seed=5)
+
     dq = jnp.asarray(np.random.default_rng(0).normal(size=q.shape))
     ta = jax.jit(lambda q, dq: jax.jvp(lambda q: loss("native")(m, q, x_init), (q,), (dq,)))(q, dq)
     tb = jax.jit(lambda q, dq: jax.jvp(lambda q: loss("jax")(m, q, x_init), (q,), (dq,)))(q, dq)
