@@ -12,6 +12,17 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 SLOW = {
+    "test_design.py::test_held_out_figures_do_not_depend_on_the_eigensolver":
+        "default: test_native's test_sigma_e_and_its_gradient_match_the_eigh_path (the same top vector on both paths)",
+    "test_map_digest.py::test_stylus_map_digest_is_pinned[ball_worst]":
+        "default: the other pinned digests and test_ball's poses of a ball map",
+    "test_design_mechanisms.py::test_chart_sampling_and_baselines[gough_stewart]": "default: the delta case (generic chart code)",
+    "test_design_mechanisms.py::test_sigma_gradients_match_finite_differences[gough_stewart]":
+        "default: the delta case (generic chart code)",
+    "test_native.py::test_native_equals_the_jax_kernel[gough_stewart-float32]":
+        "default: the stylus float32 case (the same float32 wrapper) and test_status_codes_equal_the_jax_kernel",
+    "test_native.py::test_native_equals_the_jax_kernel[delta-float32]":
+        "default: the stylus float32 case (the same float32 wrapper) and test_status_codes_equal_the_jax_kernel",
     "test_native.py::test_tangents_equal_the_jax_kernel[stylus]":
         "default: test_derivatives_equal_the_jax_kernel[stylus] (reverse mode through the same jvp rule)",
     "test_native.py::test_tangents_equal_the_jax_kernel[gough_stewart]": "default: the reverse-mode stylus case",
