@@ -483,6 +483,7 @@ def nominal_pose(geometry: Geometry) -> jax.Array:
     return geometry.nominal
 
 
+@jax.jit  # one program per shape when called outside a trace, not one per primitive
 def pose_from_centre(centre, azimuth, elevation, stylus_length) -> jax.Array:
     """End points from centre and direction (docs/stylus.md#workspace-coordinates).
 
@@ -507,6 +508,7 @@ def pose_from_centre(centre, azimuth, elevation, stylus_length) -> jax.Array:
     return jnp.concatenate([centre - half, centre + half], axis=-1)
 
 
+@jax.jit  # one program per shape when called outside a trace, not one per primitive
 def centre_direction(x) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Centre, azimuth and elevation of poses; the inverse of :func:`pose_from_centre`.
 
