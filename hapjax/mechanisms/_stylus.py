@@ -599,9 +599,6 @@ def _as_float_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
-_jacobian_jit = jax.jit(jacobian)
-
-
 def nominal_jacobians(base_points, stylus_length, nominals) -> np.ndarray:
     """``J(x)`` of concrete poses as a float64 NumPy array, for checks run before tracing.
 
@@ -609,7 +606,7 @@ def nominal_jacobians(base_points, stylus_length, nominals) -> np.ndarray:
     """
     args = (np.asarray(base_points, np.float64), np.asarray(stylus_length, np.float64), np.asarray(nominals, np.float64))
     with jax.ensure_compile_time_eval():
-        return np.asarray(_jacobian_jit(*args), np.float64)
+        return np.asarray(jacobian(*args), np.float64)
 
 
 def validate_geometry(geometry: Geometry, *, max_condition: float = MAX_NOMINAL_CONDITION) -> Geometry:
