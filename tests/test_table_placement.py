@@ -53,6 +53,42 @@ def test_table_cells_equal_the_tables_clamped_lookup(stylus):
     assert got.min() >= 0 and got.max() < nt.cells
 
 
+def _full_cell_max(g, noms, x, cell, cells):
+    """Every pair's σ, its cell's maximum on the host: the reference for the screened evaluation."""
+    m = noms.shape[0]
+    i, j = np.divmod(np.arange(x.shape[0] * m), m)
+    sig = jax.jit(pl._pair_sigmas)(g, pl._inverse_jacobians(g, noms), pl._jacobians(g, x), jnp.asarray(i), jnp.asarray(j))
+    want = np.full((cells, m), -np.inf)
+    np.maximum.at(want, (cell[i], j), np.asarray(sig))
+    return want
+
+
+def test_screened_cell_maxima_equal_every_pair_evaluated(stylus, poses):
+    g, ws = stylus
+    noms = _nominals(g, ws, jax.random.key(11), 5)
+    ct, _ = _random_table(g, ws, jax.random.key(12), 5)
+    cells = int(ct.assignment.shape[0])
+    x = poses.at[7].set(jnp.nan)  # a NaN pose counts as inf in its cell, for every nominal
+    cell = np.asarray(pl.table_cells(ct.edges, pl.map_coordinates(g, x)))
+    x, cell = x[cell != 2], cell[cell != 2]  # cell 2 stays empty: -inf
+    want = _full_cell_max(g, noms, x, cell, cells)
+    assert np.all(want[2] == -np.inf) and np.any(want == np.inf) and np.isfinite(want).sum() > cells
+    # XLA rounds the same products differently in programs of other shapes: a few ulps. A
+    # screened-out maximum would be another pose's value, far beyond that.
+    close = dict(rtol=8 * np.finfo(np.float64).eps, atol=0)
+    for chunk in (x.shape[0], 300, 64):  # one chunk, a padded last chunk, many chunks
+        np.testing.assert_allclose(pl.cell_max_sigma(g, noms, x, cell, cells, chunk=chunk), want, **close)
+    # Most pairs are screened out; with no room for the rest the count says so.
+    floor, jinv, jx, cell = jnp.asarray(want), pl._inverse_jacobians(g, noms), pl._jacobians(g, x), jnp.asarray(cell)
+    got, count = pl._cell_max_screened(g, jinv, jx, cell, floor, cells=cells, capacity=256)
+    assert 0 < int(count) < x.shape[0] * noms.shape[0] // 4
+    np.testing.assert_allclose(np.asarray(got), want, **close)
+    _, count = pl._cell_max_screened(g, jinv, jx, cell, jnp.full_like(floor, -jnp.inf), cells=cells, capacity=8)
+    assert int(count) > 8
+    # cell_worst is the same maximum over the table's own cells.
+    np.testing.assert_allclose(pl.cell_worst(g, noms, x, ct), want, **close)
+
+
 def test_table_sigma_e_equals_the_tables_sigma_e(stylus, poses):
     g, ws = stylus
     noms = _nominals(g, ws, jax.random.key(3), 5)

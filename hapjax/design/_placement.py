@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Callable, NamedTuple
 
 import jax
@@ -454,31 +455,120 @@ def table_sigma_e(geometry, nominals, x, table: CellTable) -> jax.Array:
     return obj.top_singular_value(obj.weigh(geometry, e))
 
 
-@functools.partial(jax.jit, static_argnames="cells")
-def _cell_worst_chunk(geometry, nominals, x, edges, cells: int):
-    """``(cells, M)`` ``max σ(E(x; x0_j))`` over the poses ``x`` of each cell (``-inf``: none; a
-    NaN counts as ``inf``)."""
-    cell = table_cells(edges, map_coordinates(geometry, x))
-    jinv = jnp.linalg.inv(geometry.jacobian(nominals))
-    e = jnp.eye(x.shape[-1], dtype=x.dtype) - jinv[None] @ geometry.jacobian(x)[:, None]
-    s = obj.top_singular_value(obj.weigh(geometry, e))
-    return jax.ops.segment_max(jnp.where(jnp.isnan(s), jnp.inf, s), cell, num_segments=cells)
+def _pair_sigmas(mechanism, jinv, jx, i, j):
+    """``(P,)`` ``σ(W (I - J(x0_j)^-1 J(x_i)) W^{-1})`` of the pairs ``(i, j)`` (pose rows of
+    ``jx``, nominal rows of ``jinv``; a NaN counts as ``inf``)."""
+    s = obj.top_singular_value(obj.weigh(mechanism, jnp.eye(jx.shape[-1], dtype=jx.dtype) - jinv[j] @ jx[i]))
+    return jnp.where(jnp.isnan(s), jnp.inf, s)
+
+
+def _merge(floor, s, seg, valid, cells: int, m: int):
+    """``floor (cells, M)`` raised by the values ``s`` of flat pairs ``seg = cell * M + j``
+    (``valid``: which of them count)."""
+    top = jax.ops.segment_max(s, jnp.where(valid, seg, jnp.int32(cells * m)), num_segments=cells * m + 1)
+    return jnp.maximum(floor, top[:-1].reshape(cells, m))
+
+
+#: Relative slack of the screen in :func:`_cell_max_screened`: far above the round-off of the
+#: bound (a few ulps), far below its spread (``|E|_F / σ`` is about 1.02 in the median).
+_SCREEN_SLACK = 1e-6
+
+
+@functools.partial(jax.jit, static_argnames=("cells", "capacity"))
+def _cell_max_screened(mechanism, jinv, jx, cell, floor, cells: int, capacity: int):
+    """``floor (cells, M)`` (a running maximum) raised by ``max σ(E(x; x0_j))`` over the poses
+    ``x`` of each cell (:func:`_pair_sigmas`), with ``σ`` evaluated only for the pairs that can
+    raise a cell's maximum; and how many pairs those were (the result is valid only where that
+    count is ``<= capacity``).
+
+    ``σ <= |W E W^{-1}|_F``. First the pair of largest Frobenius norm of every cell and nominal
+    takes its exact ``σ``, which raises ``floor`` (a running maximum); then every pair whose
+    Frobenius norm is not below the raised floor takes it. The others cannot be a cell's maximum, so the result
+    is the maximum over every pair, to round-off: XLA rounds the same products differently
+    in programs of other shapes (a few ulps)."""
+    m, n = jinv.shape[0], jx.shape[-1]
+    # |W (I - A B) W^-1|_F^2 = n - 2 tr(A B) + <A^T W^2 A, B W^-2 B^T> for A = J(x0)^-1, B = J(x):
+    # small matrix products over the pairs instead of every E, with a bound on their round-off
+    # (64 eps times the sums of the terms' magnitudes) added, so that it stays a bound.
+    w = obj.weights(mechanism, jx.dtype)
+    w2 = jnp.ones((n,), jx.dtype) if w is None else w * w
+    g = jnp.einsum("jap,a,jaq->jpq", jinv, w2, jinv).reshape(m, n * n)
+    h = jnp.einsum("spb,b,sqb->spq", jx, 1 / w2, jx).reshape(-1, n * n)
+    b, at = jx.reshape(-1, n * n), jnp.swapaxes(jinv, -1, -2).reshape(m, n * n)
+    tr, q = b @ at.T, h @ g.T
+    slack = 64 * jnp.finfo(jx.dtype).eps * (n + 2 * (jnp.abs(b) @ jnp.abs(at).T) + jnp.abs(h) @ jnp.abs(g).T)
+    fro = jnp.sqrt(jnp.maximum(n - 2 * tr + q, 0) + slack).reshape(-1)
+    fro = jnp.where(jnp.isnan(fro), jnp.inf, fro) * (1 + _SCREEN_SLACK)
+    seg = (cell[:, None] * m + jnp.arange(m, dtype=jnp.int32)).reshape(-1)
+    peak = jax.ops.segment_max(fro, seg, num_segments=cells * m)
+    seeds = min(cells * m, capacity)  # at most one pair per cell and nominal (ties aside)
+    first = jnp.nonzero(fro == peak[seg], size=seeds, fill_value=0)[0]
+    floor = _merge(floor, _pair_sigmas(mechanism, jinv, jx, first // m, first % m), seg[first],
+                   jnp.arange(seeds) < jnp.sum(fro == peak[seg]), cells, m)
+    keep = ~(fro < floor.reshape(-1)[seg])
+    count = jnp.sum(keep)
+    pick = jnp.nonzero(keep, size=capacity, fill_value=0)[0]
+    s = _pair_sigmas(mechanism, jinv, jx, pick // m, pick % m)
+    return _merge(floor, s, seg[pick], jnp.arange(capacity) < count, cells, m), count
+
+
+@jax.jit
+def _inverse_jacobians(mechanism, nominals):
+    return jnp.linalg.inv(mechanism.jacobian(nominals))
+
+
+@jax.jit
+def _jacobians(mechanism, x):
+    return mechanism.jacobian(x)
+
+
+def cell_max_sigma(mechanism, nominals, x, cell, cells: int, chunk: int = 8192) -> np.ndarray:
+    """``(cells, M)`` the sampled worst ``σ(E(x; x0_j))`` over the poses ``x (s, n)`` of each
+    cell for every nominal ``j`` (``-inf`` for a cell without poses; a NaN counts as ``inf``),
+    in fixed-size chunks of about ``2^16`` pairs and at most ``chunk`` poses (the last padded
+    with its last pose, which changes no maximum). ``cell``: the poses' int cell indices
+    ``(s,)``, or a function from a chunk of poses to theirs.
+
+    Most pairs cannot be a cell's maximum, and a cheap bound says which
+    (:func:`_cell_max_screened`): the exact ``σ`` is taken for the rest, and for a whole chunk
+    where too many remain. The result equals evaluating every pair, to round-off."""
+    x = np.asarray(x)  # host slices: a device slice compiles once per offset
+    noms = jnp.asarray(nominals, x.dtype)
+    m = int(noms.shape[0])
+    cell_of = cell if callable(cell) else None
+    cell = None if callable(cell) else np.asarray(cell, np.int32)
+    jinv = _inverse_jacobians(mechanism, noms)
+    worst = jnp.full((cells, m), -jnp.inf, x.dtype)
+    size = max(1, min(chunk, (1 << 16) // m, x.shape[0]))
+    capacity = max(256, size * m // 16)
+    for a in range(0, x.shape[0], size):
+        xx = x[a:a + size]
+        pad = size - xx.shape[0]
+        xx = np.concatenate([xx, np.repeat(xx[-1:], pad, axis=0)]) if pad else xx
+        if cell_of is None:
+            cc = cell[a:a + size]
+            cc = np.concatenate([cc, np.repeat(cc[-1:], pad)]) if pad else cc
+        else:
+            cc = cell_of(xx)
+        jx = _jacobians(mechanism, xx)
+        new, count = _cell_max_screened(mechanism, jinv, jx, cc, worst, cells=cells, capacity=capacity)
+        if int(count) > capacity:  # too many pairs left: room for all of them
+            new, _ = _cell_max_screened(mechanism, jinv, jx, cc, worst, cells=cells, capacity=size * m)
+        worst = new
+    return np.asarray(worst, np.float64)
+
+
+@jax.jit
+def _cells_of(mechanism, edges, x):
+    return table_cells(edges, map_coordinates(mechanism, x))
 
 
 def cell_worst(geometry, nominals, x, table: CellTable, chunk: int = 8192) -> np.ndarray:
     """``(C, M)`` the sampled worst ``σ(E(x; x0_j))`` of every cell ``C`` of ``table`` over the
-    poses ``x (s, n)`` in it, for every nominal ``j`` (``-inf`` for a cell without poses), in
-    fixed-size chunks (the last padded with its last pose, which changes no maximum)."""
+    poses ``x (s, n)`` in it, for every nominal ``j`` (``-inf`` for a cell without poses;
+    :func:`cell_max_sigma`)."""
     cells = int(table.assignment.shape[0])
-    noms = jnp.asarray(nominals, x.dtype)
-    worst = np.full((cells, noms.shape[0]), -np.inf)
-    size = min(chunk, x.shape[0])
-    for a in range(0, x.shape[0], size):
-        xx = x[a:a + size]
-        if xx.shape[0] < size:
-            xx = jnp.concatenate([xx, jnp.repeat(xx[-1:], size - xx.shape[0], axis=0)])
-        worst = np.maximum(worst, np.asarray(_cell_worst_chunk(geometry, noms, xx, table.edges, cells)))
-    return worst
+    return cell_max_sigma(geometry, nominals, x, functools.partial(_cells_of, geometry, table.edges), cells, chunk)
 
 
 def reassign_table(geometry, nominals, x, table: CellTable) -> CellTable:

@@ -480,35 +480,12 @@ def sampled_table(mechanism, nominals, x, table_shape, workspace=None) -> Nomina
     noms = jnp.asarray(nominals, x.dtype)
     coords = np.asarray(pl.map_coordinates(mechanism, x))
     cell = table.cell_of(coords, clamp=True)
-    sig = np.asarray(_all_sigmas(mechanism.astype(x.dtype), noms, x))  # (s, M)
-    worst = np.full((table.cells, noms.shape[0]), -np.inf)
-    np.maximum.at(worst, cell, np.where(np.isnan(sig), np.inf, sig))
+    worst = pl.cell_max_sigma(mechanism.astype(x.dtype), noms, x, cell, table.cells)  # (cells, M)
     lo, hi = table.boxes()
     fallback = _candidates(mechanism, np.asarray(nominals, np.float64), 0.5 * (lo + hi), 1)[:, 0]
     seen = np.isfinite(worst).any(axis=1) | (worst > -np.inf).any(axis=1)
     assignment = np.where(seen, np.argmin(np.where(worst == -np.inf, np.inf, worst), axis=1), fallback)
     return dataclasses.replace(table, assignment=assignment)
-
-
-@jax.jit
-def _all_sigmas_chunk(mechanism, nominals, x):
-    jinv = jnp.linalg.inv(mechanism.jacobian(nominals))
-    e = obj.weigh(mechanism, jnp.eye(x.shape[-1], dtype=x.dtype) - jinv[None] @ mechanism.jacobian(x)[:, None])
-    return obj.top_singular_value(e)  # a sampled ranking: |E v| with the native top vector, not an SVD
-
-
-def _all_sigmas(mechanism, nominals, x, chunk: int = 8192):
-    """``(s, M)`` ``σ(E(x; x0_j))`` of every pose with every nominal, in chunks."""
-    n = x.shape[0]
-    size = max(1, min(chunk, max(1, (1 << 19) // max(nominals.shape[0], 1))))
-    out = []
-    for a in range(0, n, size):
-        b = min(a + size, n)
-        xx = x[a:b]
-        if b - a < size:
-            xx = jnp.concatenate([xx, jnp.repeat(xx[-1:], size - (b - a), axis=0)])
-        out.append(np.asarray(_all_sigmas_chunk(mechanism, nominals, xx))[: b - a])
-    return np.concatenate(out) if out else np.zeros((0, nominals.shape[0]))
 
 
 def table_indices(mechanism, table: NominalTable, x) -> np.ndarray:
