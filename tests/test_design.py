@@ -425,6 +425,7 @@ def test_starts_side_by_side_give_what_one_after_the_other_gives(geometry, monke
     args = (jax.random.key(5), geometry, WS, 2)
     side = de.place_nominals(*args, samples=SMALL, settings=settings, starts=3)
     monkeypatch.setattr(de.os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(de, "_RUNS_PER_CORE", 1)
     alone = de.place_nominals(*args, samples=SMALL, settings=settings, starts=3)
     assert side.starts == alone.starts and side.chosen == alone.chosen
     np.testing.assert_array_equal(np.asarray(side.nominals), np.asarray(alone.nominals))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import inspect
 import math
 import os
@@ -368,27 +369,33 @@ def _run_nominals(args, folder, jax, plan) -> int:
         # samples the tables were not assigned on (two mined pools).
         score_set = jax.numpy.concatenate([samples.pool(key, workspace, geometry, r) for r in range(min(2, samples.rounds))])
         cands = {"optimised": placement.nominals, **placement.baselines}
-        table_scores = {}
-        for label, cn in cands.items():
-            table_scores[label] = float(np.max(tb.sigma_e_table(geometry, cn, table_of(label, cn), score_set)))
+        table_scores = dict(zip(cands, de.side_by_side(
+            functools.partial(lambda label, cn: float(np.max(tb.sigma_e_table(geometry, cn, table_of(label, cn),
+                                                                               score_set))), label, cn)
+            for label, cn in cands.items())))
         pick = min(table_scores, key=table_scores.get)
         chosen_nominals = cands[pick]
         print(f"with its table, the lowest worst sigma(E) on {score_set.shape[0]} further training samples: {pick} "
               f"({table_scores[pick]:.4f}; optimised {table_scores['optimised']:.4f})")
         if pick != "optimised":
             print(f"  the result is {pick}: on a {'x'.join(map(str, shape))} table it beats the optimised set")
-    results = {"optimised": evaluate("optimised", placement.nominals)}
-    print(f"  optimised ({args.count}): {_fmt(results['optimised'])}")
-    results["centre (M=1)"] = de.evaluate_nominals(geometry, pl.centre_nominals(workspace, geometry), held, ekey)
-    print(f"  centre (M=1): {_fmt(results['centre (M=1)'])}")
     grids = [k for k in placement.baselines if k.startswith("grid")]
     ranked = sorted(grids, key=placement.selection_scores.get)
     # At M = 8 every 2x2x2 grid (three of the axes at their quarter points), then the three
     # grids that scored best on the selection set and the optimiser's starts.
     chosen = [k for k in grids if k.startswith("grid 2x2x2 ")] + ranked[:3] + [k for k in placement.starts if k in grids]
-    for label in list(dict.fromkeys(chosen)) + (["k-means"] if "k-means" in placement.baselines else []):
-        results[label] = evaluate(label, placement.baselines[label])
-        print(f"  {label}: {_fmt(results[label])}")
+    labels = ["optimised", "centre (M=1)"] + list(dict.fromkeys(chosen))
+    labels += ["k-means"] if "k-means" in placement.baselines else []
+    centre = pl.centre_nominals(workspace, geometry)
+    tasks = [functools.partial(evaluate, "optimised", placement.nominals),
+             functools.partial(de.evaluate_nominals, geometry, centre, held, ekey)]
+    tasks += [functools.partial(evaluate, label, placement.baselines[label]) for label in labels[2:]]
+
+    def done(i, result):
+        label = labels[i]
+        print(f"  {label}{f' ({args.count})' if label == 'optimised' else ''}: {_fmt(result)}")
+
+    results = dict(zip(labels, de.side_by_side(tasks, done)))  # candidates side by side, same figures
     same_m = {k: v for k, v in results.items() if k != "optimised" and (k != "centre (M=1)" or args.count == 1)}
     best = min(same_m, key=lambda k: same_m[k]["sigma_e"]["worst"]) if same_m else None
     gain = None
