@@ -433,3 +433,25 @@ def test_starts_side_by_side_give_what_one_after_the_other_gives(geometry, monke
         assert side.history[label]["loss"] == alone.history[label]["loss"]
         assert side.history[label]["selection_worst"] == alone.history[label]["selection_worst"]
     assert side.history["trace_count"] == alone.history["trace_count"] == 1
+
+
+def test_tasks_side_by_side_give_what_one_after_the_other_gives(geometry, monkeypatch):
+    """side_by_side runs the held-out evaluations of several candidates on threads: the figures,
+    their order and the order of the callbacks are those of a plain loop; an error propagates."""
+    x = de.held_out_set(jax.random.key(2), WS, SMALL, geometry)[:3000]
+    sets = [pl.grid_nominals(WS, s, geometry) for s in [(1, 1, 1, 2, 1), (1, 1, 1, 1, 2), (2, 1, 1, 1, 1)]]
+    tasks = [lambda n=n: de.evaluate_nominals(geometry, n, x, jax.random.key(3), chunk=1024) for n in sets]
+    seen = []
+    side = de.side_by_side(tasks, lambda i, r: seen.append((i, r["sigma_e"]["worst"])))
+    assert [i for i, _ in seen] == [0, 1, 2] and [w for _, w in seen] == [r["sigma_e"]["worst"] for r in side]
+    monkeypatch.setattr(de.os, "cpu_count", lambda: 1)
+    assert de.side_by_side(tasks) == side == [t() for t in tasks]
+    assert len({r["sigma_e"]["worst"] for r in side}) == 3  # three different figures, not one repeated
+    monkeypatch.undo()
+
+    def fail():
+        raise RuntimeError("task 2 failed")
+
+    with pytest.raises(RuntimeError, match="task 2 failed"):
+        de.side_by_side([tasks[0], fail, tasks[1]])
+    assert de.side_by_side([]) == []
