@@ -1,6 +1,7 @@
 """Design optimisation: objectives, placement, geometry optimisation and the CLI outputs."""
 
 import json
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -455,3 +456,8 @@ def test_tasks_side_by_side_give_what_one_after_the_other_gives(geometry, monkey
     with pytest.raises(RuntimeError, match="task 2 failed"):
         de.side_by_side([tasks[0], fail, tasks[1]])
     assert de.side_by_side([]) == []
+    # Tasks that invert large batches of matrices run one after the other, on this thread.
+    where = [lambda: threading.get_ident()] * 3
+    assert set(de.side_by_side(where, lapack_batch=1024)) == {threading.get_ident()}
+    ids = de.side_by_side(where, lapack_batch=8)  # the first task here, the others on workers
+    assert ids[0] == threading.get_ident() and threading.get_ident() not in ids[1:]

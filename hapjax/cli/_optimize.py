@@ -369,10 +369,12 @@ def _run_nominals(args, folder, jax, plan) -> int:
         # samples the tables were not assigned on (two mined pools).
         score_set = jax.numpy.concatenate([samples.pool(key, workspace, geometry, r) for r in range(min(2, samples.rounds))])
         cands = {"optimised": placement.nominals, **placement.baselines}
-        table_scores = dict(zip(cands, de.side_by_side(
-            functools.partial(lambda label, cn: float(np.max(tb.sigma_e_table(geometry, cn, table_of(label, cn),
-                                                                               score_set))), label, cn)
-            for label, cn in cands.items())))
+        def table_score(label, cn):
+            return float(np.max(tb.sigma_e_table(geometry, cn, table_of(label, cn), score_set)))
+
+        scored = de.side_by_side([functools.partial(table_score, label, cn) for label, cn in cands.items()],
+                                 lapack_batch=args.count)
+        table_scores = dict(zip(cands, scored))
         pick = min(table_scores, key=table_scores.get)
         chosen_nominals = cands[pick]
         print(f"with its table, the lowest worst sigma(E) on {score_set.shape[0]} further training samples: {pick} "
@@ -395,7 +397,7 @@ def _run_nominals(args, folder, jax, plan) -> int:
         label = labels[i]
         print(f"  {label}{f' ({args.count})' if label == 'optimised' else ''}: {_fmt(result)}")
 
-    results = dict(zip(labels, de.side_by_side(tasks, done)))  # candidates side by side, same figures
+    results = dict(zip(labels, de.side_by_side(tasks, done, lapack_batch=args.count)))  # side by side, same figures
     same_m = {k: v for k, v in results.items() if k != "optimised" and (k != "centre (M=1)" or args.count == 1)}
     best = min(same_m, key=lambda k: same_m[k]["sigma_e"]["worst"]) if same_m else None
     gain = None

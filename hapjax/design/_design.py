@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._parallel import LAPACK_BATCH_SIDE_BY_SIDE, side_by_side
 from ..estimator import _contraction, _native
 from ..design import _objectives as obj
 from ..design import _placement as pl
@@ -213,45 +214,16 @@ def baseline_candidates(key, geometry, workspace, x_train, count: int, *, grids:
 _RUNS_PER_CORE = 2
 
 
-def side_by_side(tasks, done=None) -> list:
-    """``[task() for task in tasks]`` on up to ``os.cpu_count()`` threads (one evaluation keeps
-    about one core busy): the first task alone, so that the others reuse the programs it
-    compiles, then the rest. Each result is the same as alone (the tasks share only compiled
-    programs). ``done(i, result)`` (optional) is called in order as the results come in. On
-    an exception (Ctrl-C included) the tasks not yet started are dropped."""
-    tasks = list(tasks)
-    out = []
-
-    def finish(r):
-        if done is not None:
-            done(len(out), r)
-        out.append(r)
-
-    workers = max(1, min(len(tasks) - 1, os.cpu_count() or 1))
-    if not tasks:
-        return out
-    finish(tasks[0]())
-    if workers == 1:
-        for t in tasks[1:]:
-            finish(t())
-        return out
-    pool = concurrent.futures.ThreadPoolExecutor(workers)
-    try:
-        for f in [pool.submit(t) for t in tasks[1:]]:
-            finish(f.result())
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
-    return out
-
-
-def _side_by_side(run, n: int, step) -> list:
+def _side_by_side(run, n: int, step, count: int = 1) -> list:
     """``[run(i, step) for i in range(n)]`` on up to two threads per core (a placement keeps
     about one core busy). The first run goes alone until ``step`` has compiled, so the
     others reuse its program instead of tracing it again; each run's result is the same as
-    alone (its own key and state)."""
+    alone (its own key and state). ``count`` nominals: above
+    :data:`hapjax._parallel.LAPACK_BATCH_SIDE_BY_SIDE` (the inverses of their Jacobians) the
+    runs go one after the other."""
     workers = max(1, min(n, _RUNS_PER_CORE * (os.cpu_count() or 1)))
+    if count > LAPACK_BATCH_SIDE_BY_SIDE:
+        workers = 1
     if workers == 1:
         return [run(i, step) for i in range(n)]
     compiled = threading.Event()  # set after the first step, or when the first run ends early
@@ -305,8 +277,8 @@ def place_nominals(
         # Each baseline with its own table, fitted on training poses (the base set and the first pool).
         shape = pl.training_table_shape(settings, geometry)
         fit = jnp.concatenate([base, samples.pool(key, workspace, geometry, 0)])
-        tables = dict(zip(cands, side_by_side(functools.partial(pl.fit_table, geometry, workspace, shape, noms, fit)
-                                              for noms in cands.values())))
+        tables = dict(zip(cands, side_by_side((functools.partial(pl.fit_table, geometry, workspace, shape, noms, fit)
+                                               for noms in cands.values()), lapack_batch=count)))
     rules = {label: (pl.hard_values_fn(geometry, settings.rule, tables[label]),
                      pl.ascent_fn(geometry, workspace, rule=settings.rule, table=tables[label])) for label in cands}
 
@@ -315,7 +287,8 @@ def place_nominals(
         return v, pl.selection_score(*rules[label], cands[label], selection, settings.probes, v)
 
     values, scores = {}, {}
-    for label, (v, sc) in zip(cands, side_by_side(functools.partial(score, label) for label in cands)):
+    for label, (v, sc) in zip(cands, side_by_side((functools.partial(score, label) for label in cands),
+                                                  lapack_batch=count)):
         values[label], scores[label] = v, sc
     order = sorted(scores, key=scores.get)
     # Starts: the lowest upper tail (mean of the top 1 % of σ(E) on the selection set). The
@@ -331,7 +304,7 @@ def place_nominals(
         bar.set_description(f"M={count}, {len(labels)} start{'s' * (len(labels) > 1)}")
     runs = _side_by_side(lambda i, st: pl.run_placement(jax.random.fold_in(key, 100 + i), geometry, workspace, samples,
                                                         cands[labels[i]], settings, step=st, progress=bar),
-                         len(labels), step)
+                         len(labels), step, count)
     best, history = None, {}
     for label, run in zip(labels, runs):  # in start order, as one after the other would
         history[label] = {**run.history, "selection_worst": run.best_worst}

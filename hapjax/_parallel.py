@@ -1,0 +1,54 @@
+"""Independent host-side tasks on the CPU's cores.
+
+XLA runs one program on one core here, so the design loops (held-out figures of several
+candidates, batches of sub-cells) gain from running their independent calls side by side.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import os
+
+#: The largest batch of matrices a task may invert (or otherwise hand to XLA:CPU's batched
+#: LAPACK calls) and still run beside another: with jax 0.10.2 two threads that run such a
+#: call at the same time deadlock from batches of about a thousand matrices (measured for
+#: 6x6 inverses: 512 never in 200 pairs of calls, 1024 at once; also LU, triangular solves
+#: and SVDs of non-square matrices, and the sub-cell bounds of a table certificate).
+LAPACK_BATCH_SIDE_BY_SIDE = 256
+
+
+def side_by_side(tasks, done=None, *, lapack_batch: int = 0) -> list:
+    """``[task() for task in tasks]`` on up to ``os.cpu_count()`` threads: the first task alone,
+    so that the others reuse the programs it compiles, then the rest. Each result is the same
+    as alone (the tasks share only compiled programs). ``done(i, result)`` (optional) is called
+    in order as the results come in. On an exception (Ctrl-C included) the tasks not yet
+    started are dropped and the exception propagates. ``lapack_batch``: the largest batch of
+    matrices a task inverts at once; above :data:`LAPACK_BATCH_SIDE_BY_SIDE` the tasks run one
+    after the other."""
+    tasks = list(tasks)
+    out = []
+
+    def finish(r):
+        if done is not None:
+            done(len(out), r)
+        out.append(r)
+
+    if not tasks:
+        return out
+    finish(tasks[0]())
+    workers = max(1, min(len(tasks) - 1, os.cpu_count() or 1))
+    if lapack_batch > LAPACK_BATCH_SIDE_BY_SIDE:
+        workers = 1
+    if workers == 1:
+        for t in tasks[1:]:
+            finish(t())
+        return out
+    pool = concurrent.futures.ThreadPoolExecutor(workers)
+    try:
+        for f in [pool.submit(t) for t in tasks[1:]]:
+            finish(f.result())
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+    return out
