@@ -64,6 +64,15 @@ def test_cell_of_and_nominal_of():
     assert np.array_equal(np.asarray(t.nominal_of(jnp.asarray(pts))), np_nom)
     inside = np.all((pts >= lo) & (pts <= hi), axis=1)
     assert np.all((np_nom >= 0) == inside)
+    # The jitted lookup of poses that the held-out figures use is nominal_of of their coordinates:
+    # inside, outside, on the inner and outer edges, non-finite.
+    edge = np.stack([np.asarray([e[i % e.size] for e in t.edges]) for i in range(4)])
+    pts = np.concatenate([pts, edge, np.full((1, 5), np.nan)])
+    x = g.poses_from_coordinates(jnp.asarray(pts))
+    coords = np.asarray(pl.map_coordinates(g, x), np.float64)
+    edges = tuple(jnp.asarray(e) for e in t.edges)
+    got = np.asarray(tb._table_lookup(g, edges, jnp.asarray(t.assignment, jnp.int32), x))
+    assert np.array_equal(got, t.nominal_of(coords)) and got[-1] == -1 and np.any(got == -1) and np.any(got >= 0)
 
 
 def test_table_json_round_trip_and_errors(tmp_path):

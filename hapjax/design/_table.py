@@ -236,15 +236,17 @@ def _stylus_subcells(geometry, nominals, coords, half, cand):
     """Per sub-cell (``coords``, ``half`` ``(B, 5)``, candidates ``cand (B, c)``): ``σ(E(y; x0_j))``,
     its upper bound on the sub-cell, the distance of ``y`` from ``x0_j`` and the metric radius."""
     y = geometry.poses_from_coordinates(coords)
-    jinv = jnp.linalg.inv(geometry.jacobian(nominals))[cand]  # (B, c, 6, 6)
+    jinv_all = jnp.linalg.inv(geometry.jacobian(nominals))  # (M, 6, 6)
+    jinv = jinv_all[cand]  # (B, c, 6, 6)
     e = jnp.eye(6, dtype=y.dtype) - jinv @ geometry.jacobian(y)[:, None]
     sig = jnp.linalg.svd(e, compute_uv=False)[..., 0]
     h = geometry.workspace_cell_radius(coords, half)
     # σ(J0^-1 D) <= |J0^-1 e_1| |D_1| + σ(J0^-1[:, 1:]) ‖D_rods‖_F (docs/tables.md#sub-cells): the
     # stylus row moves by √2 |Δw| <= √2 |a_w|, a rod row by <= 2h / (l_i(x) + l_i(y)) <= 2h / (2 l_i(y) - h).
     a_w = jnp.linalg.norm(jnp.deg2rad(half[:, 3:]), axis=-1)
-    c1 = jnp.linalg.norm(jinv[..., :, 0], axis=-1)
-    c_rods = jnp.linalg.svd(jinv[..., :, 1:], compute_uv=False)[..., 0]
+    # Constants of each nominal: taken once per nominal, not once per sub-cell and candidate.
+    c1 = jnp.linalg.norm(jinv_all[:, :, 0], axis=-1)[cand]
+    c_rods = jnp.linalg.svd(jinv_all[:, :, 1:], compute_uv=False)[:, 0][cand]
     den = 2.0 * geometry.lengths(y)[:, 1:] - h[:, None]
     rods = jnp.where(jnp.all(den > 0, axis=-1),
                      jnp.sqrt(jnp.sum((2.0 * h[:, None] / jnp.where(den > 0, den, 1.0)) ** 2, axis=-1)), jnp.inf)
@@ -488,10 +490,22 @@ def sampled_table(mechanism, nominals, x, table_shape, workspace=None) -> Nomina
     return dataclasses.replace(table, assignment=assignment)
 
 
+@jax.jit  # one program per shape; the table's edges and assignment are arguments
+def _table_lookup(mechanism, edges, assignment, x):
+    """:meth:`NominalTable.nominal_of` of the poses' map coordinates (``-1`` outside the box or
+    non-finite): the clamped cell of :func:`hapjax.design._placement.table_cells` where the
+    coordinates lie in the box."""
+    c = pl.map_coordinates(mechanism, x).astype(edges[0].dtype)
+    inside = jnp.all(jnp.stack([jnp.isfinite(c[..., k]) & (c[..., k] >= e[0]) & (c[..., k] <= e[-1])
+                                for k, e in enumerate(edges)], axis=-1), axis=-1)
+    return jnp.where(inside, assignment[pl.table_cells(edges, jnp.where(jnp.isfinite(c), c, 0))], -1)
+
+
 def table_indices(mechanism, table: NominalTable, x) -> np.ndarray:
     """``(s,)`` the nominal each pose ``x (s, n)`` gets from ``table`` (its own map
     coordinates); ``ValueError`` if any pose lies outside every cell."""
-    idx = np.asarray(table.nominal_of(np.asarray(pl.map_coordinates(mechanism, x), np.float64)))
+    edges = tuple(jnp.asarray(e, jnp.float64) for e in table.edges)
+    idx = np.asarray(_table_lookup(mechanism, edges, jnp.asarray(table.assignment, jnp.int32), jnp.asarray(x)))
     if np.any(idx < 0):
         i = int(np.argmax(idx < 0))
         raise ValueError(f"pose {i} lies outside every cell of the table (box [{table.lower.tolist()}, "
