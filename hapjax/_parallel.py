@@ -17,11 +17,12 @@ import os
 LAPACK_BATCH_SIDE_BY_SIDE = 256
 
 
-def side_by_side(tasks, done=None, *, lapack_batch: int = 0) -> list:
-    """``[task() for task in tasks]`` on up to ``os.cpu_count()`` threads: the first task alone,
-    so that the others reuse the programs it compiles, then the rest. Each result is the same
-    as alone (the tasks share only compiled programs). ``done(i, result)`` (optional) is called
-    in order as the results come in. On an exception (Ctrl-C included) the tasks not yet
+def side_by_side(tasks, done=None, *, lapack_batch: int = 0, lead: int = 1) -> list:
+    """``[task() for task in tasks]`` on up to ``os.cpu_count()`` threads: the first ``lead``
+    tasks together (tasks that compile different programs), the rest once the first has
+    finished, so that they reuse the programs it compiled. Each result is the same as alone
+    (the tasks share only compiled programs). ``done(i, result)`` (optional) is called in
+    order as the results come in. On an exception (Ctrl-C included) the tasks not yet
     started are dropped and the exception propagates. ``lapack_batch``: the largest batch of
     matrices a task inverts at once; above :data:`LAPACK_BATCH_SIDE_BY_SIDE` the tasks run one
     after the other."""
@@ -33,19 +34,17 @@ def side_by_side(tasks, done=None, *, lapack_batch: int = 0) -> list:
             done(len(out), r)
         out.append(r)
 
-    if not tasks:
-        return out
-    finish(tasks[0]())
-    workers = max(1, min(len(tasks) - 1, os.cpu_count() or 1))
-    if lapack_batch > LAPACK_BATCH_SIDE_BY_SIDE:
-        workers = 1
-    if workers == 1:
-        for t in tasks[1:]:
+    workers = max(1, min(len(tasks), os.cpu_count() or 1))
+    if workers == 1 or lapack_batch > LAPACK_BATCH_SIDE_BY_SIDE:
+        for t in tasks:
             finish(t())
         return out
     pool = concurrent.futures.ThreadPoolExecutor(workers)
     try:
-        for f in [pool.submit(t) for t in tasks[1:]]:
+        futures = [pool.submit(t) for t in tasks[:max(1, lead)]]
+        futures[0].result()
+        futures += [pool.submit(t) for t in tasks[len(futures):]]
+        for f in futures:
             finish(f.result())
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)

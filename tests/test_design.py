@@ -459,5 +459,9 @@ def test_tasks_side_by_side_give_what_one_after_the_other_gives(geometry, monkey
     # Tasks that invert large batches of matrices run one after the other, on this thread.
     where = [lambda: threading.get_ident()] * 3
     assert set(de.side_by_side(where, lapack_batch=1024)) == {threading.get_ident()}
-    ids = de.side_by_side(where, lapack_batch=8)  # the first task here, the others on workers
-    assert ids[0] == threading.get_ident() and threading.get_ident() not in ids[1:]
+    assert threading.get_ident() not in de.side_by_side(where, lapack_batch=8)  # on workers
+    # With lead=2 the first two tasks start together: the second runs while the first waits.
+    monkeypatch.setattr(de.os, "cpu_count", lambda: 2)
+    gate = threading.Event()
+    both = [lambda: gate.wait(30), gate.set, lambda: "third"]
+    assert de.side_by_side(both, lead=2) == [True, None, "third"]

@@ -397,7 +397,8 @@ def _run_nominals(args, folder, jax, plan) -> int:
         label = labels[i]
         print(f"  {label}{f' ({args.count})' if label == 'optimised' else ''}: {_fmt(result)}")
 
-    results = dict(zip(labels, de.side_by_side(tasks, done, lapack_batch=args.count)))  # side by side, same figures
+    # Side by side, the same figures; the centre (M = 1) compiles its own programs beside the first.
+    results = dict(zip(labels, de.side_by_side(tasks, done, lapack_batch=args.count, lead=2)))
     same_m = {k: v for k, v in results.items() if k != "optimised" and (k != "centre (M=1)" or args.count == 1)}
     best = min(same_m, key=lambda k: same_m[k]["sigma_e"]["worst"]) if same_m else None
     gain = None
