@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import Callable, NamedTuple
 
 import jax
@@ -482,10 +481,10 @@ def _cell_max_screened(mechanism, jinv, jx, cell, floor, cells: int, capacity: i
     count is ``<= capacity``).
 
     ``σ <= |W E W^{-1}|_F``. First the pair of largest Frobenius norm of every cell and nominal
-    takes its exact ``σ``, which raises ``floor`` (a running maximum); then every pair whose
-    Frobenius norm is not below the raised floor takes it. The others cannot be a cell's maximum, so the result
-    is the maximum over every pair, to round-off: XLA rounds the same products differently
-    in programs of other shapes (a few ulps)."""
+    takes its exact ``σ``, which raises ``floor``; then every pair whose Frobenius norm is not
+    below the raised floor takes it. The others cannot be a cell's maximum, so the result is
+    the maximum over every pair, to round-off (XLA rounds the same products differently in
+    programs of other shapes: a few ulps)."""
     m, n = jinv.shape[0], jx.shape[-1]
     # |W (I - A B) W^-1|_F^2 = n - 2 tr(A B) + <A^T W^2 A, B W^-2 B^T> for A = J(x0)^-1, B = J(x):
     # small matrix products over the pairs instead of every E, with a bound on their round-off
