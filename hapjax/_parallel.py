@@ -1,7 +1,7 @@
 """Independent host-side tasks on the CPU's cores.
 
-XLA runs one program on one core here, so the design loops (held-out figures of several
-candidates, batches of sub-cells) gain from running their independent calls side by side.
+XLA runs one program on one core here, so the design loops (the held-out figures, tables and
+scores of several candidates) gain from running their independent calls side by side.
 """
 
 from __future__ import annotations

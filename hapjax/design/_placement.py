@@ -501,9 +501,10 @@ def _cell_max_screened(mechanism, jinv, jx, cell, floor, cells: int, capacity: i
     seg = (cell[:, None] * m + jnp.arange(m, dtype=jnp.int32)).reshape(-1)
     peak = jax.ops.segment_max(fro, seg, num_segments=cells * m)
     seeds = min(cells * m, capacity)  # at most one pair per cell and nominal (ties aside)
-    first = jnp.nonzero(fro == peak[seg], size=seeds, fill_value=0)[0]
+    at_peak = fro == peak[seg]
+    first = jnp.nonzero(at_peak, size=seeds, fill_value=0)[0]
     floor = _merge(floor, _pair_sigmas(mechanism, jinv, jx, first // m, first % m), seg[first],
-                   jnp.arange(seeds) < jnp.sum(fro == peak[seg]), cells, m)
+                   jnp.arange(seeds) < jnp.sum(at_peak), cells, m)
     keep = ~(fro < floor.reshape(-1)[seg])
     count = jnp.sum(keep)
     pick = jnp.nonzero(keep, size=capacity, fill_value=0)[0]
