@@ -2,12 +2,13 @@
 for the table rule (``--training table``: each pose with the nominal of its cell, the cells
 re-assigned between rounds; ``--training best``: each pose with its best nominal, the
 fine-table limit) against every product grid, the centre and k-means, each with its own table
-(assigned on the selection set), on a held-out set of more than 2e6 poses disjoint from them;
+(assigned on the selection set, or with ``--assign-on seen`` on every pose the optimiser saw),
+on a held-out set of more than 2e6 poses disjoint from them;
 the held-out worst σ(E) of each, the pointwise best nominal of the optimised set and of the
 best baseline, and both certified tables.
 
     python benchmarks/table_rule.py [--seeds 0 1 2] [--starts 2] [--training table|best]
-        [--out benchmarks/results/table_rule.json]
+        [--table-shape 2,2,2,8,8] [--assign-on selection|seen] [--out benchmarks/results/table_rule.json]
 """
 
 from __future__ import annotations
@@ -33,9 +34,13 @@ def main() -> None:
     parser.add_argument("--reassign-every", type=int, default=1, help="rounds between re-assignments (table)")
     parser.add_argument("--table-shape", default=None, help="cells per axis of every table (default: default_shape)")
     parser.add_argument("--train-shape", default=None, help="cells per axis of the training table (default: the table's)")
+    parser.add_argument("--assign-on", choices=("selection", "seen"), default="selection",
+                        help="poses every candidate's table is assigned on: the selection set, or every pose the "
+                             "optimiser saw (base, pools and selection; never the held-out set)")
     parser.add_argument("--quick", action="store_true", help="tiny settings, to check the script")
     args = parser.parse_args()
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
@@ -63,8 +68,13 @@ def main() -> None:
         t_place = time.perf_counter() - t0
         held = de.held_out_set(key, ws, samples, g, args.factor)
         seen = samples.selection_set(key, ws, g)
+        if args.assign_on == "seen":
+            pools = [samples.pool(key, ws, g, r) for r in range(samples.rounds)]
+            assign = jnp.concatenate([samples.base_set(key, ws, g), *pools, seen])
+        else:
+            assign = seen
         cands = {"optimised": p.nominals, "centre (M=1)": pl.centre_nominals(ws, g), **p.baselines}
-        tables = {label: tb.sampled_table(g, noms, seen, shape, ws) for label, noms in cands.items()}
+        tables = {label: tb.sampled_table(g, noms, assign, shape, ws) for label, noms in cands.items()}
         # Every candidate's table-rule worst on the selection set; the held-out set then takes the
         # optimised set, the centre and the eight best baselines there (the others are far worse).
         on_selection = {label: float(np.max(tb.sigma_e_table(g, cands[label], tables[label], seen))) for label in cands}
@@ -88,7 +98,8 @@ def main() -> None:
             certs[label]["held_out_worst_sigma_e"] = float(np.max(tb.sigma_e_table(g, noms, c.table, held)))
         gain = 100.0 * (same_m[best] - worst["optimised"]) / same_m[best]
         row = {"seed": seed, "held_out_samples": int(held.shape[0]), "training_samples": samples.total,
-               "selection_samples": samples.n_selection, "load_before": list(load_seed), "load_after": list(os.getloadavg()),
+               "selection_samples": samples.n_selection,
+               "table_assigned_on": int(assign.shape[0]), "load_before": list(load_seed), "load_after": list(os.getloadavg()),
                "chosen": p.chosen, "selection_worst": p.selection_worst, "place_seconds": t_place,
                "held_out_worst_sigma_e_table": worst, "selection_worst_sigma_e_table": on_selection, "best_baseline": best, "gain_percent": gain,
                "pointwise_best_worst_sigma_e": point, "certified": certs,
@@ -100,7 +111,7 @@ def main() -> None:
     gains = [r["gain_percent"] for r in runs]
     out = {
         "what": "M = 8 nominals for the table rule on the default stylus (reconstructed geometry), default workspace",
-        "table_shape": list(shape), "d_mm": 1.0, "starts": args.starts, "steps": settings.steps,
+        "table_shape": list(shape), "table_assigned_on": args.assign_on, "d_mm": 1.0, "starts": args.starts, "steps": settings.steps,
         "training": {"assignment": settings.assignment, "table_shape": list(train_shape),
                      "reassign_every": settings.reassign_every, "learning_rate": settings.learning_rate},
         "runs": runs,
