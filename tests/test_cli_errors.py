@@ -527,3 +527,31 @@ def test_map_bounds_replace_one_range_of_any_mechanisms_box(tmp_path):
     args = cli.build_parser().parse_args(["map", "--bounds", "azimuth=-20,20"])
     _, ws = _map._workspace(args, hj.default_geometry())
     assert ws.azimuth_deg == (-20.0, 20.0) and ws.elevation_deg == hj.default_workspace().elevation_deg
+
+
+_ENTRY = """
+import sys, threading, time
+import hapjax.cli as cli
+
+def main():
+    print("started", flush=False)  # buffered: entry() must flush it
+    threading.Thread(target=time.sleep, args=(60,)).start()  # a worker still running
+    return int(sys.argv[1])
+
+cli.main = main
+cli.entry()
+"""
+
+
+@pytest.mark.parametrize("code", [130, 2])
+def test_the_command_exits_at_once_when_a_stopped_command_left_workers_running(code):
+    # Without it the interpreter waits for the worker (a scored candidate, for up to a task's
+    # length) and a second Ctrl-C during that wait aborts with a traceback.
+    import subprocess
+    import sys
+    import time
+
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", _ENTRY, str(code)], capture_output=True, text=True, timeout=50)
+    assert time.perf_counter() - t0 < 30
+    assert proc.returncode == code and proc.stdout == "started\n" and proc.stderr == ""

@@ -127,5 +127,25 @@ def main(argv=None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The ``hapjax`` console script (and ``python -m hapjax``): :func:`main`, then exit.
+
+    Where a command stopped (interrupted, or on an error) while worker threads still ran, say
+    a design candidate being scored beside another, the interpreter would wait for them at
+    exit, for up to a task's length, and a second Ctrl-C during that wait aborts it with a
+    traceback. So then the process ends at once, its output flushed; the threads' outputs are
+    temporary files, never a finished output (:mod:`hapjax._files`), and the OS releases the
+    folder's lock."""
+    import threading
+
+    code = main()
+    busy = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
+    if busy:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
