@@ -587,6 +587,8 @@ def _compute(folder, out, spec, geometry, nominals, prob, fp, ckpt, lead, is_def
         "resumed_from_sample": next_pose * k,
         "wall_s": wall,
         "compile_s": compile_s,
+        # With a persistent compilation cache, compile_s is mostly the time to load the programs from it.
+        "compile_cache_dir": jax.config.jax_compilation_cache_dir or None,
         "samples_per_s": computed / wall if wall > 0 else 0.0,
         "pose_iters_per_s": computed * spec.iters / wall if wall > 0 else 0.0,
         "peak_rss_mb": rss_kb / 1024.0 if sys.platform != "darwin" else rss_kb / 2**20,
