@@ -36,6 +36,8 @@ def test_names_and_shapes(mech):
     assert len(mech.pose_names) == len(mech.pose_units) == n
     assert len(mech.actuator_names) == len(mech.actuator_units) == n
     assert len(mech.workspace_axes) == len(mech.workspace_units)
+    # Every documented class attribute is there (the Lemma constants: the stylus only).
+    assert mech.has_lemma_constants is (mech.name == "stylus") is hj.bounds.has_lemma_constants(mech)
     x = _poses(mech, 5)
     assert x.shape == (5, n)
     assert hj.inverse_kinematics(mech, x).shape == (5, n)

@@ -93,6 +93,8 @@ class Mechanism:
         workspace_axes, workspace_units: the map coordinates (:meth:`coordinates`).
         design_parameters: the float fields that geometry optimisation may move.
         has_closed_form: whether :meth:`closed_form` is implemented.
+        has_lemma_constants: whether the paper's closed-form Lemmas apply (the stylus); the
+            bounds otherwise use the generic, numerically certified constants.
     """
 
     name: ClassVar[str] = "mechanism"
@@ -104,6 +106,7 @@ class Mechanism:
     workspace_units: ClassVar[tuple] = ()
     design_parameters: ClassVar[tuple] = ()
     has_closed_form: ClassVar[bool] = False
+    has_lemma_constants: ClassVar[bool] = False
 
     # --- the chart ---------------------------------------------------------------------
     @property
