@@ -83,6 +83,7 @@ def test_every_sampler_draws_a_pose_the_same_whatever_the_batch(geometry, delta)
     for draw in draws:
         small, large = np.asarray(draw(13)), np.asarray(draw(1300))
         assert small.shape[0] == 13 and small.tobytes() == large[:13].tobytes()
+        assert np.asarray(draw(np.int64(13))).tobytes() == small.tobytes()  # a NumPy count is a count
     with pytest.raises(ValueError, match="non-negative integer"):
         hj.sample_workspace(key, ws, -1)
 

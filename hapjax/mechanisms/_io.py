@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import _soa
-from .._checks import as_poses
+from .._checks import as_poses, count
 from .._errors import InputError
 from . import _base
 
@@ -248,8 +248,7 @@ def sample_poses(key, mechanism, n: int, workspace=None) -> jax.Array:
     import numpy as np
 
     _base.check_mechanism(mechanism, "mechanism", validate=False)
-    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-        raise InputError(f"n must be a non-negative integer, got {n!r}")
+    n = count("n", n)
     ws = mechanism.default_workspace() if workspace is None else workspace
     lo, hi = np.asarray(ws.lower, np.float64), np.asarray(ws.upper, np.float64)
     if lo.shape != (len(mechanism.workspace_axes),):
