@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import numbers
 
 import jax
@@ -20,6 +21,20 @@ def count(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
         raise InputError(f"{name} must be a non-negative integer, got {value!r}")
     return int(value)
+
+
+def positive(name: str, value, *, below: float | None = None, unit: str = "") -> float:
+    """``value`` as a finite positive Python ``float`` (a real scalar: not ``bool``, not
+    complex), less than ``below`` where given, or an ``InputError`` naming ``name``."""
+    bad = isinstance(value, (bool, np.bool_)) or np.iscomplexobj(value) or np.ndim(value) != 0
+    try:
+        v = float(value) if not bad else math.nan
+    except (TypeError, ValueError):
+        v = math.nan
+    if not (math.isfinite(v) and v > 0 and (below is None or v < below)):
+        span = "positive number" if below is None else f"number in (0, {below:g})"
+        raise InputError(f"{name} must be a finite {span}{unit}, got {value!r}")
+    return v
 
 
 def float_dtype(*arrays, name: str = "input") -> np.dtype:

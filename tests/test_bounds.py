@@ -92,6 +92,23 @@ def test_errors(geometry):
         bounds.rho(geometry, 1.0, 1.0, alpha=0.0)
     with pytest.raises(ValueError, match="L/sqrt"):
         nb.delta_certified(geometry, 110.0)
+    for n in (0, -1, 2.5):  # N >= 1 iterations per interval (0 gave inf, -1 a negative time)
+        with pytest.raises(ValueError, match="iters"):
+            bounds.time_constant(0.5, T, n)
+    # A bisection to tol <= 0 never ended; NaN returned the unrefined start.
+    for tol in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="tol must be a finite positive"):
+            bounds.r_star_lipschitz(geometry, 0.5, 1.0, tol=tol)
+        with pytest.raises(ValueError, match="tol must be a finite positive"):
+            nb.r_star_certified(geometry, 0.5, 1.0, tol=tol, budget=64)
+    # A tol below float resolution stops where the bracket cannot be split.
+    assert bounds.r_star_lipschitz(geometry, 0.5, 1.0, tol=1e-300) == pytest.approx(
+        bounds.r_star_lipschitz(geometry, 0.5, 1.0), rel=1e-8)
+    bad = jnp.asarray(geometry.nominal).at[0].set(jnp.nan)  # r* came out as 0.0, a plausible value
+    for f in (lambda: bounds.r_star(geometry, 0.5, 1.0, nominal=bad), lambda: bounds.rho(geometry, 6.0, 1.0, nominal=bad),
+              lambda: nb.delta_certified(geometry, 2.0, budget=64, nominal=bad)):
+        with pytest.raises(ValueError, match="nominal must be finite"):
+            f()
 
 
 def _fd(f, x, h):

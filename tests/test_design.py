@@ -273,6 +273,18 @@ def test_evaluate_nominals_is_finite_and_consistent(geometry):
     assert all(np.isfinite(v) for v in e["rho"].values())
     # At d = 1 mm the measured rate is close to the linear one.
     assert abs(e["rho"]["worst"] - e["sigma_e"]["worst"]) < 0.1
+    # A Python list is a batch of poses; bad settings are refused (iters = 0 reported every
+    # pose as meeting the target, d <= 0 a wrong or infinite figure).
+    assert de.evaluate_nominals(geometry, geometry.nominal[None], np.asarray(x).tolist(), jax.random.key(4),
+                                chunk=128)["sigma_e"] == e["sigma_e"]
+    for kw, match in ((dict(iters=0), "iters"), (dict(d=0.0), "d must"), (dict(d=-1.0), "d must"),
+                      (dict(rho_target=1.5), "rho_target"), (dict(random_directions=-1), "random_directions"),
+                      (dict(chunk=0), "chunk")):
+        with pytest.raises(ValueError, match=match):
+            de.evaluate_nominals(geometry, geometry.nominal[None], x, jax.random.key(4), **kw)
+    for noms, poses in ((geometry.nominal[None], x[:0]), (geometry.nominal[None][:0], x), (geometry.nominal[None], x + 0j)):
+        with pytest.raises(ValueError):
+            de.evaluate_nominals(geometry, noms, poses, jax.random.key(4))
 
 
 @pytest.mark.slow  # the CLI test below checks the default (plane) output's constraints

@@ -132,6 +132,12 @@ def test_measured_contraction_runs_and_is_below_one_near_nominal(mech):
     c = hj.measure_contraction(mech, x, e, iters=4)
     np.testing.assert_allclose(c.e0, 0.5, rtol=1e-12)
     assert np.all(np.asarray(c.rho_max) < 0.5)
+    # The arguments fk_fixed_jacobian checks are checked here too (a bad iters ended in an
+    # XLA runtime error from the native loop; a NaN alpha in all-NaN estimates).
+    for kw, match in ((dict(iters=-1), "iters"), (dict(iters=2.0), "iters"), (dict(iters=1 << 30), "at most"),
+                      (dict(alpha=float("nan")), "alpha"), (dict(alpha=0.0), "alpha"), (dict(tol=-1.0), "tol")):
+        with pytest.raises(ValueError, match=match):
+            hj.measure_contraction(mech, x, e, **kw)
 
 
 def test_map_is_bit_identical_across_chunkings(mech):

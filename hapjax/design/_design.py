@@ -122,11 +122,23 @@ def evaluate_nominals(
         ``{"sigma_e": {worst, p99, median, non_finite}, "rho": {...}, "fraction_rho_le_target",
         "rho_target", "d_mm", "iters", "samples", "count", "r_max_mm"}``.
     """
-    nominals = jnp.asarray(nominals, x.dtype)
-    if nominals.ndim != 2 or nominals.shape[1] != geometry.n:
-        raise InputError(f"nominals must be (M, {geometry.n}), got {tuple(nominals.shape)}")
-    if x.ndim != 2 or x.shape[1] != geometry.n:
-        raise InputError(f"poses must be (s, {geometry.n}), got {tuple(x.shape)}")
+    from .._checks import as_poses, count, positive
+    from .._strict import real_array
+    from ..mechanisms._base import check_mechanism
+
+    check_mechanism(geometry, validate=False)
+    x = as_poses("x", x, width=geometry.n)
+    nominals = jnp.asarray(real_array("nominals", nominals), x.dtype)
+    if nominals.ndim != 2 or nominals.shape[1] != geometry.n or nominals.shape[0] < 1:
+        raise InputError(f"nominals must be (M, {geometry.n}) with M >= 1, got {tuple(nominals.shape)}")
+    if x.ndim != 2 or x.shape[0] < 1:
+        raise InputError(f"poses must be (s, {geometry.n}) with s >= 1, got {tuple(x.shape)}")
+    d = positive("d", d, unit=" (mm)")
+    rho_target = positive("rho_target", rho_target, below=1.0)
+    iters, random_directions, chunk = (count(k, v) for k, v in
+                                       (("iters", iters), ("random_directions", random_directions), ("chunk", chunk)))
+    if iters < 1 or chunk < 1:
+        raise InputError(f"iters and chunk must be at least 1, got {iters} and {chunk}")
     g = geometry.astype(x.dtype)
     native = _native.contract_target(g, x.dtype)
     n = x.shape[0]

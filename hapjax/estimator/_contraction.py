@@ -18,12 +18,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._errors import InputError
 from ..estimator import _kernel, _native
 
 #: The round-off floor is ``FLOOR_FACTOR * eps * max|x|``.
 FLOOR_FACTOR = 1e3
 #: Default error (mm) for ``iters_to_tol``.
 TOL = 1e-6
+#: Most iterations a measurement runs (the native loop's limit).
+MAX_ITERS = 1 << 24
 
 
 def roundoff_floor(x_true_soa: jax.Array) -> jax.Array:
@@ -192,10 +195,17 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     ``x_true``. Runs the native loop (:func:`contract_native`) where the native estimator
     runs (``hapjax.kernel_info``), whose last bits may differ from the JAX loop's.
     """
-    from .._checks import as_poses
+    from .._checks import as_poses, count, is_concrete, positive
     from ..mechanisms._base import check_mechanism
 
     check_mechanism(geometry)
+    # The checks of hj.fk_fixed_jacobian (and the native loop's limit on iters).
+    iters = count("iters", iters)
+    if iters > MAX_ITERS:
+        raise InputError(f"iters must be at most {MAX_ITERS}, got {iters}")
+    for name, v in (("alpha", alpha), ("tol", tol)):
+        if is_concrete(v):
+            positive(name, v)
     x_true = as_poses("x_true", x_true, width=geometry.n)
     e0 = as_poses("e0", e0, x_true.dtype, width=geometry.n)
     native = _native.contract_target(geometry, x_true.dtype)

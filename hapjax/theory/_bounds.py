@@ -23,12 +23,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import is_concrete
+from .._checks import count, is_concrete, positive
+from .._strict import real_array
 from .._errors import InputError
 
 
 def _nominal(geometry, nominal):
-    return geometry.nominal if nominal is None else jnp.asarray(nominal)
+    """The nominal pose (default: the geometry's), checked where concrete: real, finite and
+    ``(..., n)``, else ``ValueError`` (a NaN nominal would give a plausible-looking bound)."""
+    if nominal is None:
+        return geometry.nominal
+    x0 = jnp.asarray(real_array("nominal", nominal))
+    if is_concrete(x0):
+        a = np.asarray(x0)
+        if a.ndim == 0 or a.shape[-1] != geometry.n:
+            raise InputError(f"nominal must have shape (..., {geometry.n}), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"nominal must be finite, got {a.tolist()}")
+    return x0
 
 
 def has_lemma_constants(mechanism) -> bool:
@@ -399,6 +411,7 @@ def r_star_lipschitz(mechanism, rho_target, d, *, tol: float = 1e-9, nominal=Non
         raise InputError(f"rho_target must lie in (0, 1), got {rho_target!r}")
 
     d = _radius("d", d)
+    tol = positive("tol", tol, unit=" (mm)")
     sigma, lam = _sigma_w(mechanism, nominal), metric_lipschitz(mechanism, weighted=True)
 
     def rate(r):  # delta_lipschitz + epsilon_lipschitz, with σ(W J_0^{-1}) and Λ_W computed once
@@ -419,6 +432,8 @@ def r_star_lipschitz(mechanism, rho_target, d, *, tol: float = 1e-9, nominal=Non
         return lo
     while hi - lo > tol * max(1.0, hi):
         mid = 0.5 * (lo + hi)
+        if not lo < mid < hi:  # adjacent floats: a smaller tol cannot be met
+            break
         lo, hi = (mid, hi) if rate(mid) <= rho_target else (lo, mid)
     return lo
 
@@ -458,6 +473,8 @@ def time_constant(rho_, T, iters) -> jax.Array:
             raise InputError(f"a time constant needs 0 <= rho < 1 (a contraction), got {rho_!r}")
     if is_concrete(T) and not (np.all(np.isfinite(np.asarray(T))) and np.all(np.asarray(T) > 0)):
         raise InputError(f"T must be a positive time in seconds, got {T!r}")
+    if count("iters", iters) < 1:
+        raise InputError(f"iters must be at least 1, got {iters!r}")
     rho_ = jnp.asarray(rho_)
     logn = jnp.log(rho_) * jnp.asarray(iters, rho_.dtype)
     # ρ = 0 contracts in one step: τ = 0 (guard the division so its gradient stays finite).

@@ -34,7 +34,7 @@ import optax
 
 from .._errors import InputError
 from ..theory import _bounds
-from .._checks import is_concrete
+from .._checks import is_concrete, positive
 from ..mechanisms._stylus import Geometry
 from ..mechanisms._workspace import sample_ball, theorem_distance
 
@@ -51,7 +51,7 @@ def is_stylus(mechanism) -> bool:
 
 
 def _nominal(mechanism, nominal):
-    return jnp.asarray(mechanism.nominal if nominal is None else nominal)
+    return jnp.asarray(_bounds._nominal(mechanism, nominal))
 
 
 def _check_r(geometry, r, nominal) -> float:
@@ -618,8 +618,9 @@ def r_star_certified(geometry, rho_target, d, *, budget: int = DEFAULT_BUDGET, t
 
     Raises:
         ValueError: ``ρ*`` outside ``(0, 1)`` or unattainable (as :func:`hapjax.bounds.r_star`
-            or :func:`hapjax.bounds.r_star_lipschitz`).
+            or :func:`hapjax.bounds.r_star_lipschitz`), or ``tol`` not a positive length.
     """
+    tol = positive("tol", tol, unit=" (mm)")
     nominal = _nominal(geometry, nominal)
     if is_stylus(geometry):
         lo = float(_bounds.r_star(geometry, rho_target, d, nominal=nominal))
@@ -646,5 +647,7 @@ def r_star_certified(geometry, rho_target, d, *, budget: int = DEFAULT_BUDGET, t
         return lo
     while hi - lo > tol:
         mid = 0.5 * (lo + hi)
+        if not lo < mid < hi:  # adjacent floats: a smaller tol cannot be met
+            break
         lo, hi = (mid, hi) if ok(mid) else (lo, mid)
     return lo
