@@ -93,6 +93,33 @@ def test_bad_arguments(trajectories):
         _tracking.simulate_tracking(g, trajectories, jax.random.key(0), noise=-1.0)
     with pytest.raises(ValueError, match="positive"):
         _tracking.MotionSettings(v=0.0)
+    key, short = jax.random.key(0), trajectories[:6, :2]
+    for kw, match in ((dict(noise=1j), "noise"), (dict(noise=None), "noise"), (dict(iters=True), "iters"),
+                      (dict(iters=0), "iters")):
+        with pytest.raises(ValueError, match=match):
+            _tracking.simulate_tracking(g, short, key, **kw)
+    for args, match in (((None, short, key), "mechanism"), ((g, np.asarray(short) + 0j, key), "real")):
+        with pytest.raises(ValueError, match=match):
+            _tracking.simulate_tracking(*args)
+    x0, x1 = g.nominal, g.nominal.at[0].add(0.5)
+    for kw, match in ((dict(T=0.0), "T must"), (dict(T=-1.0), "T must"), (dict(intervals=0), "intervals")):
+        with pytest.raises(ValueError, match=match):
+            _tracking.step_response(g, x0, x1, **{"T": MOTION.T, "iters": 4, **kw})
+    with pytest.raises(ValueError, match="cert_budget"):
+        _tracking.TrackSettings(cert_budget=-1)
+
+
+def test_counts_may_be_numpy_integers_and_poses_integers():
+    # NumPy counts and integer poses are accepted as everywhere else, with the same results.
+    g = hj.default_geometry()
+    a = _tracking.random_trajectories(jax.random.key(1), g, 2, 5, MOTION)
+    b = _tracking.random_trajectories(jax.random.key(1), g, np.int64(2), np.int64(5), MOTION)
+    np.testing.assert_array_equal(a, b)
+    ints = np.round(np.asarray(a))
+    r1 = _tracking.simulate_tracking(g, ints.astype(np.int64), jax.random.key(2), iters=np.int64(2))
+    r2 = _tracking.simulate_tracking(g, ints, jax.random.key(2), iters=2)
+    np.testing.assert_array_equal(r1.error, r2.error)
+    assert _tracking.TrackSettings(trajectories=np.int64(4)).trajectories == 4
 
 
 def test_track_end_to_end(tmp_path, capsys):

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import as_poses, count, positive
 from .._errors import InputError
 from ..theory import _bounds
 
@@ -166,8 +167,8 @@ def random_trajectories(key, geometry, n: int, steps: int, motion: MotionSetting
 
     Sample ``k`` of the motion noise uses ``fold_in(key, k)``.
     """
-    if not isinstance(n, int) or n < 1 or not isinstance(steps, int) or steps < 1:
-        raise InputError(f"n and steps must be positive integers, got {n!r}, {steps!r}")
+    check_mechanism(geometry, validate=False)
+    n, steps = _at_least_one("n", n), _at_least_one("steps", steps)
     nominal = jnp.asarray(geometry.nominal)
     dt = nominal.dtype
     m = motion
@@ -273,6 +274,25 @@ def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
     return out
 
 
+def _at_least_one(name: str, value) -> int:
+    """A count ``>= 1`` (Python or NumPy integer), or ``ValueError`` naming it."""
+    if count(name, value) < 1:
+        raise InputError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _length(name: str, value) -> float:
+    """A finite non-negative real length in mm (0: none), or ``ValueError`` naming it."""
+    try:
+        ok = not isinstance(value, (bool, np.bool_)) and not np.iscomplexobj(value) and np.ndim(value) == 0
+        v = float(value) if ok else math.nan
+    except (TypeError, ValueError):
+        v = math.nan
+    if not (math.isfinite(v) and v >= 0):
+        raise InputError(f"{name} must be a finite non-negative length in mm, got {value!r}")
+    return v
+
+
 def simulate_tracking(geometry, trajectories, key, *, policy: str = "fixed", iters: int = 4, refresh: Optional[int] = None,
              noise: float = 0.0, quantisation: float = 0.0) -> TrackingRun:
     """Run the estimator along ``trajectories (steps + 1, n, dim)`` and record every interval.
@@ -293,15 +313,15 @@ def simulate_tracking(geometry, trajectories, key, *, policy: str = "fixed", ite
     """
     if policy not in POLICIES:
         raise InputError(f"policy must be one of {POLICIES}, got {policy!r}")
-    if not isinstance(iters, int) or iters < 1:
-        raise InputError(f"iters must be a positive integer, got {iters!r}")
-    if policy == "refresh" and (not isinstance(refresh, int) or refresh < 1):
-        raise InputError(f"policy 'refresh' needs refresh = K >= 1 intervals, got {refresh!r}")
-    for name, val in (("noise", noise), ("quantisation", quantisation)):
-        if not (math.isfinite(val) and val >= 0):
-            raise InputError(f"{name} must be a non-negative length in mm, got {val!r}")
-    traj = jnp.asarray(trajectories)
+    check_mechanism(geometry, validate=False)
+    iters = _at_least_one("iters", iters)
+    if policy == "refresh":
+        if isinstance(refresh, bool) or not isinstance(refresh, (int, np.integer)) or refresh < 1:
+            raise InputError(f"policy 'refresh' needs refresh = K >= 1 intervals, got {refresh!r}")
+        refresh = int(refresh)
+    noise, quantisation = _length("noise", noise), _length("quantisation", quantisation)
     dim = int(np.shape(geometry.nominal)[-1])
+    traj = as_poses("trajectories", trajectories, width=dim)  # integer poses promoted to floats
     if traj.ndim != 3 or traj.shape[-1] != dim or traj.shape[0] < 2:
         raise InputError(f"trajectories must have shape (steps + 1, n, {dim}) with steps >= 1, got {traj.shape}")
     g = geometry.astype(traj.dtype)
@@ -340,8 +360,15 @@ def step_response(geometry, x_before, x_after, *, T: float, iters: int, interval
     ``k T / N``). The lag is fitted as ``|e(t)| ≈ |e_0| exp(-t/τ)``; ``docs/theory.md#time-constant`` predicts
     ``τ = -T/(N ln ρ)`` for a per-step rate ``ρ``.
     """
-    x_before = jnp.asarray(x_before)
-    x_after = jnp.asarray(x_after)
+    check_mechanism(geometry, validate=False)
+    dim = int(np.shape(geometry.nominal)[-1])
+    x_before = as_poses("x_before", x_before, width=dim)
+    x_after = as_poses("x_after", x_after, x_before.dtype, width=dim)
+    if x_before.shape != (dim,) or x_after.shape != (dim,):
+        raise InputError(f"x_before and x_after must each be one pose of shape ({dim},), got "
+                         f"{tuple(x_before.shape)} and {tuple(x_after.shape)}")
+    T = positive("T", T, unit=" (s)")
+    iters, intervals = _at_least_one("iters", iters), _at_least_one("intervals", intervals)
     # One iteration per simulated interval records every iterate (the Jacobian policies
     # "fixed" and "newton" do not depend on the interval count).
     if policy not in ("fixed", "newton"):
@@ -384,10 +411,9 @@ class TrackSettings:
     cert_budget: int = 131072
 
     def __post_init__(self):
-        if not isinstance(self.trajectories, int) or self.trajectories < 1:
-            raise InputError(f"trajectories must be a positive integer, got {self.trajectories!r}")
-        if not isinstance(self.iters, int) or self.iters < 1:
-            raise InputError(f"iters must be a positive integer, got {self.iters!r}")
+        for name in ("trajectories", "iters", "cert_budget"):
+            object.__setattr__(self, name, _at_least_one(name, getattr(self, name)))
+        object.__setattr__(self, "seed", count("seed", self.seed))
         if not (math.isfinite(self.duration) and self.duration >= self.motion.T):
             raise InputError(f"duration must be at least one interval T = {self.motion.T} s, got {self.duration!r}")
         for name in ("noise", "quantisation"):
