@@ -172,3 +172,38 @@ def test_negative_lengths_are_infeasible(geometry):
         assert int(solve(-l).status) == int(hj.Status.INFEASIBLE)
         assert int(solve(l.at[2].set(0.0)).status) == int(hj.Status.INFEASIBLE)
         assert int(solve(l).status) == int(hj.Status.OK)
+
+
+def test_stylus_helpers_refuse_what_they_cannot_mean(geometry, tmp_path):
+    # Each of these returned a result for input it cannot mean (a 3-wide pose's distance,
+    # complex poses, codes that are no status) or failed deep inside JAX.
+    from hapjax import bounds
+
+    key, ws = jax.random.key(0), hj.default_workspace()
+    x = hj.sample_workspace(key, ws, 10, 145.0)
+    cases = [
+        (lambda: hj.theorem_distance(x[:, :3], geometry.nominal[:3]), r"shape \(\.\.\., 6\)"),
+        (lambda: hj.nearest_nominal(x, np.zeros((0, 6))), "M >= 1"),
+        (lambda: hj.workspace_coordinates(x[:, :5]), r"shape \(\.\.\., 6\)"),
+        (lambda: hj.random_directions(key, (-1,)), "non-negative integer"),
+        (lambda: hj.random_directions(key, (3,), d=float("nan")), "d must"),
+        (lambda: hj.grid_workspace(ws, 2), "5 positive counts"),
+        (lambda: hj.sample_workspace(key, ws, 4, float("nan")), "stylus_length"),
+        (lambda: hj.sample_workspace(key, ws, 4, 145.0, start=-1), "start must"),
+        (lambda: hj.sample_workspace(key, ws, 4, 145.0, dtype=jnp.int32), "float32 or float64"),
+        (lambda: bounds.refresh_intervals(float("nan"), 2000.0, 2.5e-4), "r_star"),
+        (lambda: bounds.refresh_intervals(-1.0, 2000.0, 2.5e-4), "r_star"),
+        (lambda: hj.status_counts([0, 7, -1]), "status codes"),
+        (lambda: hj.status_counts([0.5, 1.0]), "status codes"),
+        (lambda: bounds.error_norm(geometry, x[:, :2]), r"shape \(\.\.\., 6\)"),
+        (lambda: hj.pose_from_centre(np.zeros(3) + 1j, 0.0, 0.0, 145.0), "real"),
+        (lambda: hj.save_nominals(np.asarray(geometry.nominal)[None] + 0j, tmp_path / "n.json"), "real"),
+    ]
+    for f, match in cases:
+        with pytest.raises(ValueError, match=match):
+            f()
+    assert not (tmp_path / "n.json").exists()
+    # The valid forms still work, traced too.
+    assert hj.status_counts(np.array([0, 1, 1, 5]))["NOT_CONVERGED"] == 2
+    np.testing.assert_array_equal(jax.jit(hj.theorem_distance)(x, geometry.nominal), hj.theorem_distance(x, geometry.nominal))
+    assert hj.grid_workspace(ws, (2, 1, 1, 1, 1)).shape == (2, 6)

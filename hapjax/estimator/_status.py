@@ -7,6 +7,8 @@ import enum
 import jax.numpy as jnp
 import numpy as np
 
+from .._errors import InputError
+
 
 class Status(enum.IntEnum):
     """Outcome of one sample. Stored as ``int8`` arrays; compare with ``Status.OK`` etc.
@@ -43,5 +45,9 @@ STATUS_DTYPE = jnp.int8
 
 def status_counts(status) -> dict[str, int]:
     """``{name: count}`` over every status code (zeros included) of an array of codes."""
+    if status is None:
+        raise InputError("status must be an array of status codes, got None")
     status = np.asarray(status).ravel()
+    if status.size and (not np.issubdtype(status.dtype, np.integer) or status.min() < 0 or status.max() >= len(Status)):
+        raise InputError(f"status codes are integers 0..{len(Status) - 1} (hj.Status), got {np.unique(status)[:8]}")
     return {s.name: int(np.count_nonzero(status == s.value)) for s in Status}

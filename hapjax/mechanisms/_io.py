@@ -227,7 +227,9 @@ def save_nominals(nominals, path: str | os.PathLike, *, table: dict | None = Non
     selection ``table`` and ``extra`` keys of :data:`NOMINAL_FILE_KEYS`), atomically."""
     import numpy as np
 
-    arr = np.asarray(nominals, np.float64)
+    from .._strict import real_array
+
+    arr = np.asarray(real_array("nominals", nominals), np.float64)
     if arr.ndim != 2 or arr.shape[0] < 1 or not np.all(np.isfinite(arr)):
         raise InputError(f"nominals must be a finite (M, n) array with M >= 1, got shape {arr.shape}")
     bad = [k for k in extra if k not in NOMINAL_FILE_KEYS]

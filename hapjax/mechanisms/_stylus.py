@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import _soa
 from .._errors import InputError
-from .._strict import check_keys, number_array
+from .._strict import check_keys, number_array, real_array
 from ._base import Mechanism, _native_kind, register, safe_norm
 
 # --- inverse kinematics (array and structure-of-arrays forms) ---------------------------
@@ -497,8 +497,11 @@ def pose_from_centre(centre, azimuth, elevation, stylus_length) -> jax.Array:
     Returns:
         ``(..., 6)`` pose ``(p, q)`` in mm.
     """
-    centre = jnp.asarray(centre)
-    azimuth, elevation = jnp.asarray(azimuth), jnp.asarray(elevation)
+    centre = jnp.asarray(real_array("centre", centre))
+    azimuth, elevation = jnp.asarray(real_array("azimuth", azimuth)), jnp.asarray(real_array("elevation", elevation))
+    stylus_length = real_array("stylus_length", stylus_length)
+    if centre.ndim == 0 or centre.shape[-1] != 3:
+        raise InputError(f"centre must have shape (..., 3), got {tuple(centre.shape)}")
     w = jnp.stack(
         [jnp.cos(elevation) * jnp.cos(azimuth), jnp.cos(elevation) * jnp.sin(azimuth), jnp.sin(elevation)],
         axis=-1,

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _soa
-from .._checks import as_poses, count, is_concrete
+from .._checks import as_poses, count, is_concrete, positive
 from .._errors import InputError
 from ._stylus import BALL_WORDS, DEFAULT_NOMINAL_CENTRE_MM, ball_soa, centre_coordinates, centre_pose
 
@@ -83,12 +83,24 @@ def poses_from_coordinates(coords, stylus_length) -> jax.Array:
 @jax.jit  # one program per shape, not one per primitive
 def workspace_coordinates(x) -> jax.Array:
     """``(..., 6)`` poses -> ``(..., 5)`` (centre x, y, z mm; azimuth, elevation deg)."""
-    return centre_coordinates(x)
+    return centre_coordinates(as_poses("x", x))
 
 
 def _uniform_rows(key, indices, width, dtype):
     """``(n, width)`` uniforms in [0, 1), row ``i`` a function of ``(key, indices[i])`` only."""
     return jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(key, i), (width,), dtype))(indices)
+
+
+def _check_start(start, n: int) -> None:
+    """``ValueError`` unless ``start`` is an integer with ``0 <= start`` and ``start + n <= 2^32``
+    (indices are uint32: beyond, they would wrap onto other samples)."""
+    if isinstance(start, bool) or np.ndim(start) != 0:
+        raise InputError(f"start must be a non-negative integer, got {start!r}")
+    if is_concrete(start):
+        if not (isinstance(start, (int, np.integer)) or jnp.issubdtype(jnp.result_type(start), jnp.integer)):
+            raise InputError(f"start must be a non-negative integer, got {start!r}")
+        if not 0 <= int(start) <= 2**32 - int(n):
+            raise InputError(f"start must satisfy 0 <= start and start + n <= 2**32, got start = {start!r}, n = {n}")
 
 
 def sample_workspace(key, workspace: Workspace, n: int, stylus_length=145.0, *, start: int = 0, dtype=None) -> jax.Array:
@@ -106,6 +118,11 @@ def sample_workspace(key, workspace: Workspace, n: int, stylus_length=145.0, *, 
         ``(n, 6)`` poses ``(p, q)``, mm.
     """
     n = count("n", n)
+    _check_start(start, n)
+    if is_concrete(stylus_length):
+        positive("stylus_length", stylus_length, unit=" (mm)")
+    if dtype is not None and jnp.dtype(dtype) not in (jnp.float32, jnp.float64):
+        raise InputError(f"dtype must be float32 or float64, got {jnp.dtype(dtype)}")
     # One program per size class (the samples are index-based: the first n are the same).
     return _soa.first(_sample_workspace(key, workspace, _soa.size_class(n), stylus_length, start=start, dtype=dtype), n)
 
@@ -125,7 +142,10 @@ def grid_workspace(workspace: Workspace, shape, stylus_length=145.0, dtype=None)
     ``shape`` is 5 counts (x, y, z, azimuth, elevation); the result is
     ``(prod(shape), 6)`` poses, last axis fastest.
     """
-    shape = tuple(int(s) for s in shape)
+    try:
+        shape = tuple(count("grid shape", s) for s in shape)
+    except TypeError:
+        raise InputError(f"grid shape must be 5 positive counts (x, y, z, azimuth, elevation), got {shape!r}") from None
     if len(shape) != 5 or min(shape) < 1:
         raise InputError(f"grid shape must be 5 positive counts, got {shape}")
     dtype = jnp.result_type(float) if dtype is None else dtype
@@ -137,7 +157,8 @@ def grid_workspace(workspace: Workspace, shape, stylus_length=145.0, dtype=None)
 
 def theorem_distance(x, nominal) -> jax.Array:
     """The Theorem's metric ``max(|p - p0|, |q - q0|)``, mm; broadcasts ``(..., 6)``."""
-    x, nominal = jnp.asarray(x), jnp.asarray(nominal)
+    x = as_poses("x", x)
+    nominal = as_poses("nominal", nominal, x.dtype)
     dp = jnp.linalg.norm(x[..., :3] - nominal[..., :3], axis=-1)
     dq = jnp.linalg.norm(x[..., 3:] - nominal[..., 3:], axis=-1)
     return jnp.maximum(dp, dq)
@@ -152,7 +173,11 @@ def nearest_nominal(x, nominals) -> tuple[jax.Array, jax.Array]:
     Returns:
         ``(index (...) int32, r (...) mm)``; ties go to the lowest index.
     """
-    r = theorem_distance(jnp.asarray(x)[..., None, :], jnp.asarray(nominals))
+    x = as_poses("x", x)
+    nominals = as_poses("nominals", nominals, x.dtype)
+    if nominals.ndim != 2 or nominals.shape[0] < 1:
+        raise InputError(f"nominals must be (M, 6) with M >= 1, got {tuple(nominals.shape)}")
+    r = theorem_distance(x[..., None, :], nominals)
     idx = jnp.argmin(r, axis=-1).astype(jnp.int32)
     return idx, jnp.take_along_axis(r, idx[..., None], axis=-1)[..., 0]
 
@@ -160,7 +185,13 @@ def nearest_nominal(x, nominals) -> tuple[jax.Array, jax.Array]:
 def random_directions(key, shape, d=1.0, dtype=None) -> jax.Array:
     """``shape + (6,)`` vectors uniform on the sphere of radius ``d`` (mm) in R^6."""
     dtype = jnp.result_type(float) if dtype is None else dtype
-    z = jax.random.normal(key, tuple(shape) + (6,), dtype)
+    try:
+        shape = tuple(count("shape", s) for s in shape)
+    except TypeError:
+        raise InputError(f"shape must be a tuple of counts, got {shape!r}") from None
+    if np.ndim(d) != 0 or (is_concrete(d) and not positive("d", d, unit=" (mm)")):
+        raise InputError(f"d must be a scalar radius (mm), got shape {np.shape(d)}")
+    z = jax.random.normal(key, shape + (6,), dtype)
     return d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)
 
 
@@ -228,13 +259,7 @@ def sample_ball(key, nominal, r, n: int, *, start: int = 0, mechanism=None) -> j
         raise InputError(f"r must be a scalar radius (mm), got shape {np.shape(r)}")
     if is_concrete(r) and not (math.isfinite(float(r)) and float(r) > 0):
         raise InputError(f"r must be finite and positive (mm), got {r!r}")
-    if isinstance(start, bool) or np.ndim(start) != 0:
-        raise InputError(f"start must be a non-negative integer, got {start!r}")
-    if is_concrete(start):
-        if not (isinstance(start, (int, np.integer)) or jnp.issubdtype(jnp.result_type(start), jnp.integer)):
-            raise InputError(f"start must be a non-negative integer, got {start!r}")
-        if not 0 <= int(start) <= 2**32 - int(n):
-            raise InputError(f"start must satisfy 0 <= start and start + n <= 2**32, got start = {start!r}, n = {n}")
+    _check_start(start, n)
     try:
         key_data = jax.random.key_data(key)
     except (TypeError, ValueError) as err:

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import count, is_concrete, positive
+from .._checks import as_poses, count, is_concrete, positive
 from .._strict import real_array
 from .._errors import InputError
 
@@ -240,7 +240,7 @@ def _worst_direction_jit(geometry, x, d, nominal):
 
 def error_norm(geometry, e) -> jax.Array:
     """``|W e|``, ``(...)``: the error norm of chart vectors ``e (..., n)``."""
-    e = jnp.asarray(e)
+    e = as_poses("e", e, width=geometry.n)
     w = _weights(geometry, e.dtype)
     return jnp.linalg.norm(e if w is None else e * w, axis=-1)
 
@@ -501,7 +501,9 @@ def refresh_intervals(r_star_, v, T) -> jax.Array:
     within ``r*`` of where the Jacobian was taken. Returns ``int32`` (not differentiable).
     """
     initial_error(v, T)  # the same checks on v and T
-    r_star_ = jnp.asarray(r_star_)
+    r_star_ = jnp.asarray(real_array("r_star", r_star_))
+    if is_concrete(r_star_) and not np.all(np.isfinite(np.asarray(r_star_)) & (np.asarray(r_star_) >= 0)):
+        raise InputError(f"r_star must be finite and non-negative (mm), got {r_star_!r}")
     step = jnp.asarray(v, r_star_.dtype) * jnp.asarray(T, r_star_.dtype)
     return jnp.floor(r_star_ / step).astype(jnp.int32)
 
