@@ -207,3 +207,28 @@ def test_stylus_helpers_refuse_what_they_cannot_mean(geometry, tmp_path):
     assert hj.status_counts(np.array([0, 1, 1, 5]))["NOT_CONVERGED"] == 2
     np.testing.assert_array_equal(jax.jit(hj.theorem_distance)(x, geometry.nominal), hj.theorem_distance(x, geometry.nominal))
     assert hj.grid_workspace(ws, (2, 1, 1, 1, 1)).shape == (2, 6)
+
+
+def test_complex_and_inconsistent_inputs_are_refused(geometry, tmp_path):
+    from hapjax import bounds
+
+    cases = [
+        (lambda: bounds.n_step_factor(0.5 + 1j, 3), "real"),  # these returned complex128
+        (lambda: bounds.initial_error(1 + 1j, 2.5e-4), "real"),
+        (lambda: bounds.rho_theorem(0.2 + 1j, 0.1), "real"),
+        (lambda: bounds.rho(geometry, True, 1.0), "boolean"),  # was r = 1
+        (lambda: bounds.time_constant(0.5 + 0j, 2.5e-4, 4), "real"),
+        (lambda: hj.validate_geometry(hj.Geometry(np.asarray(geometry.base_points) + 0j, geometry.stylus_length,
+                                                  geometry.nominal)), "real"),
+        (lambda: hj.validate_geometry(geometry, max_condition=float("nan")), "max_condition"),  # disabled the check
+    ]
+    for f, match in cases:
+        with pytest.raises(ValueError, match=match):
+            f()
+    path = tmp_path / "n.json"
+    hj.save_nominals(np.asarray(geometry.nominal)[None], path)
+    data = json.loads(path.read_text())
+    data["count"] = 3  # was ignored
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="count is 3 but the file holds 1 poses"):
+        hj.load_nominals(path)

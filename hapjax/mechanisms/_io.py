@@ -196,6 +196,9 @@ def load_nominals(path: str | os.PathLike, geometry=None):
         n = geometry.n if geometry is not None else (arr.shape[-1] if arr.ndim == 2 else 6)
         if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] != n:
             raise InputError(f"nominal_poses_mm must have shape (M, {n}) with M >= 1, got {arr.shape}")
+        c = data.get("count", arr.shape[0]) if isinstance(data, dict) else arr.shape[0]
+        if isinstance(c, bool) or not isinstance(c, int) or c != arr.shape[0]:
+            raise InputError(f"count is {c!r} but the file holds {arr.shape[0]} poses")
         if geometry is not None:
             from ..maps._maps import validate_nominals
 

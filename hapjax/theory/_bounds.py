@@ -152,11 +152,13 @@ def rho(geometry, r, d, alpha=1.0, nominal=None) -> jax.Array:
     """
     _check_alpha(alpha)
     require_lemma_constants(geometry)
+    r, d = real_array("r", r), real_array("d", d)
     alpha = jnp.asarray(alpha, geometry.stylus_length.dtype)
     return jnp.abs(1.0 - alpha) + alpha * (delta(geometry, r, nominal) + epsilon(geometry, r, d, nominal))
 
 
 def _check_alpha(alpha):
+    alpha = real_array("alpha", alpha)
     if is_concrete(alpha) and not (np.all(np.asarray(alpha) > 0) and np.all(np.isfinite(np.asarray(alpha)))):
         raise InputError(f"the Theorem needs alpha > 0, got {alpha!r}")
 
@@ -171,7 +173,7 @@ def rho_theorem(delta_, epsilon_, alpha=1.0) -> jax.Array:
     (Lemma 2 or :func:`epsilon_lipschitz`). Any mechanism; jit-able.
     """
     _check_alpha(alpha)
-    delta_ = jnp.asarray(delta_)
+    delta_, epsilon_ = jnp.asarray(real_array("delta", delta_)), real_array("epsilon", epsilon_)
     alpha = jnp.asarray(alpha, delta_.dtype)
     return jnp.abs(1.0 - alpha) + alpha * (delta_ + jnp.asarray(epsilon_, delta_.dtype))
 
@@ -451,10 +453,11 @@ def n_step_factor(rho_, iters) -> jax.Array:
         rho_: ``(...)`` per-iteration contraction factor, ``0 <= ρ < 1`` for a guarantee.
         iters: ``N >= 1`` iterations per interval.
     """
+    rho_, iters = real_array("rho", rho_), real_array("iters", iters)
     if is_concrete(iters) and (np.any(np.asarray(iters) < 1) or not np.all(np.asarray(iters) % 1 == 0)):
         raise InputError(f"iters must be a positive integer, got {iters!r}")
     rho_ = jnp.asarray(rho_)
-    return rho_ ** jnp.asarray(iters, rho_.dtype)
+    return rho_ ** jnp.asarray(real_array("iters", iters), rho_.dtype)
 
 
 def time_constant(rho_, T, iters) -> jax.Array:
@@ -467,6 +470,7 @@ def time_constant(rho_, T, iters) -> jax.Array:
     Args:
         rho_: ``(...)`` per-iteration factor; T: sensor interval, s; iters: ``N >= 1``.
     """
+    rho_, T = real_array("rho", rho_), real_array("T", T)
     if is_concrete(rho_):
         r_np = np.asarray(rho_)
         if not np.all(np.isfinite(r_np)) or np.any(r_np < 0) or np.any(r_np >= 1):
@@ -475,7 +479,7 @@ def time_constant(rho_, T, iters) -> jax.Array:
         raise InputError(f"T must be a positive time in seconds, got {T!r}")
     if count("iters", iters) < 1:
         raise InputError(f"iters must be at least 1, got {iters!r}")
-    rho_ = jnp.asarray(rho_)
+    rho_ = jnp.asarray(real_array("rho", rho_))
     logn = jnp.log(rho_) * jnp.asarray(iters, rho_.dtype)
     # ρ = 0 contracts in one step: τ = 0 (guard the division so its gradient stays finite).
     return jnp.where(rho_ > 0, -jnp.asarray(T, rho_.dtype) / jnp.where(rho_ > 0, logn, -1.0), 0.0)
@@ -487,11 +491,12 @@ def initial_error(v, T) -> jax.Array:
     ``v``: greatest rod (end-point) speed, mm/s; ``T``: sensor interval, s. The paper's
     ``v = 2000 mm/s``, ``T = 0.25e-3 s`` give ``d = 1 mm``.
     """
+    v, T = real_array("v", v), real_array("T", T)
     for name, val in (("v", v), ("T", T)):
         if is_concrete(val) and not (np.all(np.isfinite(np.asarray(val))) and np.all(np.asarray(val) > 0)):
             raise InputError(f"{name} must be positive and finite, got {val!r}")
-    v = jnp.asarray(v)
-    return 2.0 * v * jnp.asarray(T, v.dtype)
+    v = jnp.asarray(real_array("v", v))
+    return 2.0 * v * jnp.asarray(real_array("T", T), v.dtype)
 
 
 def refresh_intervals(r_star_, v, T) -> jax.Array:
