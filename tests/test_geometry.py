@@ -232,3 +232,22 @@ def test_complex_and_inconsistent_inputs_are_refused(geometry, tmp_path):
     path.write_text(json.dumps(data))
     with pytest.raises(ValueError, match="count is 3 but the file holds 1 poses"):
         hj.load_nominals(path)
+
+
+def test_more_arguments_that_were_not_checked(geometry):
+    key = jax.random.key(0)
+    cases = [
+        (lambda: hj.sample_ball(key, jnp.asarray(geometry.nominal).at[0].set(jnp.nan), 3.0, 4), "finite"),  # NaN poses
+        (lambda: hj.nominal_pose(None), "mechanism"),
+        (lambda: hj.load_geometry(None), "expected a path"),
+        (lambda: hj.load_nominals(None), "expected a path"),
+        (lambda: hj.load_table(None, geometry), "expected a path"),
+        (lambda: hj.map_sample_metrics(hj.MapSpec(samples=100), geometry, n_poses=-1), "n_poses"),
+        (lambda: hj.map_sample_metrics(hj.MapSpec(samples=100), geometry, start=2**32), "2\\*\\*32"),  # wrapped to 0
+        (lambda: hj.step_response(geometry, geometry.nominal, jnp.asarray(geometry.nominal).at[0].set(jnp.nan),
+                                  T=2.5e-4, iters=4), "finite"),
+    ]
+    for f, match in cases:
+        with pytest.raises(ValueError, match=match):
+            f()
+    assert hj.nominal_pose(hj.default_geometry("delta")).shape == (3,)

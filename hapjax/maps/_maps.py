@@ -483,6 +483,11 @@ def block_contributions(prob: _Problem, s: dict):
 def map_sample_metrics(spec: MapSpec, geometry: Mechanism, nominals=None, *, start: int = 0, n_poses: int = 1000) -> dict:
     """Per-sample metrics (NumPy) of poses ``start .. start + n_poses - 1``, as the map
     computes them (see :func:`block_samples`), with their ``cell`` and histogram ``bin``."""
+    from .._checks import count
+
+    start, n_poses = count("start", start), count("n_poses", n_poses)
+    if start + n_poses > 2**32:  # pose indices are uint32: beyond, they would wrap onto others
+        raise InputError(f"start + n_poses must be at most 2**32, got {start} + {n_poses}")
     prob = make_problem(spec, geometry, nominals)
 
     @jax.jit

@@ -83,8 +83,8 @@ def save_geometry(mechanism, path: str | os.PathLike) -> None:
 def load_geometry(path: str | os.PathLike, *, validate: bool = True):
     """Read a mechanism from JSON: the one its ``"mechanism"`` field names (no field: the
     stylus). ``ValueError`` for a missing, unreadable or malformed file."""
-    path = os.fspath(path)
     data = _read_json(path, "geometry file")
+    path = os.fspath(path)
     try:
         return geometry_from_dict(data, validate=validate)
     except ValueError as err:
@@ -145,6 +145,8 @@ NOMINAL_FILE_KEYS = ("count", "mechanism", "table", "settings", "certificate", "
 
 
 def _read_json(path, what: str):
+    if not isinstance(path, (str, bytes, os.PathLike)):
+        raise InputError(f"{what}: expected a path, got {type(path).__name__}")
     path = os.fspath(path)
     if os.path.isdir(path):
         raise InputError(f"{what} {path} is a directory; give the path of a JSON file")
@@ -181,8 +183,8 @@ def load_nominals(path: str | os.PathLike, geometry=None):
 
     from .._strict import check_keys, number_array
 
-    path = os.fspath(path)
     data = _read_json(path, "nominal file")
+    path = os.fspath(path)
     try:
         if isinstance(data, dict):
             check_keys("a nominal file", data, ["nominal_poses_mm"], NOMINAL_FILE_KEYS)
@@ -214,8 +216,8 @@ def load_table(path: str | os.PathLike, geometry=None):
     file's poses and ``geometry``'s map coordinates, ``ValueError`` naming the problem."""
     from ..design._table import NominalTable
 
+    noms = load_nominals(path, geometry)  # checks the path too
     path = os.fspath(path)
-    noms = load_nominals(path, geometry)
     data = _read_json(path, "nominal file")
     if not isinstance(data, dict) or "table" not in data:
         return None

@@ -478,8 +478,11 @@ class Geometry(Mechanism):
 
 
 def nominal_pose(geometry: Geometry) -> jax.Array:
-    """The geometry's nominal pose ``x0 = (p0, q0)``, shape ``(6,)``, mm."""
-    return geometry.nominal
+    """The geometry's nominal pose ``x0 = (p0, q0)``, shape ``(6,)``, mm (any mechanism:
+    its nominal in its chart)."""
+    from ._base import check_mechanism
+
+    return check_mechanism(geometry, validate=False).nominal
 
 
 @jax.jit  # one program per shape when called outside a trace, not one per primitive

@@ -254,6 +254,8 @@ def sample_ball(key, nominal, r, n: int, *, start: int = 0, mechanism=None) -> j
     nominal = as_poses("nominal", nominal, width=width)
     if nominal.shape != (width,):
         raise InputError(f"nominal must be one pose of shape ({width},), got {tuple(nominal.shape)}")
+    if is_concrete(nominal) and not np.all(np.isfinite(np.asarray(nominal))):
+        raise InputError(f"nominal must be finite, got {np.asarray(nominal).tolist()}")
     n = count("n", n)
     if np.ndim(r) != 0:
         raise InputError(f"r must be a scalar radius (mm), got shape {np.shape(r)}")

@@ -364,6 +364,9 @@ def step_response(geometry, x_before, x_after, *, T: float, iters: int, interval
     dim = int(np.shape(geometry.nominal)[-1])
     x_before = as_poses("x_before", x_before, width=dim)
     x_after = as_poses("x_after", x_after, x_before.dtype, width=dim)
+    for name, v in (("x_before", x_before), ("x_after", x_after)):
+        if not np.all(np.isfinite(np.asarray(v))):
+            raise InputError(f"{name} must be finite, got {np.asarray(v).tolist()}")
     if x_before.shape != (dim,) or x_after.shape != (dim,):
         raise InputError(f"x_before and x_after must each be one pose of shape ({dim},), got "
                          f"{tuple(x_before.shape)} and {tuple(x_after.shape)}")
