@@ -251,3 +251,11 @@ def test_more_arguments_that_were_not_checked(geometry):
         with pytest.raises(ValueError, match=match):
             f()
     assert hj.nominal_pose(hj.default_geometry("delta")).shape == (3,)
+
+
+@pytest.mark.parametrize("kwargs", [dict(nominal_centre=(0, 400)), dict(nominal_centre=(0, 0, 400j)),
+                                    dict(base_angles_deg=np.arange(5) + 1j), dict(ring_radius=1j),
+                                    dict(nominal_azimuth_deg=None)])
+def test_hexagonal_constructor_refuses_bad_numbers(kwargs):
+    with pytest.raises(ValueError, match="nominal_centre|base_angles_deg|ring_radius|nominal_azimuth_deg"):
+        hj.hexagonal_geometry(**kwargs)  # each was a TypeError from inside NumPy or JAX

@@ -569,9 +569,22 @@ def hexagonal_geometry(
             ``nominal_centre`` (mm), ``nominal_azimuth_deg`` and ``nominal_elevation_deg``.
         validate: run :func:`validate_geometry` on the result.
     """
-    angles = np.deg2rad(np.asarray(base_angles_deg, dtype=np.float64))
+    def scalar(name, v):
+        try:
+            return float(real_array(name, v)) if np.ndim(v) == 0 else None
+        except (TypeError, ValueError):
+            return None
+
+    scalars = {"ring_radius": ring_radius, "base_height": base_height, "stylus_length": stylus_length,
+               "nominal_azimuth_deg": nominal_azimuth_deg, "nominal_elevation_deg": nominal_elevation_deg}
+    for name, v in scalars.items():
+        if scalar(name, v) is None:
+            raise InputError(f"{name} must be a real number, got {v!r}")
+    angles = np.deg2rad(np.asarray(real_array("base_angles_deg", base_angles_deg), dtype=np.float64))
     if angles.shape != (5,):
         raise InputError(f"base_angles_deg must hold 5 angles (rods 2..6), got shape {angles.shape}")
+    if nominal is None and np.shape(real_array("nominal_centre", nominal_centre)) != (3,):
+        raise InputError(f"nominal_centre must be (x, y, z) in mm, got {nominal_centre!r}")
     base = np.stack(
         [ring_radius * np.cos(angles), ring_radius * np.sin(angles), np.full(5, float(base_height))], axis=-1
     )
