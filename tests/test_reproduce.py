@@ -73,6 +73,8 @@ def test_bad_settings():
         _reproduce.ReproduceSettings(samples=0)
     with pytest.raises(ValueError, match="radii"):
         _reproduce.ReproduceSettings(radii=(-1.0,))
+    with pytest.raises(ValueError, match="unknown sampled setting 'foo'"):  # failed only when the table ran
+        _reproduce.ReproduceSettings(sampled=(("foo", 1),))
 
 
 def test_json_has_no_nan():

@@ -98,6 +98,14 @@ class ReproduceSettings:
         if not radii or min(radii) <= 0 or not all(map(math.isfinite, radii)):
             raise InputError(f"radii must be positive finite lengths in mm, got {self.radii!r}")
         object.__setattr__(self, "radii", tuple(sorted(set(radii))))
+        known = ("samples", "starts", "steps", "learning_rate")  # delta_sampled's keywords
+        try:
+            sampled = dict(self.sampled)
+        except (TypeError, ValueError):
+            raise InputError(f"sampled must be (name, value) pairs of {', '.join(known)}, got {self.sampled!r}") from None
+        bad = [k for k in sampled if k not in known]
+        if bad:
+            raise InputError(f"unknown sampled setting {bad[0]!r}; known: {', '.join(known)}")
 
     @property
     def initial_error(self) -> float:
