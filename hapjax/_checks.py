@@ -15,25 +15,48 @@ from ._strict import real_array
 FLOAT_DTYPES = (jnp.float32, jnp.float64)
 
 
-def count(name: str, value) -> int:
-    """``value`` as a non-negative Python ``int`` (a count: Python or NumPy integers, not
+def count(name: str, value, *, minimum: int = 0) -> int:
+    """``value`` as a Python ``int >= minimum`` (a count: Python or NumPy integers, not
     ``bool``), or an ``InputError`` naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
-        raise InputError(f"{name} must be a non-negative integer, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        what = {0: "a non-negative integer", 1: "a positive integer"}.get(minimum, f"an integer >= {minimum}")
+        raise InputError(f"{name} must be {what}, got {value!r}")
     return int(value)
+
+
+def _as_float(value) -> float | None:
+    """A real scalar (not ``bool``, complex or text) as a Python ``float``, else ``None``."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or np.iscomplexobj(value) or np.ndim(value) != 0:
+        return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return None
+
+
+def real_scalar(name: str, value) -> float:
+    """``value`` as a Python ``float`` (any real scalar, NaN included), or an ``InputError``."""
+    v = _as_float(value)
+    if v is None:
+        raise InputError(f"{name} must be a real number, got {value!r}")
+    return v
 
 
 def positive(name: str, value, *, below: float | None = None, unit: str = "") -> float:
     """``value`` as a finite positive Python ``float`` (a real scalar: not ``bool``, not
     complex), less than ``below`` where given, or an ``InputError`` naming ``name``."""
-    bad = isinstance(value, (bool, np.bool_)) or np.iscomplexobj(value) or np.ndim(value) != 0
-    try:
-        v = float(value) if not bad else math.nan
-    except (TypeError, ValueError):
-        v = math.nan
-    if not (math.isfinite(v) and v > 0 and (below is None or v < below)):
+    v = _as_float(value)
+    if v is None or not (math.isfinite(v) and v > 0 and (below is None or v < below)):
         span = "positive number" if below is None else f"number in (0, {below:g})"
         raise InputError(f"{name} must be a finite {span}{unit}, got {value!r}")
+    return v
+
+
+def non_negative(name: str, value, *, unit: str = "") -> float:
+    """``value`` as a finite Python ``float >= 0`` (a real scalar), or an ``InputError``."""
+    v = _as_float(value)
+    if v is None or not (math.isfinite(v) and v >= 0):
+        raise InputError(f"{name} must be a finite non-negative number{unit}, got {value!r}")
     return v
 
 

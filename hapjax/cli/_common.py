@@ -233,10 +233,8 @@ def load_nominals(path, geometry):
         table = load_table(path, geometry)
     except ValueError as err:
         raise InputError(f"--nominals: {one_line(err)}") from None
-    if isinstance(data, dict):
-        c, mech = data.get("count", arr.shape[0]), data.get("mechanism", geometry.name)
-        if isinstance(c, bool) or not isinstance(c, int) or c != arr.shape[0]:
-            raise InputError(f"--nominals {path}: count is {c!r} but the file holds {arr.shape[0]} poses")
+    if isinstance(data, dict):  # load_nominals checked "count"
+        mech = data.get("mechanism", geometry.name)
         if mech != geometry.name:
             raise InputError(f"--nominals {path}: the poses are for the {mech!r} mechanism, the geometry is a "
                              f"{geometry.name}")

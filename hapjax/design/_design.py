@@ -135,10 +135,8 @@ def evaluate_nominals(
         raise InputError(f"poses must be (s, {geometry.n}) with s >= 1, got {tuple(x.shape)}")
     d = positive("d", d, unit=" (mm)")
     rho_target = positive("rho_target", rho_target, below=1.0)
-    iters, random_directions, chunk = (count(k, v) for k, v in
-                                       (("iters", iters), ("random_directions", random_directions), ("chunk", chunk)))
-    if iters < 1 or chunk < 1:
-        raise InputError(f"iters and chunk must be at least 1, got {iters} and {chunk}")
+    iters, chunk = count("iters", iters, minimum=1), count("chunk", chunk, minimum=1)
+    random_directions = count("random_directions", random_directions)
     g = geometry.astype(x.dtype)
     native = _native.contract_target(g, x.dtype)
     n = x.shape[0]

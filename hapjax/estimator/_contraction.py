@@ -195,17 +195,17 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     ``x_true``. Runs the native loop (:func:`contract_native`) where the native estimator
     runs (``hapjax.kernel_info``), whose last bits may differ from the JAX loop's.
     """
-    from .._checks import as_poses, count, is_concrete, positive
+    from .._checks import as_poses, count
     from ..mechanisms._base import check_mechanism
+    from ._solvers import _check_alpha, _default_tol
 
     check_mechanism(geometry)
     # The checks of hj.fk_fixed_jacobian (and the native loop's limit on iters).
     iters = count("iters", iters)
     if iters > MAX_ITERS:
         raise InputError(f"iters must be at most {MAX_ITERS}, got {iters}")
-    for name, v in (("alpha", alpha), ("tol", tol)):
-        if is_concrete(v):
-            positive(name, v)
+    _check_alpha(alpha)
+    tol = _default_tol(tol, None)
     x_true = as_poses("x_true", x_true, width=geometry.n)
     e0 = as_poses("e0", e0, x_true.dtype, width=geometry.n)
     native = _native.contract_target(geometry, x_true.dtype)

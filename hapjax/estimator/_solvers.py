@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_poses, batch_shape, count, float_dtype, is_concrete
+from .._checks import as_poses, batch_shape, count, float_dtype, is_concrete, positive
 from .._errors import InputError
 from ..mechanisms._base import check_mechanism
 from ..mechanisms._stylus import MAX_NOMINAL_CONDITION
@@ -58,9 +58,7 @@ def _check_alpha(alpha):
 def _default_tol(tol, dtype) -> float:
     if tol is None:
         return DEFAULT_TOL_MM[np.dtype(dtype)]
-    if not (np.isfinite(tol) and tol > 0):
-        raise InputError(f"tol must be a finite positive length in mm, got {tol!r}")
-    return float(tol)
+    return positive("tol", tol, unit=" (mm)")
 
 
 def _check_nominal_jacobian(geometry, nominal) -> None:

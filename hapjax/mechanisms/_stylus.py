@@ -569,17 +569,12 @@ def hexagonal_geometry(
             ``nominal_centre`` (mm), ``nominal_azimuth_deg`` and ``nominal_elevation_deg``.
         validate: run :func:`validate_geometry` on the result.
     """
-    def scalar(name, v):
-        try:
-            return float(real_array(name, v)) if np.ndim(v) == 0 else None
-        except (TypeError, ValueError):
-            return None
+    from .._checks import real_scalar
 
     scalars = {"ring_radius": ring_radius, "base_height": base_height, "stylus_length": stylus_length,
                "nominal_azimuth_deg": nominal_azimuth_deg, "nominal_elevation_deg": nominal_elevation_deg}
     for name, v in scalars.items():
-        if scalar(name, v) is None:
-            raise InputError(f"{name} must be a real number, got {v!r}")
+        real_scalar(name, v)
     angles = np.deg2rad(np.asarray(real_array("base_angles_deg", base_angles_deg), dtype=np.float64))
     if angles.shape != (5,):
         raise InputError(f"base_angles_deg must hold 5 angles (rods 2..6), got shape {angles.shape}")

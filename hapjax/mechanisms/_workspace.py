@@ -189,8 +189,10 @@ def random_directions(key, shape, d=1.0, dtype=None) -> jax.Array:
         shape = tuple(count("shape", s) for s in shape)
     except TypeError:
         raise InputError(f"shape must be a tuple of counts, got {shape!r}") from None
-    if np.ndim(d) != 0 or (is_concrete(d) and not positive("d", d, unit=" (mm)")):
+    if np.ndim(d) != 0:
         raise InputError(f"d must be a scalar radius (mm), got shape {np.shape(d)}")
+    if is_concrete(d):
+        positive("d", d, unit=" (mm)")
     z = jax.random.normal(key, shape + (6,), dtype)
     return d * z / jnp.linalg.norm(z, axis=-1, keepdims=True)
 

@@ -457,7 +457,7 @@ def n_step_factor(rho_, iters) -> jax.Array:
     if is_concrete(iters) and (np.any(np.asarray(iters) < 1) or not np.all(np.asarray(iters) % 1 == 0)):
         raise InputError(f"iters must be a positive integer, got {iters!r}")
     rho_ = jnp.asarray(rho_)
-    return rho_ ** jnp.asarray(real_array("iters", iters), rho_.dtype)
+    return rho_ ** jnp.asarray(iters, rho_.dtype)
 
 
 def time_constant(rho_, T, iters) -> jax.Array:
@@ -477,9 +477,8 @@ def time_constant(rho_, T, iters) -> jax.Array:
             raise InputError(f"a time constant needs 0 <= rho < 1 (a contraction), got {rho_!r}")
     if is_concrete(T) and not (np.all(np.isfinite(np.asarray(T))) and np.all(np.asarray(T) > 0)):
         raise InputError(f"T must be a positive time in seconds, got {T!r}")
-    if count("iters", iters) < 1:
-        raise InputError(f"iters must be at least 1, got {iters!r}")
-    rho_ = jnp.asarray(real_array("rho", rho_))
+    count("iters", iters, minimum=1)
+    rho_ = jnp.asarray(rho_)
     logn = jnp.log(rho_) * jnp.asarray(iters, rho_.dtype)
     # ρ = 0 contracts in one step: τ = 0 (guard the division so its gradient stays finite).
     return jnp.where(rho_ > 0, -jnp.asarray(T, rho_.dtype) / jnp.where(rho_ > 0, logn, -1.0), 0.0)
@@ -495,8 +494,8 @@ def initial_error(v, T) -> jax.Array:
     for name, val in (("v", v), ("T", T)):
         if is_concrete(val) and not (np.all(np.isfinite(np.asarray(val))) and np.all(np.asarray(val) > 0)):
             raise InputError(f"{name} must be positive and finite, got {val!r}")
-    v = jnp.asarray(real_array("v", v))
-    return 2.0 * v * jnp.asarray(real_array("T", T), v.dtype)
+    v = jnp.asarray(v)
+    return 2.0 * v * jnp.asarray(T, v.dtype)
 
 
 def refresh_intervals(r_star_, v, T) -> jax.Array:

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_poses, count, positive
+from .._checks import as_poses, count, non_negative, positive
 from .._errors import InputError
 from ..theory import _bounds
 
@@ -168,7 +168,7 @@ def random_trajectories(key, geometry, n: int, steps: int, motion: MotionSetting
     Sample ``k`` of the motion noise uses ``fold_in(key, k)``.
     """
     check_mechanism(geometry, validate=False)
-    n, steps = _at_least_one("n", n), _at_least_one("steps", steps)
+    n, steps = count("n", n, minimum=1), count("steps", steps, minimum=1)
     nominal = jnp.asarray(geometry.nominal)
     dt = nominal.dtype
     m = motion
@@ -274,25 +274,6 @@ def _simulate(geometry, traj, key, policy, iters, refresh, noise, quantisation):
     return out
 
 
-def _at_least_one(name: str, value) -> int:
-    """A count ``>= 1`` (Python or NumPy integer), or ``ValueError`` naming it."""
-    if count(name, value) < 1:
-        raise InputError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-def _length(name: str, value) -> float:
-    """A finite non-negative real length in mm (0: none), or ``ValueError`` naming it."""
-    try:
-        ok = not isinstance(value, (bool, np.bool_)) and not np.iscomplexobj(value) and np.ndim(value) == 0
-        v = float(value) if ok else math.nan
-    except (TypeError, ValueError):
-        v = math.nan
-    if not (math.isfinite(v) and v >= 0):
-        raise InputError(f"{name} must be a finite non-negative length in mm, got {value!r}")
-    return v
-
-
 def simulate_tracking(geometry, trajectories, key, *, policy: str = "fixed", iters: int = 4, refresh: Optional[int] = None,
              noise: float = 0.0, quantisation: float = 0.0) -> TrackingRun:
     """Run the estimator along ``trajectories (steps + 1, n, dim)`` and record every interval.
@@ -314,12 +295,12 @@ def simulate_tracking(geometry, trajectories, key, *, policy: str = "fixed", ite
     if policy not in POLICIES:
         raise InputError(f"policy must be one of {POLICIES}, got {policy!r}")
     check_mechanism(geometry, validate=False)
-    iters = _at_least_one("iters", iters)
+    iters = count("iters", iters, minimum=1)
     if policy == "refresh":
         if isinstance(refresh, bool) or not isinstance(refresh, (int, np.integer)) or refresh < 1:
             raise InputError(f"policy 'refresh' needs refresh = K >= 1 intervals, got {refresh!r}")
         refresh = int(refresh)
-    noise, quantisation = _length("noise", noise), _length("quantisation", quantisation)
+    noise, quantisation = (non_negative(k, v, unit=" (mm; 0 for none)") for k, v in (("noise", noise), ("quantisation", quantisation)))
     dim = int(np.shape(geometry.nominal)[-1])
     traj = as_poses("trajectories", trajectories, width=dim)  # integer poses promoted to floats
     if traj.ndim != 3 or traj.shape[-1] != dim or traj.shape[0] < 2:
@@ -371,7 +352,7 @@ def step_response(geometry, x_before, x_after, *, T: float, iters: int, interval
         raise InputError(f"x_before and x_after must each be one pose of shape ({dim},), got "
                          f"{tuple(x_before.shape)} and {tuple(x_after.shape)}")
     T = positive("T", T, unit=" (s)")
-    iters, intervals = _at_least_one("iters", iters), _at_least_one("intervals", intervals)
+    iters, intervals = count("iters", iters, minimum=1), count("intervals", intervals, minimum=1)
     # One iteration per simulated interval records every iterate (the Jacobian policies
     # "fixed" and "newton" do not depend on the interval count).
     if policy not in ("fixed", "newton"):
@@ -415,13 +396,12 @@ class TrackSettings:
 
     def __post_init__(self):
         for name in ("trajectories", "iters", "cert_budget"):
-            object.__setattr__(self, name, _at_least_one(name, getattr(self, name)))
+            object.__setattr__(self, name, count(name, getattr(self, name), minimum=1))
         object.__setattr__(self, "seed", count("seed", self.seed))
         if not (math.isfinite(self.duration) and self.duration >= self.motion.T):
             raise InputError(f"duration must be at least one interval T = {self.motion.T} s, got {self.duration!r}")
         for name in ("noise", "quantisation"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise InputError(f"{name} must be a non-negative length in mm, got {getattr(self, name)!r}")
+            non_negative(name, getattr(self, name), unit=" (mm; 0 for none)")
         if not 0 < self.rho_target < 1:
             raise InputError(f"rho_target must lie in (0, 1), got {self.rho_target!r}")
 
