@@ -3,6 +3,8 @@ table's own, the training values are the table's σ(E), re-assignment never rais
 sampled worst case, the gradient in the nominals matches finite differences, the step compiles
 once whatever the assignment, and a run never returns worse than its start."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -153,7 +155,7 @@ def test_table_step_compiles_once_across_reassignments(stylus):
 def test_table_run_never_returns_worse_than_its_start(stylus):
     g, ws = stylus
     settings = pl.PlacementSettings(assignment="table", table_shape=SHAPE, steps=9, batch=128, probes=16,
-                                    learning_rate=0.03)
+                                    learning_rate=0.03, corner_rounds=0)  # the corner polish: test_corners.py
     start = pl.grid_nominals(ws, (1, 1, 1, 2, 2), g)
     key = jax.random.key(4)
     step = pl.make_step(settings, g, ws, optax.adam(settings.learning_rate))
@@ -168,7 +170,9 @@ def test_table_run_never_returns_worse_than_its_start(stylus):
     assert pl.selection_score(hard, ascend, run.nominals, sel, settings.probes) == pytest.approx(run.best_worst,
                                                                                                  rel=1e-12)
     # place_nominals: never above its best baseline, each with its own fitted table.
-    p = de.place_nominals(key, g, ws, 4, samples=SMALL, settings=settings, starts=1)
+    # With the corner polish: the baselines' tables are corner-aware too.
+    polished = dataclasses.replace(settings, corner_rounds=1, corner_steps=3, corner_top=128)
+    p = de.place_nominals(key, g, ws, 4, samples=SMALL, settings=polished, starts=1)
     assert p.selection_worst <= min(p.selection_scores.values())
     assert isinstance(p.table, pl.CellTable) and np.asarray(p.table.assignment).max() < 4
 

@@ -272,8 +272,10 @@ def place_nominals(
         # Each baseline with its own table, fitted on training poses (the base set and the first pool).
         shape = pl.training_table_shape(settings, geometry)
         fit = jnp.concatenate([base, samples.pool(key, workspace, geometry, 0)])
-        tables = dict(zip(cands, side_by_side((functools.partial(pl.fit_table, geometry, workspace, shape, noms, fit)
-                                               for noms in cands.values()), lapack_batch=count)))
+        corners = settings.corner_rounds > 0  # the baselines' tables as the polished result's
+        tables = dict(zip(cands, side_by_side((functools.partial(pl.fit_table, geometry, workspace, shape, noms, fit,
+                                                                 corners) for noms in cands.values()),
+                                              lapack_batch=count)))
     rules = {label: (pl.hard_values_fn(geometry, settings.rule, tables[label]),
                      pl.ascent_fn(geometry, workspace, rule=settings.rule, table=tables[label])) for label in cands}
 
@@ -293,7 +295,7 @@ def place_nominals(
     start_order = sorted(tails, key=tails.get)
     optimizer = optax.adam(settings.learning_rate)
     step = pl.make_step(settings, geometry, workspace, optimizer)
-    bar = progress(starts * settings.steps) if progress is not None else None
+    bar = progress(starts * settings.total_steps) if progress is not None else None
     labels = start_order[:starts]
     if bar is not None:
         bar.set_description(f"M={count}, {len(labels)} start{'s' * (len(labels) > 1)}")

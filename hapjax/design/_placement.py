@@ -319,6 +319,10 @@ class PlacementSettings:
         probes: worst selection poses refined by local ascent when scoring an iterate; 0 scores
             the plain sampled worst case (which ranks placements worse on the held-out set:
             σ(E) has narrow peaks that the selection set's samples miss).
+        corner_rounds: for ``"table"``, rounds of :func:`hapjax.design._corners.polish` after
+            the main steps (the cells' corners join the training poses and the assignment;
+            0: none); corner_steps: Adam steps per round; corner_top: the highest pairs
+            (pose or corner, nominal) trained on per round; corner_learning_rate: its Adam rate.
     """
 
     objective: str = "sigma"
@@ -337,6 +341,15 @@ class PlacementSettings:
     probes: int = 1024
     table_shape: tuple | None = None
     reassign_every: int = 1
+    corner_rounds: int = 6
+    corner_steps: int = 40
+    corner_top: int = 16384
+    corner_learning_rate: float = 0.001
+
+    @property
+    def total_steps(self) -> int:
+        """Adam steps of one start: the main steps, and for ``"table"`` the corner rounds'."""
+        return self.steps + (self.corner_rounds * self.corner_steps if self.assignment == "table" else 0)
 
     @property
     def rule(self) -> str:
@@ -355,6 +368,12 @@ class PlacementSettings:
             raise InputError("learning_rate, temperature_start and d must be positive")
         if self.reassign_every < 1:
             raise InputError(f"reassign_every must be >= 1 round, got {self.reassign_every}")
+        for name in ("corner_rounds", "corner_steps", "corner_top"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (0 if name == "corner_rounds" else 1):
+                raise InputError(f"{name} must be an integer >= {0 if name == 'corner_rounds' else 1}, got {v!r}")
+        if not self.corner_learning_rate > 0:
+            raise InputError(f"corner_learning_rate must be positive, got {self.corner_learning_rate!r}")
         if self.table_shape is not None:
             shape = tuple(int(c) for c in self.table_shape)
             if not shape or min(shape) < 1:
@@ -584,17 +603,23 @@ def reassign_table(geometry, nominals, x, table: CellTable) -> CellTable:
     return table._replace(assignment=jnp.asarray(np.where(keep, old, best), jnp.int32))
 
 
-def fit_table(geometry, workspace, shape, nominals, x) -> CellTable:
+def fit_table(geometry, workspace, shape, nominals, x, corners: bool = False) -> CellTable:
     """A :class:`CellTable` of ``shape`` cells for ``nominals``: each cell starts with the
     nominal nearest its centre pose (Theorem metric) and is then re-assigned on the poses
-    ``x`` (:func:`reassign_table`)."""
+    ``x`` (:func:`reassign_table`; with ``corners``, on them and the cell's corners,
+    :func:`hapjax.design._corners.reassign_with_corners`)."""
     lo, hi = _box(workspace)
     axes = [lo[k] + (np.arange(c) + 0.5) * (hi[k] - lo[k]) / c for k, c in enumerate(shape)]
     centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, lo.size)
     noms = jnp.asarray(nominals, x.dtype)
     y = poses_from_map(_in_dtype(geometry, x.dtype), jnp.asarray(centres, x.dtype))
     near = jnp.argmin(obj.metric(geometry, y[:, None, :], noms[None]), axis=-1)
-    return reassign_table(geometry, noms, x, cell_table(geometry, workspace, shape, near, x.dtype))
+    table = cell_table(geometry, workspace, shape, near, x.dtype)
+    if corners:
+        from . import _corners
+
+        return _corners.reassign_with_corners(geometry, noms, x, table)
+    return reassign_table(geometry, noms, x, table)
 
 
 def training_table_shape(settings: PlacementSettings, geometry) -> tuple[int, ...]:
@@ -820,6 +845,9 @@ def run_placement(
     re-assigned (:func:`reassign_table`) on the base set, the buffer and every pool drawn so
     far, the next one included (the training poses, never the selection set: more poses per
     cell, a steadier assignment), before the iterate is scored and the buffer mined under it.
+    The best iterate is then polished for the cells' corners (``settings.corner_rounds``,
+    :func:`hapjax.design._corners.polish`, on those training poses), and the best-scoring
+    polished iterate returned with its corner-aware table (the polish's start counts).
     """
     dtype = start_nominals.dtype
     workspace = check_workspace(workspace, geometry)
@@ -886,4 +914,17 @@ def run_placement(
             best, best_u, best_table = w, u, table
         if fresh is not None:
             buffer = mine(u, buffer, fresh, table)
-    return PlacementRun(nominals_from_params(best_u, workspace, geometry), best, hist, best_table)
+    nominals = nominals_from_params(best_u, workspace, geometry)
+    if table is not None and settings.corner_rounds:
+        from . import _corners
+
+        def score_table(noms, t):
+            hard, ascend = rule(t)
+            return selection_score(hard, ascend, noms, selection, settings.probes)
+
+        seen = jnp.concatenate([base, buffer, *pools])
+        nominals, best_table, best, hist["corners"] = _corners.polish(
+            geometry, workspace, nominals, best_table, seen, score_table, rounds=settings.corner_rounds,
+            steps=settings.corner_steps, top=settings.corner_top, learning_rate=settings.corner_learning_rate,
+            smooth=settings.smooth, progress=progress)
+    return PlacementRun(nominals, best, hist, best_table)

@@ -478,16 +478,24 @@ def _split_axes(mechanism, centres, half) -> np.ndarray:
 # ----------------------------------------------------------------------------- sampled figures
 
 
-def sampled_table(mechanism, nominals, x, table_shape, workspace=None) -> NominalTable:
+def sampled_table(mechanism, nominals, x, table_shape, workspace=None, *, corners: bool = False) -> NominalTable:
     """A table whose cells take the nominal with the smallest *sampled* worst ``σ(E)`` over
     the poses ``x (s, n)`` in the cell (no dilation, no certificate: a cheap stand-in used to
-    rank candidates; a cell without samples takes the nominal nearest its centre)."""
+    rank candidates; a cell without samples takes the nominal nearest its centre). With
+    ``corners``, the worst over the cell's samples and its ``2^k`` corners
+    (:func:`hapjax.design._corners.corner_worst`; where the peaks of a cell lie)."""
     workspace = pl.check_workspace(workspace, mechanism)
     table = NominalTable.uniform(mechanism, workspace, table_shape)
     noms = jnp.asarray(nominals, x.dtype)
     coords = np.asarray(pl.map_coordinates(mechanism, x))
     cell = table.cell_of(coords, clamp=True)
     worst = pl.cell_max_sigma(mechanism.astype(x.dtype), noms, x, cell, table.cells)  # (cells, M)
+    if corners:
+        from . import _corners
+
+        ct = pl.CellTable(tuple(jnp.asarray(e, x.dtype) for e in table.edges), jnp.zeros(table.cells, jnp.int32))
+        corner = _corners.corner_worst(mechanism, noms, ct)
+        worst = np.where(np.isfinite(corner).any(axis=1, keepdims=True), np.maximum(worst, corner), worst)
     lo, hi = table.boxes()
     fallback = _candidates(mechanism, np.asarray(nominals, np.float64), 0.5 * (lo + hi), 1)[:, 0]
     seen = np.isfinite(worst).any(axis=1) | (worst > -np.inf).any(axis=1)
