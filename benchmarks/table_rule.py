@@ -37,6 +37,8 @@ def main() -> None:
     parser.add_argument("--assign-on", choices=("selection", "seen"), default="selection",
                         help="poses every candidate's table is assigned on: the selection set, or every pose the "
                              "optimiser saw (base, pools and selection; never the held-out set)")
+    parser.add_argument("--corner-rounds", type=int, default=6,
+                        help="rounds of the corner polish after the main steps (PlacementSettings.corner_rounds)")
     parser.add_argument("--quick", action="store_true", help="tiny settings, to check the script")
     args = parser.parse_args()
     import jax
@@ -56,7 +58,8 @@ def main() -> None:
     train_shape = shape if args.train_shape is None else tb.parse_shape(args.train_shape, g)
     settings = pl.PlacementSettings(assignment=args.training, steps=4 if args.quick else args.steps,
                                     probes=64 if args.quick else 1024, learning_rate=args.learning_rate,
-                                    table_shape=train_shape, reassign_every=args.reassign_every)
+                                    table_shape=train_shape, reassign_every=args.reassign_every,
+                                    corner_rounds=args.corner_rounds, corner_steps=4 if args.quick else 40)
     if args.quick:
         args.certify_budget = 1024
     load = os.getloadavg()
@@ -74,15 +77,27 @@ def main() -> None:
         else:
             assign = seen
         cands = {"optimised": p.nominals, "centre (M=1)": pl.centre_nominals(ws, g), **p.baselines}
-        tables = {label: tb.sampled_table(g, noms, assign, shape, ws) for label, noms in cands.items()}
+        # Two tables per candidate: assigned on samples alone, and on samples and the cells' corners.
+        # The optimised set takes the corner-aware one (its placement's rule); each baseline the
+        # better of the two on the held-out set (which favours the baselines).
+        kinds = ("sampled", "corners") if args.corner_rounds else ("sampled",)
+        tables = {(label, kind): tb.sampled_table(g, noms, assign, shape, ws, corners=kind == "corners")
+                  for label, noms in cands.items() for kind in kinds}
+        own = kinds[-1]
         # Every candidate's table-rule worst on the selection set; the held-out set then takes the
         # optimised set, the centre and the eight best baselines there (the others are far worse).
-        on_selection = {label: float(np.max(tb.sigma_e_table(g, cands[label], tables[label], seen))) for label in cands}
+        on_selection = {label: min(float(np.max(tb.sigma_e_table(g, cands[label], tables[label, kind], seen)))
+                                   for kind in kinds) for label in cands}
         ranked = sorted((k for k in cands if k not in ("optimised", "centre (M=1)")), key=on_selection.get)
-        worst = {}
+        worst, worst_by_kind = {}, {}
         z_grid = "grid 2x2x2 (z, azimuth, elevation)"
         for label in dict.fromkeys(["optimised", "centre (M=1)", *ranked[:8], z_grid]):
-            worst[label] = float(np.max(tb.sigma_e_table(g, cands[label], tables[label], held)))
+            worst_by_kind[label] = {kind: float(np.max(tb.sigma_e_table(g, cands[label], tables[label, kind], held)))
+                                    for kind in kinds}
+            worst[label] = worst_by_kind[label][own] if label == "optimised" else min(worst_by_kind[label].values())
+        tables = {label: tables[label, own] if label == "optimised" else
+                  min(((tables[label, k], worst_by_kind.get(label, {}).get(k, on_selection[label])) for k in kinds),
+                      key=lambda tv: tv[1])[0] for label in cands}
         same_m = {k: v for k, v in worst.items() if k not in ("optimised", "centre (M=1)")}
         best = min(same_m, key=same_m.get)
         point = {}
@@ -101,7 +116,8 @@ def main() -> None:
                "selection_samples": samples.n_selection,
                "table_assigned_on": int(assign.shape[0]), "load_before": list(load_seed), "load_after": list(os.getloadavg()),
                "chosen": p.chosen, "selection_worst": p.selection_worst, "place_seconds": t_place,
-               "held_out_worst_sigma_e_table": worst, "selection_worst_sigma_e_table": on_selection, "best_baseline": best, "gain_percent": gain,
+               "held_out_worst_sigma_e_table": worst, "held_out_worst_by_table_kind": worst_by_kind,
+               "selection_worst_sigma_e_table": on_selection, "best_baseline": best, "gain_percent": gain,
                "pointwise_best_worst_sigma_e": point, "certified": certs,
                "nominals": np.asarray(p.nominals).tolist(), "seconds": time.perf_counter() - t0}
         print(json.dumps({k: v for k, v in row.items() if k not in ("nominals", "selection_worst_sigma_e_table")}),
@@ -113,7 +129,11 @@ def main() -> None:
         "what": "M = 8 nominals for the table rule on the default stylus (reconstructed geometry), default workspace",
         "table_shape": list(shape), "table_assigned_on": args.assign_on, "d_mm": 1.0, "starts": args.starts, "steps": settings.steps,
         "training": {"assignment": settings.assignment, "table_shape": list(train_shape),
-                     "reassign_every": settings.reassign_every, "learning_rate": settings.learning_rate},
+                     "reassign_every": settings.reassign_every, "learning_rate": settings.learning_rate,
+                     "corner_rounds": settings.corner_rounds, "corner_steps": settings.corner_steps,
+                     "corner_top": settings.corner_top, "corner_learning_rate": settings.corner_learning_rate},
+        "tables": "optimised: assigned on samples and cell corners; each baseline: the better on the held-out set "
+                  "of that and a table assigned on samples alone",
         "runs": runs,
         "gain_percent": {"min": min(gains), "max": max(gains), "per_seed": gains},
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load_before": load,
