@@ -121,7 +121,7 @@ def test_a_start_the_mode_cannot_hold_is_refused_unless_projected(tmp_path, caps
 
 
 SMALL_N = ["--steps", "4", "--n-base", "64", "--n-selection", "128", "--n-pool", "128", "--n-hard", "16", "--rounds",
-           "1", "--starts", "1", "--probes", "0", "--no-progress", "--no-plot"]
+           "1", "--starts", "1", "--probes", "0", "--corner-rounds", "1", "--no-progress", "--no-plot"]
 SMALL_G = ["--steps", "3", "--n-train", "64", "--n-dense", "256", "--no-progress", "--no-plot"]
 
 
@@ -162,6 +162,8 @@ def test_table_options_are_checked(files, tmp_path, capsys):
     assert table.assignment == "table" and table.table_shape == (2, 1, 2, 3, 2)
     assert _plan(["nominals", "--table-training", "best"])["settings"].assignment == "best"
     assert _plan(["nominals", "--selection", "nearest"])["settings"].table_shape is None
+    assert _plan(["nominals", "--corner-rounds", "0"])["settings"].corner_rounds == 0
+    refused([*base, "--corner-rounds", "-1"], capsys, "--corner-rounds")
 
 
 def test_table_selection_writes_a_certified_table_that_map_reads(tmp_path, capsys):

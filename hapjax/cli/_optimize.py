@@ -118,6 +118,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "--table-shape table, each cell re-assigned every round to its nominal of smallest sampled "
                         "worst sigma(E); the default, lower held-out worst sigma(E) on the default stylus at M = 8) "
                         "or best (each pose with the best of its nearest nominals, the limit of a fine table)")
+    n.add_argument("--corner-rounds", type=count, default=ps("corner_rounds"),
+                   help="--table-training table: rounds that then lower the worst sigma(E) at the table cells' corners "
+                        "too, where it peaks and samples rarely fall (each round: the cells re-assigned on samples and "
+                        "corners, %s Adam steps; 0: none)" % ps("corner_steps"))
     n.add_argument("--n-base", type=count, default=ts("n_base"), help="uniform training samples always in the batch")
     n.add_argument("--n-selection", type=count, default=ts("n_selection"),
                    help="samples that pick the result among the runs' iterates and the baselines")
@@ -254,6 +258,7 @@ def _plan(args) -> dict:
         for name in ("n_base", "n_selection", "n_pool", "n_hard", "batch", "probes"):
             check_range(_option(name), getattr(args, name), 0 if name == "probes" else 1, MAX_SAMPLES)
         check_range("--rounds", args.rounds, 1, 1000)
+        check_range("--corner-rounds", args.corner_rounds, 0, 1000)
         check_range("--certify-budget", args.certify_budget, 1, 1 << 26)
         if args.selection == "table" and args.assignment is not None:
             raise InputError("--assignment sets the training of --selection nearest; --table-training sets that of "
@@ -272,7 +277,7 @@ def _plan(args) -> dict:
                                                 assignment=args.table_training if args.selection == "table"
                                                 else args.assignment or ps_default("assignment"),
                                                 table_shape=plan["table_shape"] if args.selection == "table" else None,
-                                                learning_rate=args.learning_rate)
+                                                learning_rate=args.learning_rate, corner_rounds=args.corner_rounds)
     else:
         for name in ("n_train", "n_dense"):
             check_range(_option(name), getattr(args, name), 1, MAX_SAMPLES)
@@ -350,11 +355,18 @@ def _run_nominals(args, folder, jax, plan) -> int:
     print(f"held-out: {held.shape[0]} poses, disjoint from the {samples.total} the optimiser saw")
     print(f"chosen on the selection set: {placement.chosen} (worst sigma(E) {placement.selection_worst:.4f})")
 
-    tables = {}  # label -> the candidate's sampled table, computed once
+    tables = {}  # label -> the candidate's table, computed once
+    # Samples no table is assigned on (two mined pools): they pick each candidate's table and the result.
+    score_set = (jax.numpy.concatenate([samples.pool(key, workspace, geometry, r) for r in range(min(2, samples.rounds))])
+                 if table_rule else None)
 
     def table_of(label, noms):
+        # Two tables per candidate, assigned on the selection set alone and on it and the cells'
+        # corners (docs/tables.md#corners); each candidate keeps the one that scores lower on score_set.
         if label not in tables:
-            tables[label] = tb.sampled_table(geometry, noms, assign, shape, workspace)
+            pair = [tb.sampled_table(geometry, noms, assign, shape, workspace, corners=c) for c in (False, True)]
+            worst = [float(np.max(tb.sigma_e_table(geometry, noms, t, score_set))) for t in pair]
+            tables[label] = pair[int(worst[1] < worst[0])]
         return tables[label]
 
     def evaluate(label, noms):
@@ -368,7 +380,6 @@ def _run_nominals(args, folder, jax, plan) -> int:
         # pose's best nominal); the file holds a table of `shape` assigned on the selection set. So the
         # result is the candidate (the optimised set or a baseline) whose own table scores lowest on
         # samples the tables were not assigned on (two mined pools).
-        score_set = jax.numpy.concatenate([samples.pool(key, workspace, geometry, r) for r in range(min(2, samples.rounds))])
         cands = {"optimised": placement.nominals, **placement.baselines}
         def table_score(label, cn):
             return float(np.max(tb.sigma_e_table(geometry, cn, table_of(label, cn), score_set)))
@@ -436,13 +447,16 @@ def _run_nominals(args, folder, jax, plan) -> int:
         "seed": args.seed,
         "selection": args.selection,
         "assignment_rule": (f"table: the pose's cell of {'x'.join(map(str, shape))} over the map coordinates; "
-                            "baselines and 'optimised' with tables assigned on the selection set, "
+                            "baselines and 'optimised' each with the better, on two mined pools, of its tables "
+                            "assigned on the selection set alone and on it and the cells' corners, "
                             "'result (certified table)': the set written to nominals.json (the candidate whose table "
                             "scored lowest on two mined pools), with its certified table"
                             if table_rule else "nearest nominal in the Theorem's metric (Mechanism.distance)"),
         "settings": {"steps": args.steps, "smooth": [smooth.kind, smooth.parameter], "assignment": settings.assignment,
                      "learning_rate": settings.learning_rate, "starts": args.starts,
-                     "probes": args.probes, "n_selection": args.n_selection},
+                     "probes": args.probes, "n_selection": args.n_selection,
+                     **({"corner_rounds": settings.corner_rounds, "corner_steps": settings.corner_steps}
+                        if table_rule and settings.assignment == "table" else {})},
         "training_samples": samples.total,
         "held_out_samples": int(held.shape[0]),
         "held_out": results,
