@@ -109,10 +109,18 @@ def test_placement_polishes_table_runs_and_checks_its_settings(stylus):
     g, ws = stylus
     settings = pl.PlacementSettings(assignment="table", table_shape=SHAPE, steps=6, batch=128, probes=16,
                                     corner_rounds=2, corner_steps=5, corner_top=128)
-    assert settings.total_steps == 16 and dataclasses.replace(settings, assignment="best").total_steps == 6
+    assert settings.polish_steps == 10 and dataclasses.replace(settings, assignment="best").polish_steps == 0
     run = pl.run_placement(jax.random.key(6), g, ws, SMALL, pl.grid_nominals(ws, (1, 1, 1, 2, 2), g), settings)
     h = run.history["corners"]["selection_worst"]
     assert len(h) == 3 and run.best_worst == min(h)
+    assert run.training.shape[0] == SMALL.n_base + SMALL.n_hard + SMALL.rounds * SMALL.n_pool
+    # Without the polish, then polished: the same result (the polish starts from the run's best).
+    plain = pl.run_placement(jax.random.key(6), g, ws, SMALL, pl.grid_nominals(ws, (1, 1, 1, 2, 2), g), settings,
+                             polish=False)
+    assert "corners" not in plain.history
+    again = pl.polish_run(jax.random.key(6), g, ws, SMALL, plain, settings)
+    np.testing.assert_array_equal(np.asarray(again.nominals), np.asarray(run.nominals))
+    assert again.best_worst == run.best_worst
     for bad in ({"corner_rounds": -1}, {"corner_steps": 0}, {"corner_top": 0}, {"corner_learning_rate": 0.0},
                 {"corner_rounds": True}):
         with pytest.raises(ValueError, match="corner_"):

@@ -172,7 +172,9 @@ def test_table_run_never_returns_worse_than_its_start(stylus):
     # place_nominals: never above its best baseline, each with its own fitted table.
     # With the corner polish: the baselines' tables are corner-aware too.
     polished = dataclasses.replace(settings, corner_rounds=1, corner_steps=3, corner_top=128)
-    p = de.place_nominals(key, g, ws, 4, samples=SMALL, settings=polished, starts=1)
+    p = de.place_nominals(key, g, ws, 4, samples=SMALL, settings=polished, starts=2)
+    runs = [h for h in p.history.values() if isinstance(h, dict)]
+    assert len(runs) == 2 and sum("corners" in h for h in runs) == 1  # only the best start is polished
     assert p.selection_worst <= min(p.selection_scores.values())
     assert isinstance(p.table, pl.CellTable) and np.asarray(p.table.assignment).max() < 4
 

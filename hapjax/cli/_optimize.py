@@ -361,12 +361,9 @@ def _run_nominals(args, folder, jax, plan) -> int:
                  if table_rule else None)
 
     def table_of(label, noms):
-        # Two tables per candidate, assigned on the selection set alone and on it and the cells'
-        # corners (docs/tables.md#corners); each candidate keeps the one that scores lower on score_set.
+        # Assigned on the selection set and the cells' corners (docs/tables.md#corners), for every candidate.
         if label not in tables:
-            pair = [tb.sampled_table(geometry, noms, assign, shape, workspace, corners=c) for c in (False, True)]
-            worst = [float(np.max(tb.sigma_e_table(geometry, noms, t, score_set))) for t in pair]
-            tables[label] = pair[int(worst[1] < worst[0])]
+            tables[label] = tb.sampled_table(geometry, noms, assign, shape, workspace, corners=True)
         return tables[label]
 
     def evaluate(label, noms):
@@ -447,8 +444,8 @@ def _run_nominals(args, folder, jax, plan) -> int:
         "seed": args.seed,
         "selection": args.selection,
         "assignment_rule": (f"table: the pose's cell of {'x'.join(map(str, shape))} over the map coordinates; "
-                            "baselines and 'optimised' each with the better, on two mined pools, of its tables "
-                            "assigned on the selection set alone and on it and the cells' corners, "
+                            "baselines and 'optimised' each with its table assigned on the selection set and the "
+                            "cells' corners, "
                             "'result (certified table)': the set written to nominals.json (the candidate whose table "
                             "scored lowest on two mined pools), with its certified table"
                             if table_rule else "nearest nominal in the Theorem's metric (Mechanism.distance)"),

@@ -295,18 +295,24 @@ def place_nominals(
     start_order = sorted(tails, key=tails.get)
     optimizer = optax.adam(settings.learning_rate)
     step = pl.make_step(settings, geometry, workspace, optimizer)
-    bar = progress(starts * settings.total_steps) if progress is not None else None
+    bar = progress(starts * settings.steps + settings.polish_steps) if progress is not None else None
     labels = start_order[:starts]
     if bar is not None:
         bar.set_description(f"M={count}, {len(labels)} start{'s' * (len(labels) > 1)}")
     runs = _side_by_side(lambda i, st: pl.run_placement(jax.random.fold_in(key, 100 + i), geometry, workspace, samples,
-                                                        cands[labels[i]], settings, step=st, progress=bar),
+                                                        cands[labels[i]], settings, step=st, progress=bar,
+                                                        polish=False),
                          len(labels), step, count)
     best, history = None, {}
-    for label, run in zip(labels, runs):  # in start order, as one after the other would
+    for i, (label, run) in enumerate(zip(labels, runs)):  # in start order, as one after the other would
         history[label] = {**run.history, "selection_worst": run.best_worst}
         if best is None or run.best_worst < best.best_worst:
-            best, best_label = run, label
+            best, best_label, best_i = run, label, i
+    # The corner polish (table rule) refines the best start only: it costs about a start's main steps.
+    best = pl.polish_run(jax.random.fold_in(key, 100 + best_i), geometry, workspace, samples, best, settings,
+                         progress=bar)
+    if "corners" in best.history:
+        history[best_label] = {**best.history, "selection_worst": best.best_worst}
     if bar is not None:
         bar.close()
     history["trace_count"] = step.trace_count()

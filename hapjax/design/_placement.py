@@ -321,7 +321,7 @@ class PlacementSettings:
             σ(E) has narrow peaks that the selection set's samples miss).
         corner_rounds: for ``"table"``, rounds of :func:`hapjax.design._corners.polish` after
             the main steps (the cells' corners join the training poses and the assignment;
-            0: none); corner_steps: Adam steps per round; corner_top: the highest pairs
+            0: none), on the best start only in :func:`hapjax.place_nominals`; corner_steps: Adam steps per round; corner_top: the highest pairs
             (pose or corner, nominal) trained on per round; corner_learning_rate: its Adam rate.
     """
 
@@ -343,13 +343,13 @@ class PlacementSettings:
     reassign_every: int = 1
     corner_rounds: int = 6
     corner_steps: int = 40
-    corner_top: int = 16384
+    corner_top: int = 8192
     corner_learning_rate: float = 0.001
 
     @property
-    def total_steps(self) -> int:
-        """Adam steps of one start: the main steps, and for ``"table"`` the corner rounds'."""
-        return self.steps + (self.corner_rounds * self.corner_steps if self.assignment == "table" else 0)
+    def polish_steps(self) -> int:
+        """Adam steps of the corner polish: ``corner_rounds × corner_steps`` for ``"table"``, else 0."""
+        return self.corner_rounds * self.corner_steps if self.assignment == "table" else 0
 
     @property
     def rule(self) -> str:
@@ -761,12 +761,14 @@ class PlacementRun:
     selection set, checked at the end of every round), that worst case, and the history
     (per step: smooth loss, hard batch worst case, temperature, τ; per round: selection worst).
     For the table rule, ``table`` is the :class:`CellTable` the best nominals were scored with
-    (assigned on training poses only); ``None`` otherwise."""
+    (assigned on training poses only), and ``training`` the poses it was assigned on (base
+    set, hard-pose buffer and pools; what :func:`polish_run` trains on); ``None`` otherwise."""
 
     nominals: jax.Array
     best_worst: float
     history: dict
     table: CellTable | None = None
+    training: jax.Array | None = None
 
 
 def _schedules(settings: PlacementSettings) -> tuple[np.ndarray, np.ndarray]:
@@ -829,7 +831,7 @@ def selection_score(hard, ascend, nominals, selection, probes: int, values=None)
 
 def run_placement(
     key, geometry, workspace, samples: TrainingSamples, start_nominals, settings: PlacementSettings,
-    *, step=None, progress=None,
+    *, step=None, progress=None, polish: bool = True,
 ) -> PlacementRun:
     """Adam from ``start_nominals (M, n)``; see the module doc.
 
@@ -845,9 +847,9 @@ def run_placement(
     re-assigned (:func:`reassign_table`) on the base set, the buffer and every pool drawn so
     far, the next one included (the training poses, never the selection set: more poses per
     cell, a steadier assignment), before the iterate is scored and the buffer mined under it.
-    The best iterate is then polished for the cells' corners (``settings.corner_rounds``,
-    :func:`hapjax.design._corners.polish`, on those training poses), and the best-scoring
-    polished iterate returned with its corner-aware table (the polish's start counts).
+    With ``polish``, the best iterate is then polished for the cells' corners
+    (:func:`polish_run`), and the best-scoring polished iterate returned with its corner-aware
+    table (the polish's start counts).
     """
     dtype = start_nominals.dtype
     workspace = check_workspace(workspace, geometry)
@@ -914,17 +916,31 @@ def run_placement(
             best, best_u, best_table = w, u, table
         if fresh is not None:
             buffer = mine(u, buffer, fresh, table)
-    nominals = nominals_from_params(best_u, workspace, geometry)
-    if table is not None and settings.corner_rounds:
-        from . import _corners
+    seen = None if table is None else jnp.concatenate([base, buffer, *pools])
+    run = PlacementRun(nominals_from_params(best_u, workspace, geometry), best, hist, best_table, seen)
+    return polish_run(key, geometry, workspace, samples, run, settings, progress=progress) if polish else run
 
-        def score_table(noms, t):
-            hard, ascend = rule(t)
-            return selection_score(hard, ascend, noms, selection, settings.probes)
 
-        seen = jnp.concatenate([base, buffer, *pools])
-        nominals, best_table, best, hist["corners"] = _corners.polish(
-            geometry, workspace, nominals, best_table, seen, score_table, rounds=settings.corner_rounds,
-            steps=settings.corner_steps, top=settings.corner_top, learning_rate=settings.corner_learning_rate,
-            smooth=settings.smooth, progress=progress)
-    return PlacementRun(nominals, best, hist, best_table)
+def polish_run(key, geometry, workspace, samples: TrainingSamples, run: PlacementRun, settings: PlacementSettings,
+               *, progress=None) -> PlacementRun:
+    """``run`` polished for the table cells' corners (``settings.corner_rounds`` rounds of
+    :func:`hapjax.design._corners.polish` on ``run.training``), scored on the selection set of
+    ``(key, samples)`` as :func:`run_placement` scores; ``run`` itself for another rule or
+    without corner rounds. The history gains ``"corners"``."""
+    if run.table is None or settings.rule != "table" or not settings.corner_rounds:
+        return run
+    from . import _corners
+
+    selection = samples.selection_set(key, workspace, geometry).astype(run.nominals.dtype)
+    hard, ascend = hard_values_fn(geometry, "table"), ascent_fn(geometry, workspace, rule="table")
+
+    def score(noms, t):
+        return selection_score(functools.partial(hard, table=t), functools.partial(ascend, table=t), noms, selection,
+                               settings.probes)
+
+    nominals, table, best, corners = _corners.polish(
+        geometry, workspace, run.nominals, run.table, run.training, score, rounds=settings.corner_rounds,
+        steps=settings.corner_steps, top=settings.corner_top, learning_rate=settings.corner_learning_rate,
+        smooth=settings.smooth, progress=progress)
+    return dataclasses.replace(run, nominals=nominals, best_worst=best, table=table,
+                               history={**run.history, "corners": corners})
