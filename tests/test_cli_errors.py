@@ -440,8 +440,11 @@ def test_help_shows_every_default_from_the_settings(capsys):
     r, rs = parser.parse_args(["reproduce"]), _reproduce.ReproduceSettings()
     assert (r.samples, r.iters, r.cert_budget, r.v, r.T, r.d) == (rs.samples, rs.iters, rs.cert_budget, rs.v, rs.T, rs.d)
     n, ps, tr = parser.parse_args(["optimize", "nominals"]), pl.PlacementSettings(), pl.TrainingSamples()
-    assert (n.steps, n.learning_rate, n.batch, n.probes, n.corner_rounds, n.n_selection) == (
-        ps.steps, ps.learning_rate, ps.batch, ps.probes, ps.corner_rounds, tr.n_selection)
+    assert (n.steps, n.learning_rate, n.batch, n.probes, n.n_selection) == (
+        ps.steps, ps.learning_rate, ps.batch, ps.probes, tr.n_selection)
+    from hapjax.cli._optimize import _plan as optimize_plan
+
+    assert optimize_plan(n)["settings"].corner_rounds == ps.corner_rounds  # unset: the library's default
     g, gs, gc = parser.parse_args(["optimize", "geometry"]), go.GeometrySettings(), go.GeometryConstraints()
     assert (g.steps, g.learning_rate, g.n_dense) == (gs.steps, gs.learning_rate, gs.n_dense)
     from hapjax.cli import _optimize

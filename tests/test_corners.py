@@ -67,6 +67,28 @@ def test_corner_worst_is_the_brute_force_maximum(stylus, nominals):
     np.testing.assert_allclose(got, np.asarray(ref).max(axis=-1).T, rtol=1e-12)
 
 
+def test_an_unreachable_corner_is_left_out_and_infinite_values_never_train(stylus, nominals):
+    g, ws = stylus
+    t = _table(g, ws)
+    x, rows = co.corner_poses(g, t)
+    full = co.corner_worst(g, nominals, t, (x, rows))
+    jinv = jnp.linalg.inv(g.jacobian(nominals))
+    sig = np.asarray(obj.error_sigma(g, jinv[:, None], g.jacobian(x)[None])).T  # (P, M)
+    bad = int(rows[0, np.argmax(sig[rows[0], 0])])  # cell 0's worst corner for nominal 0, made unreachable
+    cut = co.corner_worst(g, nominals, t, (x.at[bad].set(jnp.nan), rows))
+    for c in range(rows.shape[0]):
+        keep = [r for r in rows[c] if r != bad]
+        np.testing.assert_allclose(cut[c], sig[keep].max(axis=0), rtol=1e-12)
+    touched = np.any(rows == bad, axis=1)
+    assert np.all(np.isfinite(cut)) and np.any(cut[touched] < full[touched])
+    np.testing.assert_array_equal(cut[~touched], full[~touched])
+    # The polish trains on the largest finite values only; with none, nothing.
+    v = np.array([0.3, np.inf, 0.9, np.nan, 0.5])
+    np.testing.assert_array_equal(co.top_finite(v, 2), [2, 4])
+    np.testing.assert_array_equal(co.top_finite(v, 5), [2, 4, 0, 2, 2])
+    assert co.top_finite(np.array([np.inf, np.nan]), 1) is None
+
+
 def test_corner_aware_assignment_minimises_the_combined_worst(stylus, nominals):
     g, ws = stylus
     x = pl.sample_box(jax.random.key(3), ws, 2048, g)
@@ -92,7 +114,7 @@ def test_polish_never_returns_worse_than_its_start_and_lowers_its_target(stylus,
     start = co.reassign_with_corners(g, nominals, x, _table(g, ws))
     noms, t, best, hist = co.polish(g, ws, nominals, _table(g, ws), x, score, rounds=3, steps=15, top=256,
                                     learning_rate=0.01, smooth=obj.Smooth("lse", 0.003))
-    assert best == min(hist["selection_worst"]) <= hist["selection_worst"][0] == score(nominals, start)
+    assert best == min(hist["selection_worst"]) and hist["selection_worst"][0] == score(nominals, start)
     assert score(noms, t) == pytest.approx(best, rel=1e-12)  # scores as reported, with its table
     # What it trains on: the corner-aware worst case over the training poses and the corners.
     def target(n, tab):

@@ -121,7 +121,7 @@ def test_a_start_the_mode_cannot_hold_is_refused_unless_projected(tmp_path, caps
 
 
 SMALL_N = ["--steps", "4", "--n-base", "64", "--n-selection", "128", "--n-pool", "128", "--n-hard", "16", "--rounds",
-           "1", "--starts", "1", "--probes", "0", "--corner-rounds", "1", "--no-progress", "--no-plot"]
+           "1", "--starts", "1", "--probes", "0", "--no-progress", "--no-plot"]
 SMALL_G = ["--steps", "3", "--n-train", "64", "--n-dense", "256", "--no-progress", "--no-plot"]
 
 
@@ -130,7 +130,7 @@ SMALL_G = ["--steps", "3", "--n-train", "64", "--n-dense", "256", "--no-progress
 def test_both_targets_run_and_their_outputs_load_back(name, files, tmp_path, capsys):
     m = hj.default_geometry(name)
     code, out, err = run(["optimize", "nominals", "--geometry", files[name], "--count", "2", "--out", tmp_path / "n",
-                          *SMALL_N], capsys)
+                          *SMALL_N, "--corner-rounds", "1"], capsys)
     assert code == 0, err
     noms = hj.load_nominals(tmp_path / "n" / "nominals.json", m)
     assert noms.shape == (2, m.n)
@@ -164,12 +164,14 @@ def test_table_options_are_checked(files, tmp_path, capsys):
     assert _plan(["nominals", "--selection", "nearest"])["settings"].table_shape is None
     assert _plan(["nominals", "--corner-rounds", "0"])["settings"].corner_rounds == 0
     refused([*base, "--corner-rounds", "-1"], capsys, "--corner-rounds")
+    refused([*base, "--corner-rounds", "2", "--selection", "nearest"], capsys, "--corner-rounds", "--table-training table")
+    refused([*base, "--corner-rounds", "2", "--table-training", "best"], capsys, "--corner-rounds")
 
 
 def test_table_selection_writes_a_certified_table_that_map_reads(tmp_path, capsys):
     g = hj.default_geometry()
     code, out, err = run(["optimize", "nominals", "--count", "2", "--out", tmp_path / "n", "--table-shape", "1,1,2,2,1",
-                          "--certify-budget", "256", *SMALL_N, "--starts", "2"], capsys)
+                          "--certify-budget", "256", *SMALL_N, "--starts", "2", "--corner-rounds", "1"], capsys)
     assert code == 0, err
     path = tmp_path / "n" / "nominals.json"
     data = json.loads(path.read_text())
@@ -184,6 +186,9 @@ def test_table_selection_writes_a_certified_table_that_map_reads(tmp_path, capsy
     assert result["trace_count"] == 1 and len(result["starts"]) == 2  # two starts side by side (on two or more cores), one trace
     assert np.asarray(hj.load_nominals(path, g)).shape == (2, 6)  # the result, optimised or a baseline
     assert result["memory_bytes"]["jinv_float32"] == 2 * 36 * 4
+    assert result["settings"]["corner_rounds"] == 1 and result["settings"]["corner_top"] == 8192
+    history = json.loads((tmp_path / "n" / "history.json").read_text())
+    assert sum("corners" in h for h in history.values() if isinstance(h, dict)) == 1  # the best start, polished
     code, out, err = run(["map", "--nominals", path, "--samples", "400", "--bins", "2", "--out", tmp_path / "m",
                           "--no-plot"], capsys)
     assert code == 0, err

@@ -118,10 +118,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "--table-shape table, each cell re-assigned every round to its nominal of smallest sampled "
                         "worst sigma(E); the default, lower held-out worst sigma(E) on the default stylus at M = 8) "
                         "or best (each pose with the best of its nearest nominals, the limit of a fine table)")
-    n.add_argument("--corner-rounds", type=count, default=ps("corner_rounds"),
+    n.add_argument("--corner-rounds", type=count, default=None,
                    help="--table-training table: rounds that then lower the worst sigma(E) at the table cells' corners "
                         "too, where it peaks and samples rarely fall (each round: the cells re-assigned on samples and "
-                        "corners, %s Adam steps; 0: none)" % ps("corner_steps"))
+                        "corners, %s Adam steps; default %s; 0: none)" % (ps("corner_steps"), ps("corner_rounds")))
     n.add_argument("--n-base", type=count, default=ts("n_base"), help="uniform training samples always in the batch")
     n.add_argument("--n-selection", type=count, default=ts("n_selection"),
                    help="samples that pick the result among the runs' iterates and the baselines")
@@ -258,7 +258,11 @@ def _plan(args) -> dict:
         for name in ("n_base", "n_selection", "n_pool", "n_hard", "batch", "probes"):
             check_range(_option(name), getattr(args, name), 0 if name == "probes" else 1, MAX_SAMPLES)
         check_range("--rounds", args.rounds, 1, 1000)
-        check_range("--corner-rounds", args.corner_rounds, 0, 1000)
+        if args.corner_rounds is not None:
+            if args.selection != "table" or args.table_training != "table":
+                raise InputError("--corner-rounds polishes placements trained on the table (--selection table "
+                                 "--table-training table)")
+            check_range("--corner-rounds", args.corner_rounds, 0, 1000)
         check_range("--certify-budget", args.certify_budget, 1, 1 << 26)
         if args.selection == "table" and args.assignment is not None:
             raise InputError("--assignment sets the training of --selection nearest; --table-training sets that of "
@@ -277,7 +281,9 @@ def _plan(args) -> dict:
                                                 assignment=args.table_training if args.selection == "table"
                                                 else args.assignment or ps_default("assignment"),
                                                 table_shape=plan["table_shape"] if args.selection == "table" else None,
-                                                learning_rate=args.learning_rate, corner_rounds=args.corner_rounds)
+                                                learning_rate=args.learning_rate,
+                                                corner_rounds=ps_default("corner_rounds") if args.corner_rounds is None
+                                                else args.corner_rounds)
     else:
         for name in ("n_train", "n_dense"):
             check_range(_option(name), getattr(args, name), 1, MAX_SAMPLES)
@@ -356,9 +362,10 @@ def _run_nominals(args, folder, jax, plan) -> int:
     print(f"chosen on the selection set: {placement.chosen} (worst sigma(E) {placement.selection_worst:.4f})")
 
     tables = {}  # label -> the candidate's table, computed once
-    # Samples no table is assigned on (two mined pools): they pick each candidate's table and the result.
-    score_set = (jax.numpy.concatenate([samples.pool(key, workspace, geometry, r) for r in range(min(2, samples.rounds))])
-                 if table_rule else None)
+    # Fresh poses after the held-out set's indices, which nothing trained on, no table is
+    # assigned on and the held-out figures never see: they pick the result among the candidates.
+    score_set = (pl.sample_box(key, workspace, 2 * samples.n_pool, geometry,
+                               start=samples.held_out_start + held.shape[0]) if table_rule else None)
 
     def table_of(label, noms):
         # Assigned on the selection set and the cells' corners (docs/tables.md#corners), for every candidate.
@@ -376,7 +383,7 @@ def _run_nominals(args, folder, jax, plan) -> int:
         # Placement trains on a table fitted to training poses (or, with --table-training best, on each
         # pose's best nominal); the file holds a table of `shape` assigned on the selection set. So the
         # result is the candidate (the optimised set or a baseline) whose own table scores lowest on
-        # samples the tables were not assigned on (two mined pools).
+        # fresh samples (score_set).
         cands = {"optimised": placement.nominals, **placement.baselines}
         def table_score(label, cn):
             return float(np.max(tb.sigma_e_table(geometry, cn, table_of(label, cn), score_set)))
@@ -386,7 +393,7 @@ def _run_nominals(args, folder, jax, plan) -> int:
         table_scores = dict(zip(cands, scored))
         pick = min(table_scores, key=table_scores.get)
         chosen_nominals = cands[pick]
-        print(f"with its table, the lowest worst sigma(E) on {score_set.shape[0]} further training samples: {pick} "
+        print(f"with its table, the lowest worst sigma(E) on {score_set.shape[0]} fresh samples: {pick} "
               f"({table_scores[pick]:.4f}; optimised {table_scores['optimised']:.4f})")
         if pick != "optimised":
             print(f"  the result is {pick}: on a {'x'.join(map(str, shape))} table it beats the optimised set")
@@ -447,12 +454,13 @@ def _run_nominals(args, folder, jax, plan) -> int:
                             "baselines and 'optimised' each with its table assigned on the selection set and the "
                             "cells' corners, "
                             "'result (certified table)': the set written to nominals.json (the candidate whose table "
-                            "scored lowest on two mined pools), with its certified table"
+                            "scored lowest on fresh samples, disjoint from training and held-out), with its certified table"
                             if table_rule else "nearest nominal in the Theorem's metric (Mechanism.distance)"),
         "settings": {"steps": args.steps, "smooth": [smooth.kind, smooth.parameter], "assignment": settings.assignment,
                      "learning_rate": settings.learning_rate, "starts": args.starts,
                      "probes": args.probes, "n_selection": args.n_selection,
-                     **({"corner_rounds": settings.corner_rounds, "corner_steps": settings.corner_steps}
+                     **({"corner_rounds": settings.corner_rounds, "corner_steps": settings.corner_steps,
+                         "corner_top": settings.corner_top, "corner_learning_rate": settings.corner_learning_rate}
                         if table_rule and settings.assignment == "table" else {})},
         "training_samples": samples.total,
         "held_out_samples": int(held.shape[0]),

@@ -76,8 +76,10 @@ def _padded_rows(x: np.ndarray, size: int):
 
 def corner_worst(mechanism, nominals, table: pl.CellTable, corners=None) -> np.ndarray:
     """``(C, M)`` the worst ``σ(E(x; x0_j))`` over the ``2^k`` corner poses of each cell, for
-    every nominal ``j`` (``inf`` where a corner pose has no finite value). ``corners``: the
-    :func:`corner_poses` of ``table``, when the caller has them."""
+    every nominal ``j``. A corner pose with no finite value for any nominal (outside the
+    reachable set) is left out (``-inf``: no corner counts); one that fails for some nominals
+    only counts as ``inf`` for those. ``corners``: the :func:`corner_poses` of ``table``, when
+    the caller has them."""
     dtype = table.edges[0].dtype
     noms = jnp.asarray(nominals, dtype)
     x, rows = corner_poses(mechanism, table, dtype) if corners is None else corners
@@ -88,18 +90,25 @@ def corner_worst(mechanism, nominals, table: pl.CellTable, corners=None) -> np.n
     sig = np.empty((x.shape[0], noms.shape[0]))
     for a, n, xx in _padded_rows(x, min(size, x.shape[0])):
         sig[a:a + n] = np.asarray(_all_sigmas(m, jinv, jnp.asarray(xx)))[:n]
-    return sig[rows].max(axis=1)
+    sig[~np.isfinite(sig).any(axis=1)] = -np.inf
+    out = sig[rows[:, 0]]
+    for b in range(1, rows.shape[1]):  # (C, M) at a time, not (C, 2^k, M)
+        np.maximum(out, sig[rows[:, b]], out=out)
+    return out
+
+
+def combined_worst(sampled: np.ndarray, corner: np.ndarray) -> np.ndarray:
+    """``(C, M)`` per cell and nominal, the worst over the cell's samples and its corners:
+    ``max(sampled, corner)`` (either may be ``-inf``: nothing there)."""
+    return np.maximum(sampled, corner)
 
 
 def reassign_with_corners(geometry, nominals, x, table: pl.CellTable, corners=None) -> pl.CellTable:
     """The table whose cells each take the nominal of smallest ``max(sampled worst over the
-    poses x (s, n) in the cell, corner worst)`` (:func:`corner_worst`); a cell keeps its
-    nominal where that one attains the minimum. A cell whose corners have no finite value for
-    any nominal (a corner outside the reachable set) is ranked on its samples alone."""
-    sampled = pl.cell_worst(geometry, nominals, x, table)
-    corner = corner_worst(geometry, nominals, table, corners)
-    usable = np.isfinite(corner).any(axis=1, keepdims=True)
-    worst = np.where(usable, np.maximum(sampled, corner), sampled)
+    poses x (s, n) in the cell, corner worst)`` (:func:`combined_worst`); a cell keeps its
+    nominal where that one attains the minimum, or where it has neither samples nor a
+    reachable corner."""
+    worst = combined_worst(pl.cell_worst(geometry, nominals, x, table), corner_worst(geometry, nominals, table, corners))
     old = np.asarray(table.assignment)
     rows = np.arange(old.size)
     best = np.argmin(worst, axis=1)
@@ -107,12 +116,30 @@ def reassign_with_corners(geometry, nominals, x, table: pl.CellTable, corners=No
     return table._replace(assignment=jnp.asarray(np.where(keep, old, best), jnp.int32))
 
 
-def _values(geometry, nominals, x: np.ndarray, idx: np.ndarray, size: int = 1 << 16) -> np.ndarray:
+def _block(n: int, largest: int = 1 << 16) -> int:
+    """Rows per block for ``n`` rows: ``largest``, or for fewer the power of two above ``n``
+    (at least 1,024), so that a count that changes a little compiles no new program."""
+    return largest if n >= largest else max(1024, 1 << (n - 1).bit_length())
+
+
+def _values(geometry, nominals, x: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``(s,)`` ``σ(E(x_i; x0_{idx_i}))`` of host rows, in blocks of fixed size (``inf`` for NaN)."""
     out = np.empty(x.shape[0])
-    for a, n, xx in _padded_rows(x, min(size, x.shape[0])):
+    for a, n, xx in _padded_rows(x, _block(x.shape[0])):
         ii = np.concatenate([idx[a:a + n], np.repeat(idx[a + n - 1:a + n], xx.shape[0] - n)])
         out[a:a + n] = np.asarray(_assigned_sigmas(geometry, nominals, jnp.asarray(xx), jnp.asarray(ii)))[:n]
     return out
+
+
+def top_finite(v: np.ndarray, k: int) -> np.ndarray | None:
+    """Indices of the ``k`` largest finite values of ``v``, largest first; where fewer are
+    finite, the largest repeated in the rest (its weight in a smooth maximum grows, nothing
+    infinite enters); ``None`` where none is."""
+    w = np.where(np.isfinite(v), v, -np.inf)
+    pick = np.argsort(-w, kind="stable")[:k]
+    if not np.isfinite(w[pick[0]]):
+        return None
+    return np.where(np.isfinite(w[pick]), pick, pick[0])
 
 
 def _corner_pairs(table: pl.CellTable, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -147,13 +174,15 @@ def polish(geometry, workspace, nominals, table: pl.CellTable, x, score, *, roun
     (s, n)`` (training poses); see the module doc.
 
     Each round re-assigns the cells (:func:`reassign_with_corners` on ``x``), takes the
-    ``top`` highest ``σ(E)`` among the poses of ``x`` and the (corner, cell nominal) pairs,
-    and runs ``steps`` Adam steps on their smooth maximum (``smooth``; fixed pairs, so one
-    program for every round). ``score(nominals, table) -> float`` ranks the iterates (the
-    caller's selection-set score); the start counts.
+    ``top`` highest finite ``σ(E)`` among the poses of ``x`` and the (corner, cell nominal)
+    pairs, and runs ``steps`` Adam steps on their smooth maximum (``smooth``; a fixed number
+    of pairs, so one program for every round). ``score(nominals, table) -> float`` ranks the
+    iterates (the caller's selection-set score). The start counts, re-scored with its
+    corner-aware table (which may score above the caller's own table for it).
 
     Returns ``(nominals, table, score, history)``: the best-scoring iterate with the table it
-    was scored with, and per round the active set's hard maximum, the loss and the score.
+    was scored with, and per round the active set's hard maximum, the loss and the score. A
+    round with no finite value to train on ends the polish.
     """
     dtype = jnp.asarray(nominals).dtype
     x = np.asarray(x)
@@ -166,13 +195,16 @@ def polish(geometry, workspace, nominals, table: pl.CellTable, x, score, *, roun
     table = reassign_with_corners(geometry, noms, x, table, corners)
     best = (score(noms, table), noms, table)
     hist = {"active_max": [], "loss": [], "selection_worst": [best[0]]}
+    cells = np.asarray(pl._cells_of(geometry, table.edges, jnp.asarray(x)))
+    k = min(top, x.shape[0])
     for _ in range(rounds):
         a = np.asarray(table.assignment)
-        cells = np.asarray(pl._cells_of(geometry, table.edges, jnp.asarray(x)))
         crow, cnom = _corner_pairs(table, corners[1])
         xs, ids = np.concatenate([x, xc[crow]]), np.concatenate([a[cells], cnom])
         v = _values(geometry, noms, xs, ids)
-        pick = np.argsort(-v, kind="stable")[:min(top, v.size)]
+        pick = top_finite(v, k)
+        if pick is None:
+            break
         xa, ia = jnp.asarray(xs[pick]), jnp.asarray(ids[pick], jnp.int32)
         for _ in range(steps):
             u, opt_state, loss = step(geometry, u, opt_state, xa, ia)

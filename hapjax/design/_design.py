@@ -254,7 +254,10 @@ def place_nominals(
     selection set (:func:`hapjax.design._placement.selection_score`), start the optimiser from the ``starts``
     baselines with the lowest upper tail there (mean of the top 1 % of ``σ(E)``), and return
     the lowest-scoring of every run's best iterate *and every baseline*, so the result is
-    never worse than the best baseline on the selection set (a tie keeps the baseline).
+    never worse than the best baseline on the selection set (a tie keeps the baseline). For
+    the table rule with ``settings.corner_rounds``, the best run is first polished for the
+    cells' corners (:func:`hapjax.design._placement.polish_run`) and the baselines' tables
+    are fitted on samples and corners alike (docs/tables.md#corners).
 
     ``progress`` (optional): a callable ``total -> tqdm-like bar``.
     """

@@ -49,6 +49,7 @@ import numpy as np
 import optax
 
 from .. import _soa
+from .._checks import count, positive
 from .._errors import InputError
 from ..design import _objectives as obj
 from ..mechanisms._base import Mechanism
@@ -319,10 +320,14 @@ class PlacementSettings:
         probes: worst selection poses refined by local ascent when scoring an iterate; 0 scores
             the plain sampled worst case (which ranks placements worse on the held-out set:
             σ(E) has narrow peaks that the selection set's samples miss).
-        corner_rounds: for ``"table"``, rounds of :func:`hapjax.design._corners.polish` after
-            the main steps (the cells' corners join the training poses and the assignment;
-            0: none), on the best start only in :func:`hapjax.place_nominals`; corner_steps: Adam steps per round; corner_top: the highest pairs
-            (pose or corner, nominal) trained on per round; corner_learning_rate: its Adam rate.
+        corner_rounds: for ``"table"``, rounds of the corner polish after the main steps
+            (:func:`hapjax.design._corners.polish`: the cells' corners join the training poses
+            and the assignment; 0: none); :func:`hapjax.place_nominals` polishes its best start
+            only.
+        corner_steps: Adam steps per corner round.
+        corner_top: (pose or corner, nominal) pairs of highest ``σ(E)`` trained on per round.
+        corner_learning_rate: the polish's Adam rate, in normalised coordinates (as
+            ``learning_rate``).
     """
 
     objective: str = "sigma"
@@ -369,11 +374,8 @@ class PlacementSettings:
         if self.reassign_every < 1:
             raise InputError(f"reassign_every must be >= 1 round, got {self.reassign_every}")
         for name in ("corner_rounds", "corner_steps", "corner_top"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (0 if name == "corner_rounds" else 1):
-                raise InputError(f"{name} must be an integer >= {0 if name == 'corner_rounds' else 1}, got {v!r}")
-        if not self.corner_learning_rate > 0:
-            raise InputError(f"corner_learning_rate must be positive, got {self.corner_learning_rate!r}")
+            object.__setattr__(self, name, count(name, getattr(self, name), minimum=int(name != "corner_rounds")))
+        object.__setattr__(self, "corner_learning_rate", positive("corner_learning_rate", self.corner_learning_rate))
         if self.table_shape is not None:
             shape = tuple(int(c) for c in self.table_shape)
             if not shape or min(shape) < 1:
@@ -761,8 +763,9 @@ class PlacementRun:
     selection set, checked at the end of every round), that worst case, and the history
     (per step: smooth loss, hard batch worst case, temperature, τ; per round: selection worst).
     For the table rule, ``table`` is the :class:`CellTable` the best nominals were scored with
-    (assigned on training poses only), and ``training`` the poses it was assigned on (base
-    set, hard-pose buffer and pools; what :func:`polish_run` trains on); ``None`` otherwise."""
+    (assigned on training poses only), and ``training`` the run's final training poses (base
+    set, last hard-pose buffer and every pool; what :func:`polish_run` trains on); ``None``
+    otherwise."""
 
     nominals: jax.Array
     best_worst: float
@@ -929,7 +932,11 @@ def polish_run(key, geometry, workspace, samples: TrainingSamples, run: Placemen
     without corner rounds. The history gains ``"corners"``."""
     if run.table is None or settings.rule != "table" or not settings.corner_rounds:
         return run
+    if run.training is None:
+        raise InputError("polish_run needs the run's training poses (PlacementRun.training), got None")
     from . import _corners
+
+    workspace = check_workspace(workspace, geometry)
 
     selection = samples.selection_set(key, workspace, geometry).astype(run.nominals.dtype)
     hard, ascend = hard_values_fn(geometry, "table"), ascent_fn(geometry, workspace, rule="table")
