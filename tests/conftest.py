@@ -158,3 +158,14 @@ def geometry():
     import hapjax as hj
 
     return hj.default_geometry()
+
+
+@pytest.fixture(scope="session")
+def stylus():
+    """The default stylus in float64 and its default workspace."""
+    import jax.numpy as jnp
+
+    import hapjax as hj
+
+    g = hj.default_geometry().astype(jnp.float64)
+    return g, g.default_workspace()

@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import hapjax as hj
 from hapjax.design import _corners as co
 from hapjax.design import _objectives as obj
 from hapjax.design import _placement as pl
@@ -19,12 +18,6 @@ from hapjax.design import _table as tb
 
 SHAPE = (2, 1, 1, 3, 2)
 SMALL = pl.TrainingSamples(n_base=256, n_selection=512, n_pool=512, n_hard=64, rounds=2)
-
-
-@pytest.fixture(scope="module")
-def stylus():
-    g = hj.default_geometry().astype(jnp.float64)
-    return g, g.default_workspace()
 
 
 @pytest.fixture(scope="module")

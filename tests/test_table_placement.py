@@ -11,19 +11,12 @@ import numpy as np
 import optax
 import pytest
 
-import hapjax as hj
 from hapjax.design import _design as de
 from hapjax.design import _placement as pl
 from hapjax.design import _table as tb
 
 SHAPE = (2, 1, 2, 3, 2)
 SMALL = pl.TrainingSamples(n_base=256, n_selection=512, n_pool=512, n_hard=64, rounds=3)
-
-
-@pytest.fixture(scope="module")
-def stylus():
-    g = hj.default_geometry().astype(jnp.float64)
-    return g, g.default_workspace()
 
 
 @pytest.fixture(scope="module")
