@@ -282,8 +282,10 @@ def test_evaluate_nominals_is_finite_and_consistent(geometry):
                       (dict(chunk=0), "chunk")):
         with pytest.raises(ValueError, match=match):
             de.evaluate_nominals(geometry, geometry.nominal[None], x, jax.random.key(4), **kw)
-    for noms, poses in ((geometry.nominal[None], x[:0]), (geometry.nominal[None][:0], x), (geometry.nominal[None], x + 0j)):
-        with pytest.raises(ValueError):
+    complex_x = np.asarray(x) + 0j  # NumPy: JAX's strict promotion (the tests') refuses float + complex
+    for noms, poses, match in ((geometry.nominal[None], x[:0], "poses"), (geometry.nominal[None][:0], x, "nominal"),
+                               (geometry.nominal[None], complex_x, "complex")):
+        with pytest.raises(ValueError, match=match):
             de.evaluate_nominals(geometry, noms, poses, jax.random.key(4))
 
 
