@@ -33,6 +33,7 @@ import optax
 
 from ..design import _objectives as obj
 from ..design import _placement as pl
+from ..design import _table as tb
 
 
 def corner_poses(mechanism, table: pl.CellTable, dtype=jnp.float64) -> tuple[jax.Array, np.ndarray]:
@@ -53,14 +54,6 @@ def corner_poses(mechanism, table: pl.CellTable, dtype=jnp.float64) -> tuple[jax
 def _all_sigmas(mechanism, jinv, x):
     """``(b, M)`` ``σ(E(x_i; x0_j))`` for every pose and nominal (a NaN counts as ``inf``)."""
     s = obj.error_sigma(mechanism, jinv[None], mechanism.jacobian(x)[:, None])
-    return jnp.where(jnp.isnan(s), jnp.inf, s)
-
-
-@jax.jit
-def _assigned_sigmas(mechanism, nominals, x, idx):
-    """``(b,)`` ``σ(E(x_i; x0_{idx_i}))`` (a NaN counts as ``inf``); differentiable in the nominals."""
-    jinv = jnp.linalg.inv(mechanism.jacobian(nominals))
-    s = obj.error_sigma(mechanism, jinv[idx], mechanism.jacobian(x))
     return jnp.where(jnp.isnan(s), jnp.inf, s)
 
 
@@ -97,23 +90,13 @@ def corner_worst(mechanism, nominals, table: pl.CellTable, corners=None) -> np.n
     return out
 
 
-def combined_worst(sampled: np.ndarray, corner: np.ndarray) -> np.ndarray:
-    """``(C, M)`` per cell and nominal, the worst over the cell's samples and its corners:
-    ``max(sampled, corner)`` (either may be ``-inf``: nothing there)."""
-    return np.maximum(sampled, corner)
-
-
 def reassign_with_corners(geometry, nominals, x, table: pl.CellTable, corners=None) -> pl.CellTable:
     """The table whose cells each take the nominal of smallest ``max(sampled worst over the
-    poses x (s, n) in the cell, corner worst)`` (:func:`combined_worst`); a cell keeps its
-    nominal where that one attains the minimum, or where it has neither samples nor a
-    reachable corner."""
-    worst = combined_worst(pl.cell_worst(geometry, nominals, x, table), corner_worst(geometry, nominals, table, corners))
-    old = np.asarray(table.assignment)
-    rows = np.arange(old.size)
-    best = np.argmin(worst, axis=1)
-    keep = (worst[rows, old] <= worst[rows, best]) | np.all(worst == -np.inf, axis=1)
-    return table._replace(assignment=jnp.asarray(np.where(keep, old, best), jnp.int32))
+    poses x (s, n) in the cell, corner worst)`` (:func:`corner_worst`; ``-inf`` where either
+    has nothing); a cell keeps its nominal where that one attains the minimum, or where it has
+    neither samples nor a reachable corner (:func:`hapjax.design._placement.assign_by_worst`)."""
+    sampled = pl.cell_worst(geometry, nominals, x, table)
+    return pl.assign_by_worst(table, np.maximum(sampled, corner_worst(geometry, nominals, table, corners)))
 
 
 def _block(n: int, largest: int = 1 << 16) -> int:
@@ -123,11 +106,11 @@ def _block(n: int, largest: int = 1 << 16) -> int:
 
 
 def _values(geometry, nominals, x: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """``(s,)`` ``σ(E(x_i; x0_{idx_i}))`` of host rows, in blocks of fixed size (``inf`` for NaN)."""
+    """``(s,)`` ``σ(E(x_i; x0_{idx_i}))`` of host rows, in blocks of fixed size."""
     out = np.empty(x.shape[0])
     for a, n, xx in _padded_rows(x, _block(x.shape[0])):
         ii = np.concatenate([idx[a:a + n], np.repeat(idx[a + n - 1:a + n], xx.shape[0] - n)])
-        out[a:a + n] = np.asarray(_assigned_sigmas(geometry, nominals, jnp.asarray(xx), jnp.asarray(ii)))[:n]
+        out[a:a + n] = np.asarray(tb._assigned_sigma_chunk(geometry, nominals, jnp.asarray(xx), jnp.asarray(ii)))[:n]
     return out
 
 
@@ -157,7 +140,7 @@ def _polish_step(workspace, smooth: obj.Smooth, learning_rate: float):
     @jax.jit
     def step(geometry, u, opt_state, x, idx):
         def loss(u):
-            s = _assigned_sigmas(geometry, pl.nominals_from_params(u, workspace, geometry), x, idx)
+            s = tb._assigned_sigma_chunk(geometry, pl.nominals_from_params(u, workspace, geometry), x, idx)
             return obj.smooth_max(s, smooth)
 
         value, grad = jax.value_and_grad(loss)(u)

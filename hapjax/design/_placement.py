@@ -597,7 +597,13 @@ def reassign_table(geometry, nominals, x, table: CellTable) -> CellTable:
     poses ``x`` in the cell, ``a(C) = argmin_j max_{x in C} σ(E(x; x0_j))``. A cell keeps its
     nominal where that one attains the minimum, or where no pose of ``x`` lies in it, so the
     sampled worst case of every cell over ``x`` never rises (host-side, not differentiated)."""
-    worst = cell_worst(geometry, nominals, x, table)
+    return assign_by_worst(table, cell_worst(geometry, nominals, x, table))
+
+
+def assign_by_worst(table: CellTable, worst: np.ndarray) -> CellTable:
+    """``table`` with each cell on the nominal of smallest ``worst (C, M)``; a cell keeps its
+    nominal where that one attains the minimum or where ``worst`` is ``-inf`` throughout
+    (nothing seen there), so no cell's value rises."""
     old = np.asarray(table.assignment)
     rows = np.arange(old.size)
     best = np.argmin(worst, axis=1)

@@ -482,7 +482,7 @@ def sampled_table(mechanism, nominals, x, table_shape, workspace=None, *, corner
     """A table whose cells take the nominal with the smallest *sampled* worst ``σ(E)`` over
     the poses ``x (s, n)`` in the cell (no dilation, no certificate: a cheap stand-in used to
     rank candidates). With ``corners``, the worst over the cell's samples and its ``2^k``
-    corners (:func:`hapjax.design._corners.combined_worst`; where a cell's peaks lie). A cell
+    corners (:func:`hapjax.design._corners.corner_worst`; where a cell's peaks lie). A cell
     with nothing to rank it on (no samples, and no reachable corner or no ``corners``) takes
     the nominal nearest its centre."""
     workspace = pl.check_workspace(workspace, mechanism)
@@ -495,7 +495,7 @@ def sampled_table(mechanism, nominals, x, table_shape, workspace=None, *, corner
         from . import _corners
 
         ct = pl.CellTable(tuple(jnp.asarray(e, x.dtype) for e in table.edges), jnp.zeros(table.cells, jnp.int32))
-        worst = _corners.combined_worst(worst, _corners.corner_worst(mechanism, noms, ct))
+        worst = np.maximum(worst, _corners.corner_worst(mechanism, noms, ct))
     lo, hi = table.boxes()
     fallback = _candidates(mechanism, np.asarray(nominals, np.float64), 0.5 * (lo + hi), 1)[:, 0]
     seen = np.isfinite(worst).any(axis=1) | (worst > -np.inf).any(axis=1)
