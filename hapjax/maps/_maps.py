@@ -484,10 +484,10 @@ def map_sample_metrics(spec: MapSpec, geometry: Mechanism, nominals=None, *, sta
     """Per-sample metrics (NumPy) of poses ``start .. start + n_poses - 1``, as the map
     computes them (see :func:`block_samples`), with their ``cell`` and histogram ``bin``."""
     from .._checks import count
+    from ..mechanisms._workspace import _check_start
 
-    start, n_poses = count("start", start), count("n_poses", n_poses)
-    if start + n_poses > 2**32:  # pose indices are uint32: beyond, they would wrap onto others
-        raise InputError(f"start + n_poses must be at most 2**32, got {start} + {n_poses}")
+    n_poses = count("n_poses", n_poses)
+    _check_start(start, n_poses)  # pose indices are uint32: beyond 2^32 they would wrap onto others
     prob = make_problem(spec, geometry, nominals)
 
     @jax.jit

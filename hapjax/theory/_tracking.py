@@ -297,9 +297,7 @@ def simulate_tracking(geometry, trajectories, key, *, policy: str = "fixed", ite
     check_mechanism(geometry, validate=False)
     iters = count("iters", iters, minimum=1)
     if policy == "refresh":
-        if isinstance(refresh, bool) or not isinstance(refresh, (int, np.integer)) or refresh < 1:
-            raise InputError(f"policy 'refresh' needs refresh = K >= 1 intervals, got {refresh!r}")
-        refresh = int(refresh)
+        refresh = count("refresh (K intervals, policy 'refresh')", refresh, minimum=1)
     noise, quantisation = (non_negative(k, v, unit=" (mm; 0 for none)") for k, v in (("noise", noise), ("quantisation", quantisation)))
     dim = int(np.shape(geometry.nominal)[-1])
     traj = as_poses("trajectories", trajectories, width=dim)  # integer poses promoted to floats
