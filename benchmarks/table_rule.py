@@ -95,9 +95,9 @@ def main() -> None:
             worst_by_kind[label] = {kind: float(np.max(tb.sigma_e_table(g, cands[label], tables[label, kind], held)))
                                     for kind in kinds}
             worst[label] = worst_by_kind[label][own] if label == "optimised" else min(worst_by_kind[label].values())
-        tables = {label: tables[label, own] if label == "optimised" else
-                  min(((tables[label, k], worst_by_kind.get(label, {}).get(k, on_selection[label])) for k in kinds),
-                      key=lambda tv: tv[1])[0] for label in cands}
+        # The table each evaluated set is scored (and certified) with.
+        chosen = {label: tables[label, own if label == "optimised" else min(kinds, key=by_kind.get)]
+                  for label, by_kind in worst_by_kind.items()}
         same_m = {k: v for k, v in worst.items() if k not in ("optimised", "centre (M=1)")}
         best = min(same_m, key=same_m.get)
         point = {}
@@ -108,7 +108,7 @@ def main() -> None:
         certs = {}
         for label in ("optimised", best):
             noms = np.asarray(cands[label])
-            c = tb.certify_table(g, noms, ws, shape, budget=args.certify_budget, prefer=tables[label].assignment)
+            c = tb.certify_table(g, noms, ws, shape, budget=args.certify_budget, prefer=chosen[label].assignment)
             certs[label] = {k: v for k, v in c.summary().items() if k != "cells"}
             certs[label]["held_out_worst_sigma_e"] = float(np.max(tb.sigma_e_table(g, noms, c.table, held)))
         gain = 100.0 * (same_m[best] - worst["optimised"]) / same_m[best]
