@@ -436,6 +436,39 @@ def test_native_contraction_bits_do_not_depend_on_the_batch_or_the_table():
     assert int(np.asarray(poisoned.counted)[5]) == 0
 
 
+def _contraction_loss(mode, e0):
+    """A scalar of the measured contraction (``ρ̂``, its geometric mean and ``|e_N|``) on
+    the ``mode`` loop, as a function of the geometry, the nominal and the true poses."""
+    def f(m, nominal, x):
+        with kernel(mode):
+            c = hj.measure_contraction(m, x, e0, nominal=nominal, iters=4)
+        return jnp.sum(c.rho_max) + jnp.sum(c.rho_geo) + jnp.sum(c.e_final)
+    return f
+
+
+def test_contraction_derivatives_through_the_native_loop():
+    """``jax.grad`` of the measured contraction on the native loop equals the JAX loop's in
+    the geometry, the nominal and the poses, and matches a central difference in the
+    nominal (the derivative the design loops take)."""
+    m, xt, xi = _contraction_problem("stylus", 48, seed=2)
+    x, e0 = xt.T, (xi - xt).T
+    nominal = m.nominal + 2.0
+    with kernel("native"):
+        assert _native.contract_target(m, jnp.float64) is not None
+    ga = jax.jit(jax.grad(_contraction_loss("native", e0), argnums=(0, 1, 2)))(m, nominal, x)
+    gb = jax.jit(jax.grad(_contraction_loss("jax", e0), argnums=(0, 1, 2)))(m, nominal, x)
+    leaves = list(zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb)))
+    assert any(np.any(np.asarray(b) != 0) for _, b in leaves)
+    for a, b in leaves:
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+    f = jax.jit(_contraction_loss("native", e0))
+    h = 1e-4
+    for j in range(m.n):
+        step = jnp.zeros(m.n).at[j].set(h)
+        fd = (float(f(m, nominal + step, x)) - float(f(m, nominal - step, x))) / (2 * h)
+        assert abs(float(ga[1][j]) - fd) <= 1e-5 * (1 + abs(fd)), (j, float(ga[1][j]), fd)
+
+
 def test_held_out_figures_are_those_of_the_jax_loop(monkeypatch):
     """evaluate_nominals on the native loop gives the JAX loop's figures (to round-off)."""
     from hapjax.design import _design

@@ -140,11 +140,30 @@ def contract_native(name: str, geometry, xt, xi, table, idx, alpha, iters: int, 
     equal to round-off but not bit for bit (the two loops contract multiply-adds
     differently, and the delta's native ``atan2`` is glibc's). ``table (T, m, m)`` and ``idx (n,)`` give each sample's
     inverse nominal Jacobian ``table[idx]``; ``parallel``: the library's threads (off
-    where the caller runs one call per core)."""
+    where the caller runs one call per core). Differentiable: derivatives (``jax.jvp``,
+    ``jax.grad``) are those of :func:`contract` on the same inputs."""
+    return _contract_native(name, int(iters), bool(parallel), geometry, xt, xi, table, idx, alpha, tol, weights)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _contract_native(name, iters, parallel, geometry, xt, xi, table, idx, alpha, tol, weights):
     lm = jnp.stack(geometry.lengths_soa(xt))
     e0, e_n, rmax, prod, rescales, count, first, res = _native.contract(
         name, geometry, lm, xt, xi, table, idx, alpha, tol, weights, roundoff_floor(xt), iters, parallel=parallel)
     return _assemble(rmax, prod, rescales, count, first, e0, e_n), res
+
+
+@_contract_native.defjvp
+def _contract_native_jvp(name, iters, parallel, primals, tangents):
+    """Values from the native loop, tangents from the JAX loop's (the same estimator), so
+    that derivatives through the native path equal those of the JAX path."""
+
+    def jax_path(geometry, xt, xi, table, idx, alpha, tol, weights):
+        jinv = table[0] if table.shape[0] == 1 else jnp.moveaxis(table[idx], 0, -1)
+        return contract(geometry.lengths_soa, xt, xi, jinv, alpha, iters, tol, weights)
+
+    _, tangents_out = jax.jvp(jax_path, primals, tangents)
+    return _contract_native(name, iters, parallel, *primals), tangents_out
 
 
 def contraction_soa(
@@ -193,7 +212,8 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     returns metrics of shape ``(...)``. Errors are measured in the mechanism's error norm
     (``Mechanism.error_weights``; Euclidean in the chart by default). Follows the dtype of
     ``x_true``. Runs the native loop (:func:`contract_native`) where the native estimator
-    runs (``hapjax.kernel_info``), whose last bits may differ from the JAX loop's.
+    runs (``hapjax.kernel_info``), whose last bits may differ from the JAX loop's; its
+    derivatives (``jax.grad``, ``jax.jvp``) are the JAX loop's on either path.
     """
     from .._checks import as_poses, count
     from ..mechanisms._base import check_mechanism
