@@ -65,8 +65,23 @@ def _fsync_dir(folder: str) -> None:
         os.close(fd)
 
 
+def _write_problem(path: str, err: OSError) -> FileProblem:
+    """The :class:`FileProblem` for an ``OSError`` met writing ``path`` (not its temporary file)."""
+    folder = os.path.dirname(path) or "."
+    if isinstance(err, IsADirectoryError) or os.path.isdir(path):
+        return FileProblem(f"cannot write {path}: it is a folder; name a file")
+    if not os.path.isdir(folder):
+        if os.path.exists(folder):
+            return FileProblem(f"cannot write {path}: {folder} is not a folder")
+        return FileProblem(f"cannot write {path}: folder {folder} does not exist; create it first")
+    return FileProblem(f"cannot write {path}: {_why(err)} in folder {folder}")
+
+
 def _temp_in(folder: str, name: str, suffix: str = "") -> tuple[int, str]:
-    return tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{name}.", suffix=suffix or ".tmp", dir=folder or ".")
+    try:
+        return tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{name}.", suffix=suffix or ".tmp", dir=folder or ".")
+    except OSError as err:
+        raise _write_problem(os.path.join(folder, name), err) from None
 
 
 def _umask_mode() -> int:
@@ -75,10 +90,18 @@ def _umask_mode() -> int:
     return 0o666 & ~mask
 
 
+def _replace(tmp: str, path: str) -> None:
+    try:
+        os.replace(tmp, path)
+    except OSError as err:
+        raise _write_problem(path, err) from None
+
+
 def atomic_write(path: str | os.PathLike, write: Callable, *, text: bool = False) -> None:
     """Call ``write(file)`` on a new temporary file next to ``path`` (binary unless ``text``),
     fsync it, and move it over ``path``; on any error the temporary file is removed and
-    ``path`` is left as it was."""
+    ``path`` is left as it was. A folder that is missing or not writable, or a ``path``
+    that is a folder: :class:`FileProblem` naming ``path``."""
     path = os.fspath(path)
     folder, name = os.path.split(path)
     fd, tmp = _temp_in(folder, name)
@@ -88,7 +111,7 @@ def atomic_write(path: str | os.PathLike, write: Callable, *, text: bool = False
             write(f)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        _replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
@@ -123,7 +146,7 @@ def staged(path: str | os.PathLike, suffix: str = ""):
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
+        _replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)

@@ -39,6 +39,26 @@ def test_json_round_trip(geometry, tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+def test_saving_where_no_file_can_go_names_the_path(geometry, tmp_path):
+    """A missing folder, a parent that is a file and a target that is a folder each give a
+    ``ValueError`` that names the path the user gave (not a temporary file), and leave
+    nothing behind."""
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "afile").write_text("x")
+    cases = {
+        tmp_path / "missing" / "g.json": "folder .*missing does not exist",
+        tmp_path / "afile" / "g.json": "afile is not a folder",
+        tmp_path / "sub": "it is a folder",
+    }
+    for path, why in cases.items():
+        with pytest.raises(ValueError, match=why) as info:
+            hj.save_geometry(geometry, path)
+        assert str(info.value).startswith(f"cannot write {path}:")
+        assert ".hapjax-tmp-" not in str(info.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "sub"]
+    assert list((tmp_path / "sub").iterdir()) == []
+
+
 def test_hexagonal_constructor_matches_default(geometry):
     g = hj.hexagonal_geometry(400.0, (120, 240, 300, 0, 60), 0.0, 145.0)
     np.testing.assert_allclose(g.base_points, geometry.base_points)
