@@ -39,9 +39,11 @@ def _outputs():
 
 @functools.lru_cache(maxsize=1)
 def _default_workspace():
-    from ..mechanisms._io import default_geometry
+    # For the help texts: the default stylus unvalidated (validation compiles programs, about
+    # 0.7 s at every start); runs validate the geometry they use.
+    from ..mechanisms._stylus import hexagonal_geometry
 
-    return default_geometry().default_workspace()
+    return hexagonal_geometry(validate=False).default_workspace()
 
 
 def _add_workspace_arguments(p: argparse.ArgumentParser, spec) -> None:
