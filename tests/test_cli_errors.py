@@ -358,6 +358,8 @@ def test_negative_values_as_written(tmp_path, capsys):
     (["track", "--cert-budget", "1e12"], ["--cert-budget"]),
     (["reproduce", "--samples", "1e12"], ["--samples"]),
     (["reproduce", "--radii", "1,x"], ["comma-separated"]),
+    (["reproduce", "--radii", "10,1000"], ["min nominal rod length", "1000"]),
+    (["reproduce", "--radii", "10,103"], ["L/sqrt(2)", "103"]),
     (["map", "--block-size", "1e12"], ["--block-size"]),
     (["map", "--bins", "1e308"], ["bins"]),
     (["map", "--samples", "1e308"], ["4e9 samples"]),

@@ -47,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _plan(args):
+    from ..mechanisms._io import default_geometry
     from ..theory import _reproduce
 
     geometry = load_geometry(args.geometry)
@@ -69,6 +70,7 @@ def _plan(args):
     )
     if not 0 < settings.initial_error < 1e6:
         raise InputError(f"the initial error d = {settings.initial_error:g} mm (--d, or 2 --v --T) must be in (0, 1e6)")
+    _reproduce.check_radii(geometry if args.geometry else default_geometry(), settings)
     return geometry, settings
 
 

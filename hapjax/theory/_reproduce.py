@@ -112,6 +112,13 @@ class ReproduceSettings:
         return float(_bounds.initial_error(self.v, self.T)) if self.d is None else float(self.d)
 
 
+def check_radii(geometry, settings: ReproduceSettings) -> None:
+    """``ValueError`` unless every radius of ``settings`` is within the assumptions of the
+    bounds :func:`reproduce` evaluates for ``geometry`` (for the stylus ``r < min_i l_i0``
+    and ``r < L/sqrt(2)``), so that a bad radius is refused before anything is computed."""
+    _numerical_bounds._check_r(geometry, max(settings.radii), None)
+
+
 def is_default_geometry(geometry) -> bool:
     """Whether ``geometry`` equals its mechanism's default (:func:`hapjax.default_geometry`
     of its name, to 1e-9 in every leaf)."""
@@ -215,6 +222,7 @@ def reproduce(geometry=None, settings: ReproduceSettings = ReproduceSettings(),
     lemmas = _bounds.has_lemma_constants(geometry)
     name = _bounds.mechanism_name(geometry)
     s = settings
+    check_radii(geometry, s)
     d = s.initial_error
     key = jax.random.key(s.seed)
     timing = {}
