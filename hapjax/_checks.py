@@ -42,6 +42,15 @@ def real_scalar(name: str, value) -> float:
     return v
 
 
+def condition_limit(name: str, value, *, finite: bool = True) -> float:
+    """``value`` as a Python ``float`` usable as a bound on a condition number (``>= 1``;
+    ``inf`` too unless ``finite``), or an ``InputError`` naming ``name``."""
+    v = _as_float(value)
+    if v is None or math.isnan(v) or v < 1 or (finite and math.isinf(v)):
+        raise InputError(f"{name} must be a {'finite ' if finite else ''}condition number >= 1, got {value!r}")
+    return v
+
+
 def positive(name: str, value, *, below: float | None = None, unit: str = "") -> float:
     """``value`` as a finite positive Python ``float`` (a real scalar: not ``bool``, not
     complex), less than ``below`` where given, or an ``InputError`` naming ``name``."""

@@ -279,3 +279,19 @@ def test_more_arguments_that_were_not_checked(geometry):
 def test_hexagonal_constructor_refuses_bad_numbers(kwargs):
     with pytest.raises(ValueError, match="nominal_centre|base_angles_deg|ring_radius|nominal_azimuth_deg"):
         hj.hexagonal_geometry(**kwargs)  # each was a TypeError from inside NumPy or JAX
+
+
+@pytest.mark.parametrize("bad", ["10", True, float("nan"), 0.5, 2 + 0j, np.array([3.0])])
+def test_condition_limits_are_checked_alike(geometry, bad):
+    """Every bound on a condition number refuses text, booleans, NaN, values below 1,
+    complex numbers and arrays with a ``ValueError`` naming it, and takes NumPy scalars."""
+    for make in (lambda v: hj.validate_geometry(geometry, max_condition=v),
+                 lambda v: hj.GeometryConstraints(max_condition=v),
+                 lambda v: hj.DesignConstraints(max_condition=v)):
+        with pytest.raises(ValueError, match="max_condition must be a .*condition number >= 1"):
+            make(bad)
+        make(np.float64(50.0))
+    assert hj.GeometryConstraints(max_condition=np.array(50.0)).max_condition == 50.0
+    with pytest.raises(ValueError, match="finite"):
+        hj.DesignConstraints(max_condition=float("inf"))
+    hj.validate_geometry(geometry, max_condition=float("inf"))  # no limit

@@ -58,6 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._checks import condition_limit
 from .._errors import InputError
 from ..design import _objectives as obj
 from ..design import _placement as pl
@@ -113,8 +114,8 @@ class GeometryConstraints:
     max_condition: float | None = None
 
     def __post_init__(self):
-        if self.max_condition is not None and not (math.isfinite(self.max_condition) and self.max_condition >= 1):
-            raise InputError(f"max_condition must be a condition number >= 1, got {self.max_condition!r}")
+        if self.max_condition is not None:
+            object.__setattr__(self, "max_condition", condition_limit("max_condition", self.max_condition))
         if self.mode not in MODES:
             raise InputError(f"mode must be one of {MODES}, got {self.mode!r}")
         lo, hi = self.rod_range
@@ -276,8 +277,8 @@ class DesignConstraints:
                 raise InputError(f"bound {entry!r} must name a field and have finite lo < hi")
             bounds.append((name, lo, hi))
         object.__setattr__(self, "bounds", tuple(bounds))
-        if self.max_condition is not None and not (math.isfinite(self.max_condition) and self.max_condition > 1):
-            raise InputError(f"max_condition must be a finite number above 1, got {self.max_condition!r}")
+        if self.max_condition is not None:
+            object.__setattr__(self, "max_condition", condition_limit("max_condition", self.max_condition))
         if self.min_separation is not None and not (math.isfinite(self.min_separation) and self.min_separation >= 0):
             raise InputError(f"min_separation must be a non-negative number of mm, got {self.min_separation!r}")
         if self.actuator_range is not None:

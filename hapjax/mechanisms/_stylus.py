@@ -646,9 +646,9 @@ def validate_geometry(geometry: Geometry, *, max_condition: float = MAX_NOMINAL_
     """
     if not isinstance(geometry, Geometry):
         raise InputError(f"expected a hapjax stylus Geometry, got {type(geometry).__name__}")
-    if not (isinstance(max_condition, (int, float, np.integer, np.floating)) and not isinstance(max_condition, bool)
-            and max_condition >= 1):
-        raise InputError(f"max_condition must be a number >= 1 (a condition number), got {max_condition!r}")
+    from .._checks import condition_limit
+
+    max_condition = condition_limit("max_condition", max_condition, finite=False)
     if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(geometry)):
         return geometry  # traced: the values are not known here; validate before tracing.
     base = _as_float_array("base_points", geometry.base_points, (5, 3))
