@@ -487,3 +487,21 @@ def test_tasks_side_by_side_give_what_one_after_the_other_gives(geometry, monkey
     assert de.side_by_side(first, started=started, threads=2) == [True, None, "third"]
     assert de.side_by_side([lambda: 1, lambda: 2], started=threading.Event(), threads=2) == [1, 2]
     assert set(de.side_by_side(where, threads=1)) == {threading.get_ident()}
+
+
+@pytest.mark.parametrize("bad, why", [(np.nan, "finite"), (1.3, "stylus length"), (0.0, "stylus length")])
+def test_a_bad_nominal_is_refused_not_spread(geometry, bad, why):
+    """A nominal set with one non-finite or impossible pose (a NaN one made every pose's
+    figure non-finite; a singular one got a finite certified ρ) is refused by name."""
+    x0 = np.asarray(geometry.nominal)
+    noms = np.stack([x0, x0 * bad])
+    x = hj.sample_workspace(jax.random.key(0), WS, 8)
+    with pytest.raises(ValueError, match=f"nominal pose 1: .*{why}"):
+        hj.evaluate_nominals(geometry, noms, x, jax.random.key(1))
+    with pytest.raises(ValueError, match=f"nominal pose 1: .*{why}"):
+        hj.certify_table(geometry, noms)
+    if np.isnan(bad):
+        with pytest.raises(ValueError, match="nominal 1 holds NaN"):
+            hj.nearest_nominal(x, noms)
+    idx, r = hj.nearest_nominal(x, noms[:1])  # the good one alone still serves every pose
+    assert np.all(np.asarray(idx) == 0) and np.all(np.isfinite(np.asarray(r)))

@@ -126,11 +126,14 @@ def evaluate_nominals(
     from .._strict import real_array
     from ..mechanisms._base import check_mechanism
 
+    from ..maps._maps import validate_nominals
+
     check_mechanism(geometry, validate=False)
     x = as_poses("x", x, width=geometry.n)
     nominals = jnp.asarray(real_array("nominals", nominals), x.dtype)
     if nominals.ndim != 2 or nominals.shape[1] != geometry.n or nominals.shape[0] < 1:
         raise InputError(f"nominals must be (M, {geometry.n}) with M >= 1, got {tuple(nominals.shape)}")
+    validate_nominals(geometry, nominals)  # each like the mechanism's own: one bad nominal poisons its poses
     if x.ndim != 2 or x.shape[0] < 1:
         raise InputError(f"poses must be (s, {geometry.n}) with s >= 1, got {tuple(x.shape)}")
     d = positive("d", d, unit=" (mm)")

@@ -394,9 +394,9 @@ def certify_table(mechanism, nominals, workspace=None, shape=None, *, d: float =
 
     t0 = time.perf_counter()
     workspace = pl.check_workspace(workspace, mechanism)
-    noms = np.asarray(nominals, np.float64)
-    if noms.ndim != 2 or noms.shape[1] != mechanism.n or noms.shape[0] < 1:
-        raise InputError(f"nominals must be (M, {mechanism.n}) with M >= 1, got {noms.shape}")
+    from ..maps._maps import validate_nominals
+
+    noms = validate_nominals(mechanism, nominals)
     if not (isinstance(budget, int) and budget >= 1):
         raise InputError(f"budget must be a positive integer, got {budget!r}")
     if not (math.isfinite(float(d)) and float(d) >= 0):

@@ -177,6 +177,9 @@ def nearest_nominal(x, nominals) -> tuple[jax.Array, jax.Array]:
     nominals = as_poses("nominals", nominals, x.dtype)
     if nominals.ndim != 2 or nominals.shape[0] < 1:
         raise InputError(f"nominals must be (M, 6) with M >= 1, got {tuple(nominals.shape)}")
+    if is_concrete(nominals) and not bool(jnp.all(jnp.isfinite(nominals))):
+        bad = int(np.argmin(np.all(np.isfinite(np.asarray(nominals)), axis=1)))
+        raise InputError(f"nominals must be finite: nominal {bad} holds NaN or inf")
     r = theorem_distance(x[..., None, :], nominals)
     idx = jnp.argmin(r, axis=-1).astype(jnp.int32)
     return idx, jnp.take_along_axis(r, idx[..., None], axis=-1)[..., 0]
