@@ -563,3 +563,14 @@ def test_lengths_soa_is_batch_size_independent(delta):
             rows_small = f(m, big[:, start:start + 7])
             for rb, rs in zip(rows_big, rows_small):
                 np.testing.assert_array_equal(rb[start:start + 7], np.asarray(rs))
+
+
+def test_an_out_of_reach_nominal_is_refused_by_name():
+    """The Jacobian at an unreachable nominal is not finite: refused by name (the condition
+    number's SVD raised NumPy's 'SVD did not converge')."""
+    import hapjax as hj
+
+    m = hj.default_geometry("delta")
+    q = hj.inverse_kinematics(m, m.nominal[None])
+    with pytest.raises(ValueError, match="not finite: the pose is out of the mechanism's reach"):
+        hj.fk_fixed_jacobian(m, q, m.nominal[None], nominal=jnp.zeros(3))

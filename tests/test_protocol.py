@@ -135,9 +135,24 @@ def test_measured_contraction_runs_and_is_below_one_near_nominal(mech):
     # The arguments fk_fixed_jacobian checks are checked here too (a bad iters ended in an
     # XLA runtime error from the native loop; a NaN alpha in all-NaN estimates).
     for kw, match in ((dict(iters=-1), "iters"), (dict(iters=2.0), "iters"), (dict(iters=1 << 30), "at most"),
-                      (dict(alpha=float("nan")), "alpha"), (dict(alpha=0.0), "alpha"), (dict(tol=-1.0), "tol")):
+                      (dict(alpha=float("nan")), "alpha"), (dict(alpha=0.0), "alpha"), (dict(tol=-1.0), "tol"),
+                      # A shared NaN or singular nominal read as perfect contraction (ρ̂ = 0
+                      # everywhere); bad shapes ended in JAX's own errors.
+                      (dict(nominal=jnp.full(mech.n, jnp.nan)), "nominal must be finite"),
+                      (dict(nominal=jnp.zeros(mech.n)), "singular|not finite"),
+                      (dict(nominal=jnp.zeros(mech.n + 1)), "nominal must have shape"),
+                      (dict(nominal=jnp.broadcast_to(mech.nominal, (3, mech.n))), "do not broadcast")):
         with pytest.raises(ValueError, match=match):
             hj.measure_contraction(mech, x, e, **kw)
+    with pytest.raises(ValueError, match="do not broadcast"):
+        hj.measure_contraction(mech, x, e[:3])
+    # A per-sample NaN nominal spoils its own sample only.
+    noms = jnp.broadcast_to(mech.nominal, x.shape)
+    c1 = hj.measure_contraction(mech, x, e, nominal=noms, iters=4)
+    c2 = hj.measure_contraction(mech, x, e, nominal=noms.at[1].set(jnp.nan), iters=4)
+    assert bool(c2.diverged[1]) and int(c2.counted[1]) == 0 and not bool(c1.diverged[1])
+    keep = np.arange(16) != 1
+    np.testing.assert_array_equal(np.asarray(c2.rho_max)[keep], np.asarray(c1.rho_max)[keep])
 
 
 def test_map_is_bit_identical_across_chunkings(mech):

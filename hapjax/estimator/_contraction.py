@@ -215,9 +215,9 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     runs (``hapjax.kernel_info``), whose last bits may differ from the JAX loop's; its
     derivatives (``jax.grad``, ``jax.jvp``) are the JAX loop's on either path.
     """
-    from .._checks import as_poses, count
+    from .._checks import as_poses, batch_shape, count, is_concrete
     from ..mechanisms._base import check_mechanism
-    from ._solvers import _check_alpha, _default_tol
+    from ._solvers import _check_alpha, _check_nominal_jacobian, _default_tol
 
     check_mechanism(geometry)
     # The checks of hj.fk_fixed_jacobian (and the native loop's limit on iters).
@@ -228,6 +228,17 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     tol = _default_tol(tol, None)
     x_true = as_poses("x_true", x_true, width=geometry.n)
     e0 = as_poses("e0", e0, x_true.dtype, width=geometry.n)
+    named = [("x_true", x_true.shape[:-1]), ("e0", e0.shape[:-1])]
+    if nominal is not None:
+        nominal = as_poses("nominal", nominal, x_true.dtype, width=geometry.n)
+        if nominal.ndim > 1:
+            named.append(("nominal", nominal.shape[:-1]))
+        elif is_concrete(nominal) and not bool(jnp.all(jnp.isfinite(nominal))):
+            # One shared nominal: not finite, no sample could be measured (per-sample ones
+            # only spoil their own samples, which then read as diverged).
+            raise InputError(f"nominal must be finite, got {np.asarray(nominal).tolist()}")
+        _check_nominal_jacobian(geometry, nominal)
+    batch_shape(*named)
     native = _native.contract_target(geometry, x_true.dtype)
     return _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native)
 

@@ -70,8 +70,13 @@ def _check_nominal_jacobian(geometry, nominal) -> None:
     if nom.size == 0:
         return
     nom = np.unique(nom, axis=0)
+    jac = np.asarray(geometry.nominal_jacobians(nom), np.float64)
+    finite = np.all(np.isfinite(jac), axis=(-2, -1))
+    if not finite.all():  # e.g. a pose out of the mechanism's reach (SVD cannot take NaNs)
+        raise InputError(f"the Jacobian at nominal pose {nom[np.argmin(finite)].tolist()} is not finite: "
+                         "the pose is out of the mechanism's reach")
     with np.errstate(all="ignore"):
-        cond = np.linalg.cond(geometry.nominal_jacobians(nom))
+        cond = np.linalg.cond(jac)
     worst = int(np.argmax(np.where(np.isfinite(cond), cond, np.inf)))
     if not np.isfinite(cond[worst]) or cond[worst] > MAX_NOMINAL_CONDITION:
         raise InputError(
