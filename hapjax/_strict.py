@@ -101,5 +101,6 @@ def real_array(name: str, value, dtype=None) -> np.ndarray | object:
     if kind == "b":
         raise InputError(f"{name} must hold numbers, got a boolean array")
     if kind not in "iuf":
-        raise InputError(f"{name} must hold real numbers, got dtype {np.dtype(kind)}")
+        shown = repr(value.item()) if np.ndim(value) == 0 and hasattr(value, "item") else f"dtype {value.dtype}"
+        raise InputError(f"{name} must hold real numbers, got {shown}")
     return value

@@ -304,3 +304,33 @@ def test_stylus_lipschitz_data(geometry):
     assert bounds.epsilon_bound(geometry, r, 1.0) == float(bounds.epsilon(geometry, r, 1.0))
     assert float(jnp.max(bounds.sigma_e(geometry, x))) <= bounds.delta_lipschitz(geometry, r)
     assert bounds.r_star_lipschitz(geometry, 0.5, 1.0) <= float(bounds.r_star(geometry, 0.5, 1.0))
+
+
+def test_bad_arguments_are_named_before_tracing(geometry):
+    """The jitted bounds check their arguments outside the trace (a NaN nominal gave NaN
+    figures, complex radii lost their imaginary part, a non-mechanism an AttributeError)."""
+    B = hj.bounds
+    x = hj.sample_poses(jax.random.key(0), geometry, 3)
+    nan_nominal = np.asarray(geometry.nominal) * np.nan
+    cases = [
+        (lambda: B.sigma_e(geometry, x, nominal=nan_nominal), "nominal must be finite"),
+        (lambda: B.worst_linear_direction(geometry, x, nominal=nan_nominal), "nominal must be finite"),
+        (lambda: B.sigma_e(geometry, x[:, :5]), r"x must have shape \(\.\.\., 6\)"),
+        (lambda: B.sigma_e(geometry, np.asarray(x) + 1j), "x must be real"),
+        (lambda: B.worst_linear_direction(geometry, x, d="a"), "d must hold real numbers"),
+        (lambda: B.epsilon(geometry, 5.0, 1j), "d must be real"),
+        (lambda: B.gamma(geometry, 5 + 1j), "r must be real"),
+        (lambda: B.delta(geometry, True), "r must hold numbers"),
+    ]
+    for name in ("sigma_e", "sigma_jinv", "gamma", "error_norm", "jacobian_lipschitz", "delta_lipschitz"):
+        fn = getattr(B, name)
+        args = {"sigma_e": (x,), "gamma": (5.0,), "error_norm": (x,), "jacobian_lipschitz": (5.0,),
+                "delta_lipschitz": (5.0,)}.get(name, ())
+        cases.append((lambda fn=fn, args=args: fn(None, *args), "must be a hapjax mechanism"))
+    for call, match in cases:
+        with pytest.raises(ValueError, match=match):
+            call()
+    # The checks leave jit and grad as they were.
+    np.testing.assert_allclose(jax.jit(lambda y: B.sigma_e(geometry, y))(x), B.sigma_e(geometry, x), rtol=1e-12)
+    g = jax.grad(lambda n: B.sigma_e(geometry, x, nominal=n).sum())(geometry.nominal)
+    assert np.all(np.isfinite(np.asarray(g)))

@@ -26,11 +26,13 @@ import numpy as np
 from .._checks import as_poses, count, is_concrete, positive
 from .._strict import real_array
 from .._errors import InputError
+from ..mechanisms._base import check_mechanism
 
 
 def _nominal(geometry, nominal):
     """The nominal pose (default: the geometry's), checked where concrete: real, finite and
     ``(..., n)``, else ``ValueError`` (a NaN nominal would give a plausible-looking bound)."""
+    check_mechanism(geometry, validate=False)
     if nominal is None:
         return geometry.nominal
     x0 = jnp.asarray(real_array("nominal", nominal))
@@ -56,6 +58,7 @@ def mechanism_name(mechanism) -> str:
 
 def require_lemma_constants(mechanism):
     """``ValueError`` unless ``mechanism`` has the paper's Lemma constants."""
+    check_mechanism(mechanism, validate=False)
     if not has_lemma_constants(mechanism):
         raise InputError(f"the {mechanism_name(mechanism)} mechanism has no Lemma constants; use the certified "
                          "bounds (hapjax.bounds.delta_certified, epsilon_lipschitz, r_star_certified)")
@@ -64,6 +67,7 @@ def require_lemma_constants(mechanism):
 def sigma_jinv(geometry, nominal=None) -> jax.Array:
     """``σ(J_0^{-1}) = 1 / σ_min(J(x_0))``, the largest singular value of the inverse
     nominal Jacobian, ``(...)`` for ``(..., n)`` nominals; any mechanism."""
+    check_mechanism(geometry, validate=False)
     s = jnp.linalg.svd(geometry.jacobian(_nominal(geometry, nominal)), compute_uv=False)
     return 1.0 / s[..., -1]
 
@@ -77,6 +81,7 @@ def nominal_rod_lengths(geometry, nominal=None) -> jax.Array:
 def _check_radius(geometry, r, nominal, name="r"):
     """``ValueError`` unless ``0 <= r < min_i l_i0`` (the Lemmas' assumption), when concrete."""
     require_lemma_constants(geometry)
+    r = real_array(name, r)
     if not is_concrete(r, geometry, nominal):
         return
     r_np = np.asarray(r)
@@ -97,6 +102,7 @@ def gamma(geometry, r, nominal=None) -> jax.Array:
     rods' rows are differences of unit vectors whose arguments differ by at most ``r``
     (Dunkl-Williams: ``<= 2r/(2 l_i0 - r)``); the stylus row's is at most ``2√2 r/L``.
     """
+    check_mechanism(geometry, validate=False)
     _check_radius(geometry, r, _nominal(geometry, nominal))
     return _gamma(geometry, r, nominal)
 
@@ -112,6 +118,7 @@ def _gamma(geometry, r, nominal):
 def delta(geometry, r, nominal=None) -> jax.Array:
     """Lemma 1: ``σ(E(x)) <= δ(r) = γ(r) r`` for poses with both end points within ``r``
     of the nominal's and ``|p - q| = L`` (dimensionless)."""
+    check_mechanism(geometry, validate=False)
     return gamma(geometry, r, nominal) * jnp.asarray(r, geometry.stylus_length.dtype)
 
 
@@ -125,8 +132,10 @@ def epsilon(geometry, r, d, nominal=None) -> jax.Array:
     remainder is at most ``|h|^2/(2ℓ)``; rods 2, 3 see ``e_p``, rods 4-6 ``e_q``, the stylus
     ``e_p - e_q``, and ``|e_p|^4 + |e_q|^4 <= |e|^4``.
     """
+    check_mechanism(geometry, validate=False)
     nominal_ = _nominal(geometry, nominal)
     _check_radius(geometry, r, nominal_)
+    d = real_array("d", d)
     if is_concrete(d) and (not np.all(np.isfinite(np.asarray(d))) or np.any(np.asarray(d) < 0)):
         raise InputError(f"d must be finite and non-negative (mm), got {d!r}")
     return _epsilon(geometry, r, d, nominal)
@@ -180,15 +189,18 @@ def rho_theorem(delta_, epsilon_, alpha=1.0) -> jax.Array:
 
 def jacobian_error(geometry, x, nominal=None) -> jax.Array:
     """``E(x) = I - J_0^{-1} J(x)``, ``(..., n, n)``; any mechanism."""
+    check_mechanism(geometry, validate=False)
     nominal = _nominal(geometry, nominal)
+    x = as_poses("x", x, width=geometry.n)
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
-    return jnp.eye(jinv.shape[-1], dtype=jinv.dtype) - jinv @ geometry.jacobian(jnp.asarray(x))
+    return jnp.eye(jinv.shape[-1], dtype=jinv.dtype) - jinv @ geometry.jacobian(x)
 
 
 def error_weights(mechanism):
     """The error norm's weights ``w`` (``Mechanism.error_weights``, mm per chart unit) as a
     float64 ``(n,)`` NumPy array, or ``None`` for the Euclidean chart norm
     (``docs/theory.md#error-norm``). Host-side (concrete mechanisms)."""
+    check_mechanism(mechanism, validate=False)
     w = getattr(mechanism, "error_weights", None)
     return None if w is None else np.asarray(w, np.float64)
 
@@ -203,6 +215,7 @@ def _weights(mechanism, dtype):
 def error_matrix(geometry, x, nominal=None) -> jax.Array:
     """``W E(x) W^{-1}``, ``(..., n, n)``: the Jacobian error in the error norm ``|W e|``
     (``W = diag(error_weights)``; ``E(x)`` itself when the mechanism declares none)."""
+    check_mechanism(geometry, validate=False)
     E = jacobian_error(geometry, x, nominal)
     w = _weights(geometry, E.dtype)
     if w is None:
@@ -214,7 +227,9 @@ def sigma_e(geometry, x, nominal=None) -> jax.Array:
     """``σ(E(x))``, the local linear contraction of the estimator at ``α = 1``, ``(...)``;
     any mechanism, in its error norm (``σ(W E W^{-1})`` with ``error_weights``;
     ``docs/theory.md#error-dynamics``)."""
-    return _sigma_e_jit(geometry, jnp.asarray(x), None if nominal is None else jnp.asarray(nominal))
+    check_mechanism(geometry, validate=False)
+    nominal = None if nominal is None else _nominal(geometry, nominal)  # checked here: the jit would skip it
+    return _sigma_e_jit(geometry, as_poses("x", x, width=geometry.n), nominal)
 
 
 @jax.jit
@@ -228,7 +243,10 @@ def worst_linear_direction(geometry, x, d=1.0, nominal=None) -> jax.Array:
     (``docs/theory.md#measured-contraction``), ``(..., n)`` in chart units: the initial error
     the linearised iteration shrinks least. Any mechanism; with ``error_weights`` the vector
     ``v`` of ``W E W^{-1}``, mapped back as ``W^{-1} v`` (so ``|W e| = d``)."""
-    return _worst_direction_jit(geometry, x, d, nominal)
+    check_mechanism(geometry, validate=False)
+    nominal = None if nominal is None else _nominal(geometry, nominal)  # checked here: the jit would skip it
+    d = jnp.asarray(real_array("d", d))
+    return _worst_direction_jit(geometry, as_poses("x", x, width=geometry.n), d, nominal)
 
 
 @jax.jit
@@ -242,6 +260,7 @@ def _worst_direction_jit(geometry, x, d, nominal):
 
 def error_norm(geometry, e) -> jax.Array:
     """``|W e|``, ``(...)``: the error norm of chart vectors ``e (..., n)``."""
+    check_mechanism(geometry, validate=False)
     e = as_poses("e", e, width=geometry.n)
     w = _weights(geometry, e.dtype)
     return jnp.linalg.norm(e if w is None else e * w, axis=-1)
@@ -250,6 +269,7 @@ def error_norm(geometry, e) -> jax.Array:
 def sigma_weighted_jinv(geometry, nominal=None) -> jax.Array:
     """``σ(W J_0^{-1})``: the factor of the generic bounds in the error norm (``σ(J_0^{-1})``
     without ``error_weights``)."""
+    check_mechanism(geometry, validate=False)
     if getattr(geometry, "error_weights", None) is None:
         return sigma_jinv(geometry, nominal)
     jinv = jnp.linalg.inv(geometry.jacobian(_nominal(geometry, nominal)))
@@ -287,6 +307,7 @@ def metric_lipschitz(mechanism, *, weighted: bool = False) -> float:
     (``docs/theory.md#error-norm``): the mechanism's ``metric_lipschitz_weighted()`` where it
     has one, else ``Λ / min(w)`` (``|x - y| <= |W (x - y)| / min(w)``); ``Λ`` without weights.
     """
+    check_mechanism(mechanism, validate=False)
     w = error_weights(mechanism)
     if weighted and w is not None:
         own = getattr(mechanism, "metric_lipschitz_weighted", None)
@@ -318,6 +339,7 @@ def jacobian_lipschitz(mechanism, radius, nominal=None, *, weighted: bool = Fals
     Jacobian of the scaled chart ``W x`` (``docs/theory.md#error-norm``): the mechanism's
     ``jacobian_lipschitz_weighted(x0, radius)`` where it has one, else ``H / min(w)``; ``H``
     without weights."""
+    check_mechanism(mechanism, validate=False)
     radius = _radius("radius", radius)
     x0 = np.asarray(mechanism.nominal if nominal is None else nominal, np.float64)
     name = "jacobian_lipschitz"
@@ -345,6 +367,7 @@ def delta_lipschitz(mechanism, r, nominal=None) -> float:
     ``H(r)`` from :func:`jacobian_lipschitz`. In an error norm ``|W e|``
     (``error_weights``), ``σ(W E W^{-1}) <= σ(W J_0^{-1}) H_W(r) r``. Host-side float
     (``inf`` where ``H`` is)."""
+    check_mechanism(mechanism, validate=False)
     r = _radius("r", r)
     if r == 0.0:
         return 0.0
@@ -367,6 +390,7 @@ def second_order_constant(mechanism, r, d, nominal=None) -> float:
     scaled chart gives ``H' = Λ_W H_W(r + Λ_W d)`` (:func:`metric_lipschitz`,
     :func:`jacobian_lipschitz` with ``weighted=True``), bounding ``|R| <= (H'/2)|W e|^2``.
     """
+    check_mechanism(mechanism, validate=False)
     r, d = _radius("r", r), _radius("d", d)
     lam = metric_lipschitz(mechanism, weighted=True)
     return lam * jacobian_lipschitz(mechanism, r + lam * d, nominal, weighted=True)
@@ -380,6 +404,7 @@ def epsilon_lipschitz(mechanism, r, d, nominal=None) -> float:
     with ``H' = Λ H(r + Λ d)`` of :func:`second_order_constant` (the remainder bound
     ``|R(x, e)| <= (H'/2)|e|^2``, used once with ``|e| <= d``). In an error norm ``|W e|``,
     ``|W J_0^{-1} R| <= σ(W J_0^{-1}) (d/2) H' |W e|``. Host-side float."""
+    check_mechanism(mechanism, validate=False)
     d = _radius("d", d)
     if d == 0.0:
         return 0.0
@@ -390,6 +415,7 @@ def epsilon_bound(mechanism, r, d, nominal=None) -> float:
     """The second-order term that the certified and sampled rates use: Lemma 2's ``ε`` where
     the mechanism has Lemma constants (sharper, and the stylus figures' term), else
     :func:`epsilon_lipschitz`. Host-side float."""
+    check_mechanism(mechanism, validate=False)
     if has_lemma_constants(mechanism):
         return float(epsilon(mechanism, r, d, nominal))
     return epsilon_lipschitz(mechanism, r, d, nominal)
@@ -408,6 +434,7 @@ def r_star_lipschitz(mechanism, rho_target, d, *, tol: float = 1e-9, nominal=Non
     Raises:
         ValueError: ``ρ*`` outside ``(0, 1)``, or unattainable (``ε_lip(0, d) > ρ*``).
     """
+    check_mechanism(mechanism, validate=False)
     rho_target = float(rho_target)
     if not 0 < rho_target < 1:
         raise InputError(f"rho_target must lie in (0, 1), got {rho_target!r}")
