@@ -42,6 +42,20 @@ def real_scalar(name: str, value) -> float:
     return v
 
 
+def prng_key(key, name: str = "key"):
+    """``key`` unchanged if it is one ``jax.random`` key (``jax.random.key(seed)``, or a
+    legacy ``uint32`` key of ``jax.random.PRNGKey``), else an ``InputError`` naming ``name``
+    (JAX's own error for an integer seed or a batch of keys is raised deep in a sampler)."""
+    try:
+        data = jax.random.key_data(key)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a jax.random key (jax.random.key(seed)), got {type(key).__name__}"
+                         + (f" {key!r}" if isinstance(key, (int, float, str)) else "")) from None
+    if np.ndim(data) != 1:
+        raise InputError(f"{name} must be one jax.random key, got a batch of shape {tuple(np.shape(data)[:-1])}")
+    return key
+
+
 def condition_limit(name: str, value, *, finite: bool = True) -> float:
     """``value`` as a Python ``float`` usable as a bound on a condition number (``>= 1``;
     ``inf`` too unless ``finite``), or an ``InputError`` naming ``name``."""

@@ -171,7 +171,7 @@ def test_mechanism_distribution(delta):
     (dict(start=2**32 - 3), "start must satisfy"),
     (dict(key=0), "key must be a jax.random key"),
     (dict(key="rbg"), "threefry2x32"),
-    (dict(key="batch"), "threefry2x32"),
+    (dict(key="batch"), "one jax.random key, got a batch"),
     (dict(mechanism="stylus"), "mechanism must be a hapjax mechanism"),
 ])
 def test_bad_arguments_are_refused(geometry, kwargs, match):
@@ -187,3 +187,33 @@ def test_bad_arguments_are_refused(geometry, kwargs, match):
 def test_a_nominal_of_the_wrong_width_for_the_mechanism(geometry, delta):
     with pytest.raises(ValueError, match=r"shape \(\.\.\., 3\)"):
         hj.sample_ball(jax.random.key(0), geometry.nominal, R, 4, mechanism=delta)
+
+
+def test_every_sampler_names_a_bad_key_or_workspace(geometry):
+    """An integer seed, a batch of keys, a missing workspace or a bad dtype is named by every
+    sampler (JAX's own TypeError came from deep inside the first three; int dtypes
+    truncated grid poses and a negative stylus length flipped them)."""
+    ws = hj.default_workspace()
+    key, batch = jax.random.key(0), jax.random.split(jax.random.key(0), 3)
+    samplers = {
+        "sample_poses": lambda k: hj.sample_poses(k, geometry, 4),
+        "sample_workspace": lambda k: hj.sample_workspace(k, ws, 4),
+        "random_directions": lambda k: hj.random_directions(k, (4,)),
+        "random_trajectories": lambda k: hj.random_trajectories(k, geometry, 2, 3),
+    }
+    for name, draw in samplers.items():
+        with pytest.raises(ValueError, match=r"key must be a jax.random key \(jax.random.key\(seed\)\), got int 7"):
+            draw(7)
+        with pytest.raises(ValueError, match=r"one jax.random key, got a batch of shape \(3,\)"):
+            draw(batch)
+        assert np.all(np.isfinite(np.asarray(draw(jax.random.PRNGKey(1)))))  # legacy keys still serve
+    for call, match in (
+        (lambda: hj.sample_workspace(key, None, 4), "workspace must be a hapjax Workspace"),
+        (lambda: hj.sample_poses(key, geometry, 4, workspace=(0.0, 1.0)), "workspace must be a box"),
+        (lambda: hj.sample_workspace(key, ws, 4, dtype="foo"), "dtype must be float32 or float64"),
+        (lambda: hj.grid_workspace(ws, (1, 1, 1, 1, 2), dtype=int), "dtype must be float32 or float64"),
+        (lambda: hj.grid_workspace(ws, (1, 1, 1, 1, 2), stylus_length=-145.0), "stylus_length must be"),
+        (lambda: hj.grid_workspace(None, (1, 1, 1, 1, 2)), "workspace must be a hapjax Workspace"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            call()

@@ -122,10 +122,11 @@ def evaluate_nominals(
         ``{"sigma_e": {worst, p99, median, non_finite}, "rho": {...}, "fraction_rho_le_target",
         "rho_target", "d_mm", "iters", "samples", "count", "r_max_mm"}``.
     """
-    from .._checks import as_poses, count, positive
+    from .._checks import as_poses, count, positive, prng_key
     from .._strict import real_array
     from ..mechanisms._base import check_mechanism
 
+    prng_key(key)
     from ..maps._maps import validate_nominals
 
     check_mechanism(geometry, validate=False)

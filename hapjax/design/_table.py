@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import count
 from .._errors import InputError
 from ..design import _objectives as obj
 from ..design import _placement as pl
@@ -397,8 +398,7 @@ def certify_table(mechanism, nominals, workspace=None, shape=None, *, d: float =
     from ..maps._maps import validate_nominals
 
     noms = validate_nominals(mechanism, nominals)
-    if not (isinstance(budget, int) and budget >= 1):
-        raise InputError(f"budget must be a positive integer, got {budget!r}")
+    budget = count("budget", budget, minimum=1)
     if not (math.isfinite(float(d)) and float(d) >= 0):
         raise InputError(f"d must be a finite error radius >= 0 mm, got {d!r}")
     shape = default_shape(mechanism) if shape is None else tuple(shape)

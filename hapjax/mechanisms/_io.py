@@ -254,9 +254,15 @@ def sample_poses(key, mechanism, n: int, workspace=None) -> jax.Array:
     import jax.numpy as jnp
     import numpy as np
 
+    from .._checks import prng_key
+
+    prng_key(key)
     _base.check_mechanism(mechanism, "mechanism", validate=False)
     n = count("n", n)
     ws = mechanism.default_workspace() if workspace is None else workspace
+    if not (hasattr(ws, "lower") and hasattr(ws, "upper")):
+        raise InputError(f"workspace must be a box of the mechanism's map coordinates (mechanism.default_workspace(), "
+                         f"hj.Workspace or hj.Box), got {type(ws).__name__}")
     lo, hi = np.asarray(ws.lower, np.float64), np.asarray(ws.upper, np.float64)
     if lo.shape != (len(mechanism.workspace_axes),):
         raise InputError(f"the {mechanism.name} workspace has {len(mechanism.workspace_axes)} coordinates, "

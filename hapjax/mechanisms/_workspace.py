@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _soa
-from .._checks import as_poses, count, is_concrete, positive
+from .._checks import as_poses, count, is_concrete, positive, prng_key
 from .._errors import InputError
 from ._stylus import BALL_WORDS, DEFAULT_NOMINAL_CENTRE_MM, ball_soa, centre_coordinates, centre_pose
 
@@ -103,6 +103,24 @@ def _check_start(start, n: int) -> None:
             raise InputError(f"start must satisfy 0 <= start and start + n <= 2**32, got start = {start!r}, n = {n}")
 
 
+def _check_workspace(workspace) -> None:
+    if not isinstance(workspace, Workspace):
+        raise InputError(f"workspace must be a hapjax Workspace (hj.default_workspace(), hj.Workspace(...)), "
+                         f"got {type(workspace).__name__}")
+
+
+def _check_length_and_dtype(stylus_length, dtype) -> None:
+    if is_concrete(stylus_length):
+        positive("stylus_length", stylus_length, unit=" (mm)")
+    if dtype is not None:
+        try:
+            dt = jnp.dtype(dtype)
+        except TypeError:
+            raise InputError(f"dtype must be float32 or float64, got {dtype!r}") from None
+        if dt not in (jnp.float32, jnp.float64):
+            raise InputError(f"dtype must be float32 or float64, got {dt}")
+
+
 def sample_workspace(key, workspace: Workspace, n: int, stylus_length=145.0, *, start: int = 0, dtype=None) -> jax.Array:
     """Uniform poses in (centre, azimuth, elevation) over ``workspace``.
 
@@ -117,12 +135,11 @@ def sample_workspace(key, workspace: Workspace, n: int, stylus_length=145.0, *, 
     Returns:
         ``(n, 6)`` poses ``(p, q)``, mm.
     """
+    prng_key(key)
+    _check_workspace(workspace)
     n = count("n", n)
     _check_start(start, n)
-    if is_concrete(stylus_length):
-        positive("stylus_length", stylus_length, unit=" (mm)")
-    if dtype is not None and jnp.dtype(dtype) not in (jnp.float32, jnp.float64):
-        raise InputError(f"dtype must be float32 or float64, got {jnp.dtype(dtype)}")
+    _check_length_and_dtype(stylus_length, dtype)
     # One program per size class (the samples are index-based: the first n are the same).
     return _soa.first(_sample_workspace(key, workspace, _soa.size_class(n), stylus_length, start=start, dtype=dtype), n)
 
@@ -148,6 +165,8 @@ def grid_workspace(workspace: Workspace, shape, stylus_length=145.0, dtype=None)
         raise InputError(f"grid shape must be 5 positive counts (x, y, z, azimuth, elevation), got {shape!r}") from None
     if len(shape) != 5 or min(shape) < 1:
         raise InputError(f"grid shape must be 5 positive counts, got {shape}")
+    _check_workspace(workspace)
+    _check_length_and_dtype(stylus_length, dtype)
     dtype = jnp.result_type(float) if dtype is None else dtype
     lo, hi = workspace.lower, workspace.upper
     axes = [lo[i] + (np.arange(s) + 0.5) / s * (hi[i] - lo[i]) for i, s in enumerate(shape)]
@@ -187,6 +206,8 @@ def nearest_nominal(x, nominals) -> tuple[jax.Array, jax.Array]:
 
 def random_directions(key, shape, d=1.0, dtype=None) -> jax.Array:
     """``shape + (6,)`` vectors uniform on the sphere of radius ``d`` (mm) in R^6."""
+    prng_key(key)
+    _check_length_and_dtype(1.0, dtype)
     dtype = jnp.result_type(float) if dtype is None else dtype
     try:
         shape = tuple(count("shape", s) for s in shape)
@@ -267,10 +288,7 @@ def sample_ball(key, nominal, r, n: int, *, start: int = 0, mechanism=None) -> j
     if is_concrete(r) and not (math.isfinite(float(r)) and float(r) > 0):
         raise InputError(f"r must be finite and positive (mm), got {r!r}")
     _check_start(start, n)
-    try:
-        key_data = jax.random.key_data(key)
-    except (TypeError, ValueError) as err:
-        raise InputError(f"key must be a jax.random key, got {key!r}") from err
+    key_data = jax.random.key_data(prng_key(key))
     if key_data.shape != (2,) or key_data.dtype != jnp.uint32:
         raise InputError("key must be one jax.random key of the default threefry2x32 implementation "
                          f"(jax.random.key(seed)), got key data of shape {tuple(key_data.shape)}")

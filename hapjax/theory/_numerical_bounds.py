@@ -34,7 +34,7 @@ import optax
 
 from .._errors import InputError
 from ..theory import _bounds
-from .._checks import is_concrete, positive
+from .._checks import count, is_concrete, positive, prng_key
 from ..mechanisms._stylus import Geometry
 from ..mechanisms._workspace import sample_ball, theorem_distance
 
@@ -230,11 +230,11 @@ def delta_sampled(geometry, r, key, *, samples: int = 16384, starts: int = 64, s
     Returns:
         ``δ_num`` (a 0-d array), and the pose if asked.
     """
+    prng_key(key)
     nominal = _nominal(geometry, nominal)
     r = _check_r(geometry, r, nominal)
-    for name, val in (("samples", samples), ("starts", starts), ("steps", steps)):
-        if not isinstance(val, int) or val < (0 if name == "steps" else 1):
-            raise InputError(f"{name} must be a positive integer, got {val!r}")
+    samples, starts = count("samples", samples, minimum=1), count("starts", starts, minimum=1)
+    steps = count("steps", steps)
     if starts > samples:
         raise InputError(f"starts ({starts}) cannot exceed samples ({samples})")
     dtype = nominal.dtype
@@ -386,8 +386,7 @@ def _delta_certified_stylus(geometry, r, *, budget: int = DEFAULT_BUDGET, initia
     """
     nominal = jnp.asarray(geometry.nominal if nominal is None else nominal)
     r = _check_r(geometry, r, nominal)
-    if not isinstance(budget, int) or budget < 1:
-        raise InputError(f"budget must be a positive integer, got {budget!r}")
+    budget = count("budget", budget, minimum=1)
     analytic = float(_bounds.delta(geometry, r, nominal))
     if r == 0.0:
         return CertifiedBound(0.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
@@ -542,15 +541,13 @@ def _delta_certified_generic(mechanism, r, *, budget: int = DEFAULT_BUDGET, init
     """
     nominal = _nominal(mechanism, nominal)
     r = _check_r(mechanism, r, nominal)
-    if not isinstance(budget, int) or budget < 1:
-        raise InputError(f"budget must be a positive integer, got {budget!r}")
+    budget = count("budget", budget, minimum=1)
     if r == 0.0:
         return CertifiedBound(0.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
     n = int(nominal.shape[-1])
     if initial is None:
         initial = max(1, int(math.floor((budget / 16.0) ** (1.0 / n) + 1e-9)))
-    if not isinstance(initial, int) or initial < 1:
-        raise InputError(f"initial must be a positive number of cells per chart axis, got {initial!r}")
+    initial = count("initial (cells per chart axis)", initial, minimum=1)
     analytic = _bounds.delta_lipschitz(mechanism, r, nominal)
     lo, hi = chart_box(mechanism, r, nominal)
     axes = [lo[j] + (np.arange(initial) + 0.5) / initial * (hi[j] - lo[j]) for j in range(n)]

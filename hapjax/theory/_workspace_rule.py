@@ -32,12 +32,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import numbers
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import count
 from .._errors import InputError
 from ..theory import _bounds
 from ..theory import _numerical_bounds as nb
@@ -79,8 +81,7 @@ class RefreshRule:
                              "give a larger speed or sensor interval")
         if not (isinstance(self.rho_target, (int, float)) and 0 < self.rho_target < 1):
             raise InputError(f"RefreshRule.rho_target must lie in (0, 1), got {self.rho_target!r}")
-        if not (isinstance(self.iters, int) and not isinstance(self.iters, bool) and self.iters >= 1):
-            raise InputError(f"RefreshRule.iters must be a positive integer, got {self.iters!r}")
+        object.__setattr__(self, "iters", count("RefreshRule.iters", self.iters, minimum=1))
 
     @property
     def step(self) -> float:
@@ -335,9 +336,8 @@ def workspace_refresh(mechanism, workspace=None, rule: RefreshRule = RefreshRule
         raise InputError(f"route='lemma' needs the paper's Lemma constants, which the {_bounds.mechanism_name(mechanism)} "
                          "mechanism does not have; use route='lipschitz'")
     budget = DEFAULT_BUDGET[route] if budget is None else budget
-    if not isinstance(budget, int) or isinstance(budget, bool) or budget < 1:
-        raise InputError(f"budget must be a positive integer, got {budget!r}")
-    if not isinstance(initial, int) or isinstance(initial, bool) or not 1 <= initial <= 64:
+    budget = count("budget", budget, minimum=1)
+    if isinstance(initial, bool) or not isinstance(initial, numbers.Integral) or not 1 <= initial <= 64:
         raise InputError(f"initial must be a number of cells per axis in [1, 64], got {initial!r}")
     m = mechanism.astype(jnp.float64)
     lo, hi = (np.asarray(a, np.float64) for a in pl._box(workspace))
@@ -574,8 +574,7 @@ def tracking_check(mechanism, k: int, key, workspace=None, *, starts: int = 16, 
     from ..design import _placement as pl
     from ..theory import _tracking
 
-    if not isinstance(k, int) or isinstance(k, bool) or k < 1:
-        raise InputError(f"k must be a positive number of intervals, got {k!r}")
+    k = count("k (intervals)", k, minimum=1)
     motion = motion or _tracking.MotionSettings()
     workspace = pl.check_workspace(workspace, mechanism)
     lo, hi = (np.asarray(a, np.float64) for a in pl._box(workspace))
