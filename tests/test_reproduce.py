@@ -79,3 +79,17 @@ def test_bad_settings():
 
 def test_json_has_no_nan():
     assert _reproduce.to_json({"a": float("nan"), "b": [1.0, float("inf")]}) == {"a": None, "b": [1.0, None]}
+
+
+def test_no_figure_when_no_rate_is_defined(tmp_path):
+    """With an error so large that every rate is undefined (None), the figure is skipped:
+    matplotlib's log axes raised 'Data cannot be log-scaled' after the JSON was written."""
+    keys = ("rho_analytic", "rho_lipschitz", "rho_certified", "rho_sampled", "rho_empirical_max",
+            "rho_empirical_median")
+    empty = {"rows": [dict({k: None for k in keys}, r_mm=r) for r in (1.0, 2.0)], "has_lemma_constants": False,
+             "r_star_lipschitz_mm": None, "r_star_certified_mm": None, "rho_target": 0.5}
+    assert not _reproduce.plottable(empty)
+    assert _reproduce.plot_figure5(empty, str(tmp_path / "f.png")) is False
+    assert not (tmp_path / "f.png").exists()
+    one = dict(empty, rows=[dict(empty["rows"][0], rho_certified=0.3), empty["rows"][1]])
+    assert _reproduce.plottable(one)

@@ -51,6 +51,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_output_arguments(parser, "hapjax-out/certify")
 
 
+def _initial_cells() -> int:
+    """Cells per map axis of ``workspace_refresh``'s first grid (its default)."""
+    import inspect
+
+    from ..theory._workspace_rule import workspace_refresh
+
+    return int(inspect.signature(workspace_refresh).parameters["initial"].default)
+
+
 def _plan(args):
     """Geometry, workspace, rule and heatmap axes, every check done (nothing computed)."""
     from ..theory._workspace_rule import RefreshRule
@@ -65,6 +74,10 @@ def _plan(args):
     check_range("--iters", args.iters, 1, 10_000)
     if args.budget is not None:
         check_range("--budget", args.budget, 1, MAX_BUDGET)
+        first = _initial_cells() ** len(geometry.workspace_axes)
+        if args.budget < first:
+            raise InputError(f"--budget {args.budget} is below the first grid of the {geometry.name} workspace "
+                             f"({first} cells): give at least {first}")
     check_range("--cert-grid", args.cert_grid, 1, MAX_CERT_GRID)
     check_range("--cert-budget", args.cert_budget, 1, MAX_BUDGET)
     names = tuple(geometry.workspace_axes)

@@ -70,7 +70,7 @@ def _plan(args):
     )
     if not 0 < settings.initial_error < 1e6:
         raise InputError(f"the initial error d = {settings.initial_error:g} mm (--d, or 2 --v --T) must be in (0, 1e6)")
-    _reproduce.check_radii(geometry if args.geometry else default_geometry(), settings)
+    _reproduce.check_settings(geometry if args.geometry else default_geometry(), settings)
     return geometry, settings
 
 
@@ -103,6 +103,11 @@ def run(args) -> int:
         folder.mark(complete=True)
     print(_reproduce.format_table(result))
     print(f"\nwrote {json_path}")
-    print(f"wrote {folder.join('figure5.png')}" if drawn else "matplotlib is not installed: figure5.png skipped")
+    if drawn:
+        print(f"wrote {folder.join('figure5.png')}")
+    elif not _reproduce.plottable(result):
+        print("figure5.png skipped: no rate is defined at these settings (see the notes in reproduce.json)")
+    else:
+        print("matplotlib is not installed: figure5.png skipped")
     print(f"total {time.perf_counter() - t0:.1f} s")
     return 0

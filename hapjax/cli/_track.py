@@ -46,6 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _plan(args):
     """Geometry and settings, every check done (nothing computed)."""
+    from ..mechanisms._io import default_geometry
     from ..theory import _tracking
 
     geometry = load_geometry(args.geometry)
@@ -66,6 +67,7 @@ def _plan(args):
     if size > MAX_TRAJECTORY_STEPS:
         raise InputError(f"{settings.trajectories:,} trajectories x {settings.steps:,} intervals is more than "
                          f"{MAX_TRAJECTORY_STEPS:.0e}: use fewer --trajectories or a shorter --duration")
+    _tracking.check_settings(geometry if args.geometry else default_geometry(), settings)
     return geometry, settings
 
 

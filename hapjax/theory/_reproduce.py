@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _files
+from .._checks import count
 from .._errors import InputError
 from ..plots import _plots
 from ..theory import _bounds
@@ -92,8 +93,7 @@ class ReproduceSettings:
             raise InputError(f"rho_target must be below 1, got {self.rho_target!r}")
         for name in ("samples", "iters", "cert_budget"):
             val = getattr(self, name)
-            if not isinstance(val, int) or isinstance(val, bool) or val < 1:
-                raise InputError(f"{name} must be a positive integer, got {val!r}")
+            object.__setattr__(self, name, count(name, val, minimum=1))
         radii = tuple(float(r) for r in self.radii)
         if not radii or min(radii) <= 0 or not all(map(math.isfinite, radii)):
             raise InputError(f"radii must be positive finite lengths in mm, got {self.radii!r}")
@@ -112,11 +112,14 @@ class ReproduceSettings:
         return float(_bounds.initial_error(self.v, self.T)) if self.d is None else float(self.d)
 
 
-def check_radii(geometry, settings: ReproduceSettings) -> None:
+def check_settings(geometry, settings: ReproduceSettings) -> None:
     """``ValueError`` unless every radius of ``settings`` is within the assumptions of the
     bounds :func:`reproduce` evaluates for ``geometry`` (for the stylus ``r < min_i l_i0``
-    and ``r < L/sqrt(2)``), so that a bad radius is refused before anything is computed."""
+    and ``r < L/sqrt(2)``) and, with Lemma constants, ``ρ*`` is attainable at ``d`` (the
+    Lemmas' ``r*`` exists), so that these are refused before anything is computed."""
     _numerical_bounds._check_r(geometry, max(settings.radii), None)
+    if _bounds.has_lemma_constants(geometry):
+        _bounds.r_star(geometry, settings.rho_target, settings.initial_error)
 
 
 def is_default_geometry(geometry) -> bool:
@@ -222,7 +225,7 @@ def reproduce(geometry=None, settings: ReproduceSettings = ReproduceSettings(),
     lemmas = _bounds.has_lemma_constants(geometry)
     name = _bounds.mechanism_name(geometry)
     s = settings
-    check_radii(geometry, s)
+    check_settings(geometry, s)
     d = s.initial_error
     key = jax.random.key(s.seed)
     timing = {}
@@ -404,12 +407,24 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+_PLOTTED = ("rho_analytic", "rho_lipschitz", "rho_certified", "rho_sampled", "rho_empirical_max", "rho_empirical_median")
+
+
+def plottable(result: dict) -> bool:
+    """Whether any rate of ``result`` is a finite positive number (Figure 5's log axes need
+    one; with a huge ``d`` every rate can be undefined)."""
+    return any(isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+               for row in result["rows"] for v in (row.get(k) for k in _PLOTTED))
+
+
 def plot_figure5(result: dict, path: str) -> bool:
-    """Figure 5: rates against ``r``. Returns ``False`` (and writes nothing) without matplotlib.
-    Without Lemma constants the closed-form line and radius are the generic ``ρ_lip`` and
-    ``r*_lip`` (undefined radii are drawn as NaN)."""
+    """Figure 5: rates against ``r``. Returns ``False`` (and writes nothing) without matplotlib
+    or without a rate to plot (:func:`plottable`). Without Lemma constants the closed-form
+    line and radius are the generic ``ρ_lip`` and ``r*_lip`` (undefined radii are drawn as NaN)."""
     from ..plots import _plot_theory
 
+    if not plottable(result):
+        return False
     if not result.get("has_lemma_constants", True):
         nan = float("nan")
         result = dict(result, rows=[dict(row, rho_analytic=row["rho_lipschitz"]) for row in result["rows"]],
@@ -420,12 +435,12 @@ def plot_figure5(result: dict, path: str) -> bool:
 
 def write_outputs(result: dict, out_dir: str) -> dict:
     """Write ``out_dir/reproduce.json`` and ``out_dir/figure5.png``; returns their paths
-    (``figure`` is ``None`` when matplotlib is missing)."""
+    (``figure`` is ``None`` when matplotlib is missing or no rate is defined, :func:`plottable`)."""
     os.makedirs(out_dir, exist_ok=True)
     json_path = os.path.join(out_dir, "reproduce.json")
     _files.write_json(json_path, to_json(result))  # atomically, through a unique temporary file
     fig_path = os.path.join(out_dir, "figure5.png")
-    if _plots.pyplot() is None:
+    if _plots.pyplot() is None or not plottable(result):
         return {"json": json_path, "figure": None}
     with _files.staged(fig_path, ".png") as tmp:
         plot_figure5(result, tmp)

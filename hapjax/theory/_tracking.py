@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_poses, count, non_negative, positive
+from .._checks import as_poses, count, non_negative, positive, prng_key
 from .._errors import InputError
 from ..theory import _bounds
 
@@ -168,6 +168,7 @@ def random_trajectories(key, geometry, n: int, steps: int, motion: MotionSetting
     Sample ``k`` of the motion noise uses ``fold_in(key, k)``.
     """
     check_mechanism(geometry, validate=False)
+    prng_key(key)
     n, steps = count("n", n, minimum=1), count("steps", steps, minimum=1)
     nominal = jnp.asarray(geometry.nominal)
     dt = nominal.dtype
@@ -295,6 +296,7 @@ def simulate_tracking(geometry, trajectories, key, *, policy: str = "fixed", ite
     if policy not in POLICIES:
         raise InputError(f"policy must be one of {POLICIES}, got {policy!r}")
     check_mechanism(geometry, validate=False)
+    prng_key(key)
     iters = count("iters", iters, minimum=1)
     if policy == "refresh":
         refresh = count("refresh (K intervals, policy 'refresh')", refresh, minimum=1)
@@ -468,6 +470,13 @@ def _step_cases_chart(geometry, d, r_cert):
         yield label, offset, policy, np.asarray(x_after), np.asarray(x_after - d * unit)
 
 
+def check_settings(geometry, settings: TrackSettings) -> None:
+    """``ValueError`` where :func:`track` would refuse ``settings`` for ``geometry`` after
+    starting: with Lemma constants, a ``ρ*`` unattainable at ``d = 2 v T`` (no ``r*``)."""
+    if _bounds.has_lemma_constants(geometry):
+        _bounds.r_star(geometry, settings.rho_target, float(_bounds.initial_error(settings.motion.v, settings.motion.T)))
+
+
 def track(geometry, settings: TrackSettings = TrackSettings()) -> dict:
     """Simulate real-time tracking under each Jacobian policy and summarise (JSON-ready ``dict``).
 
@@ -489,6 +498,7 @@ def track(geometry, settings: TrackSettings = TrackSettings()) -> dict:
     stylus = _numerical_bounds.is_stylus(geometry)
     geometry = validate_geometry(geometry) if stylus else check_mechanism(geometry)
     lemmas = _bounds.has_lemma_constants(geometry)
+    check_settings(geometry, settings)
     s, mo = settings, settings.motion
     d = float(_bounds.initial_error(mo.v, mo.T))
     notes = {}
