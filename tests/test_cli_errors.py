@@ -375,6 +375,11 @@ def test_negative_values_as_written(tmp_path, capsys):
     (["optimize", "nominals", "--count", "1e9"], ["--count"]),
     (["optimize", "nominals", "--n-selection", "1e12"], ["--n-selection"]),
     (["optimize", "geometry", "--radius-max", "300"], ["radius_max"]),
+    # Options that the other choices use were ignored without a word.
+    (["optimize", "nominals", "--selection", "nearest", "--table-shape", "2,2,2,4,4"], ["--table-shape", "nearest"]),
+    (["optimize", "nominals", "--selection", "nearest", "--table-training", "best"], ["--table-training"]),
+    (["optimize", "nominals", "--count-max", "4"], ["--count-max", "--search-count"]),
+    (["optimize", "geometry", "--z-range", "-10", "10"], ["--z-range", "--mode free"]),
     (["nosuch"], ["invalid choice"]),
     (["optimize"], ["TARGET"]),
     # argparse drops a lone "--" from an option's values: no value at all, not an empty list.
@@ -564,3 +569,11 @@ def test_the_command_exits_at_once_when_a_stopped_command_left_workers_running(c
     proc = subprocess.run([sys.executable, "-c", _ENTRY, str(code)], capture_output=True, text=True, timeout=50)
     assert time.perf_counter() - t0 < 30
     assert proc.returncode == code and proc.stdout == "started\n" and proc.stderr == ""
+
+
+def test_stylus_only_design_options_are_refused_for_the_delta(tmp_path, capsys, no_compute):
+    path = tmp_path / "delta.json"
+    hj.save_geometry(hj.default_geometry("delta"), path)
+    refused(["optimize", "geometry", "--geometry", path, "--workspace-budget", "100", "--out", tmp_path / "o"], capsys,
+            "--workspace-budget", "delta")
+    assert not (tmp_path / "o").exists()

@@ -62,8 +62,10 @@ def _build_parser() -> Parser:
         prog="hapjax",
         description=(
             "Batched, differentiable analysis of the fixed-Jacobian forward-kinematics estimator "
-            "of a 5-DOF parallel haptic stylus. The default geometry is a reconstruction of the "
-            "paper's device, not its published parameters. Units: mm, degrees, seconds."
+            "of parallel haptic interfaces: the paper's 5-DOF stylus (the default; its geometry is a "
+            "reconstruction of the paper's device, not its published parameters), Gough-Stewart "
+            "platforms and delta devices (--geometry FILE.json). Units: mm, degrees, seconds, except "
+            "actuator coordinates, in each mechanism's own units (delta motor angles: rad)."
         ),
         epilog=(
             f"Compiled programs are cached between runs in {_compile_cache.folder_in_use() or 'no folder (turned off)'} "

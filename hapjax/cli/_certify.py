@@ -36,8 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed-m-s", type=real, default=2.0, help="greatest attachment-point speed v, m/s")
     parser.add_argument("--interval-s", type=real, default=0.25e-3, help="sensor interval T, s")
     parser.add_argument("--rho-target", type=real, default=0.5, help="guaranteed contraction per iteration rho*")
-    parser.add_argument("--d-mm", type=real, default=1.0, help="initial error bound d of each interval, mm (2 v T by "
-                                                               "the paper's rule)")
+    parser.add_argument("--d-mm", type=real, default=1.0, help="initial error bound d of each interval, mm, taken as "
+                                                               "given: it does not follow --speed-m-s (the paper's "
+                                                               "rule d = 2 v T is 1 mm at the default v and T)")
     parser.add_argument("--iters", type=count, default=4, help="estimator iterations per interval N (reported "
                                                                "per-interval factor and time constant)")
     add_workspace_bounds(parser)

@@ -23,7 +23,8 @@ DESCRIPTION = (
     "points under rod-length, separation, radius and conditioning constraints; any other "
     "mechanism's fields within a box about the given values, under conditioning, separation and "
     "actuator-range constraints), optionally the nominal pose too. The workspace defaults to the "
-    "mechanism's own box about its nominal pose (--bounds replaces an axis). Units: mm, degrees."
+    "mechanism's own box about its nominal pose (--bounds replaces an axis). Units: mm, degrees; actuator "
+    "ranges in the mechanism's own units."
 )
 
 
@@ -113,7 +114,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"training-time assignment of --selection nearest, annealed to the nearest-nominal rule: "
                         f"robust (worst of the nearest nominals, penalised by their extra distance; the default), "
                         f"soft (softmin average) or hard (--selection table: see --table-training)")
-    n.add_argument("--table-training", choices=("table", "best"), default="table",
+    n.add_argument("--table-training", choices=("table", "best"), default=None,
                    help="training rule of --selection table: table (each pose with the nominal of its cell of the "
                         "--table-shape table, each cell re-assigned every round to its nominal of smallest sampled "
                         "worst sigma(E); the default, lower held-out worst sigma(E) on the default stylus at M = 8) "
@@ -132,9 +133,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     n.add_argument("--rounds", type=count, default=ts("rounds"), help="mining rounds")
     n.add_argument("--batch", type=count, default=ps("batch"), help="samples per step (minibatch when the training set is larger)")
     n.add_argument("--search-count", action="store_true",
-                   help="also find the smallest M whose held-out worst measured rate is <= the target (slow)")
-    n.add_argument("--count-max", type=count, default=_default(de.smallest_count, "count_max"),
-                   help="largest M of --search-count")
+                   help=f"also find the smallest M whose held-out worst measured rate is <= rho* = {de.RHO_TARGET:g} "
+                        f"at d = {de.ERROR_MM:g} mm (slow)")
+    n.add_argument("--count-max", type=count, default=None,
+                   help=f"largest M of --search-count and --certify-target (default "
+                        f"{_default(de.smallest_count, 'count_max')})")
     g = sub.add_parser("geometry", help="optimise the design parameters",
                        description="Optimise the mechanism's design parameters under constraints.", formatter_class=formatter)
     _common(g, os.path.join("hapjax-out", "optimize-geometry"), go.GeometrySettings)
@@ -157,7 +160,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"kept inside the limits while optimising, half at the end (default: stylus "
                         f"{gc('margin'):g} mm of rod range; others {dc('margin'):g} of each normalised limit)")
     g.add_argument("--n-train", type=count, default=gs("n_train"), help="training samples")
-    g.add_argument("--workspace-budget", type=int, default=None, metavar="N",
+    g.add_argument("--workspace-budget", type=count, default=None, metavar="N",
                    help="cell evaluations of the certified workspace-wide refresh rule reported before and after "
                         "(stylus; default 131072, 0 skips it)")
     g.add_argument("--n-dense", type=count, default=gs("n_dense"), help="random samples of the dense constraint check")
@@ -183,8 +186,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ge.add_argument("--max-condition", type=real, default=None,
                     help=f"largest cond J over the workspace (default: {go.CONDITION_FACTOR:g} x the given geometry's)")
     ge.add_argument("--actuator-range", type=real, nargs=2, default=None, metavar=("LO", "HI"),
-                    help="allowed actuator coordinates over the workspace, in the mechanism's actuator units "
-                         "(default: none)")
+                    help="allowed actuator coordinates over the workspace, in the mechanism's actuator units, not "
+                         "degrees: gough_stewart leg lengths in mm, delta motor angles in rad (default: none)")
 
 
 def _bar(total, disable):
@@ -252,9 +255,20 @@ def _plan(args) -> dict:
         smooth = obj.Smooth("cvar", DEFAULT_CVAR if args.smooth_parameter is None else args.smooth_parameter)
     plan = {"geometry": geometry, "workspace": workspace, "smooth": smooth}
     if args.target == "nominals":
+        from ..design import _design as de
+
         check_range("--count", args.count, 1, MAX_COUNT)
         check_range("--starts", args.starts, 1, 64)
+        if args.count_max is not None and not args.search_count and args.certify_target is None:
+            raise InputError("--count-max bounds the search of --search-count or --certify-target; give one of them")
+        if args.count_max is None:
+            args.count_max = _default(de.smallest_count, "count_max")
         check_range("--count-max", args.count_max, 1, MAX_COUNT)
+        if args.selection != "table" and (args.table_shape is not None or args.table_training is not None):
+            raise InputError(f"{'--table-shape' if args.table_shape is not None else '--table-training'} sets the "
+                             "table of --selection table; --selection nearest has none")
+        if args.table_training is None:
+            args.table_training = "table"
         for name in ("n_base", "n_selection", "n_pool", "n_hard", "batch", "probes"):
             check_range(_option(name), getattr(args, name), 0 if name == "probes" else 1, MAX_SAMPLES)
         check_range("--rounds", args.rounds, 1, 1000)
@@ -288,7 +302,13 @@ def _plan(args) -> dict:
         for name in ("n_train", "n_dense"):
             check_range(_option(name), getattr(args, name), 1, MAX_SAMPLES)
         if args.workspace_budget is not None:
+            if geometry.name != "stylus":
+                raise InputError(f"--workspace-budget sets the stylus's certified workspace-wide rule; the "
+                                 f"{geometry.name} mechanism reports none")
             check_range("--workspace-budget", args.workspace_budget, 0, 1 << 24)
+        if getattr(args, "z_range", None) is not None and (args.mode or field_default(go.GeometryConstraints, "mode")) != "free":
+            raise InputError("--z-range sets the heights of --mode free; the base points of the other modes lie "
+                             "in z = 0")
         plan["constraints"] = constraints_from_args(args, geometry)
         plan["settings"] = go.GeometrySettings(objective=args.objective, smooth=smooth, steps=args.steps,
                                                n_train=args.n_train, n_dense=args.n_dense,

@@ -14,7 +14,8 @@ from ._common import (add_output_arguments, check_range, claim_output, check_out
 
 HELP = "simulate real-time tracking: fixed, refreshed (K, K_cert) and Newton Jacobians"
 DESCRIPTION = (
-    "Simulate smooth random stylus trajectories (end-point speed <= v), sample the rod lengths every T "
+    "Simulate smooth random trajectories of the mechanism (attachment-point speed <= v), sample its actuator "
+    "coordinates every T "
     "(optionally noisy and quantised), run N estimator iterations per sample from the last estimate, and "
     "compare Jacobian policies: the fixed nominal, refreshed every K (Lemmas) or K_cert (certified) "
     "intervals, and full Newton. Writes DIR/track.json and DIR/track.png."
