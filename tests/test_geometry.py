@@ -295,3 +295,19 @@ def test_condition_limits_are_checked_alike(geometry, bad):
     with pytest.raises(ValueError, match="finite"):
         hj.DesignConstraints(max_condition=float("inf"))
     hj.validate_geometry(geometry, max_condition=float("inf"))  # no limit
+
+
+def test_pose_conversions_take_lists_and_name_bad_shapes(geometry):
+    """Python sequences are accepted like arrays (inside the jit they arrived as lists of
+    tracers and were refused), and shapes that clash are named."""
+    x0 = np.asarray(geometry.nominal)
+    np.testing.assert_array_equal(hj.workspace_coordinates(x0.tolist()), hj.workspace_coordinates(x0))
+    np.testing.assert_array_equal(hj.pose_from_centre([0.0, 0.0, 400.0], 0.0, 0.0, 145.0), x0)
+    c, az, el = hj.centre_direction(x0.tolist())
+    np.testing.assert_allclose(np.asarray(c), [0.0, 0.0, 400.0])
+    with pytest.raises(ValueError, match="do not broadcast"):
+        hj.pose_from_centre(np.zeros((4, 3)), np.zeros(3), 0.0, 145.0)
+    with pytest.raises(ValueError, match=r"shape \(\.\.\., 6\)"):
+        hj.centre_direction(x0[:5])
+    with pytest.raises(ValueError, match="stylus_length must be a scalar"):
+        hj.pose_from_centre(np.zeros(3), 0.0, 0.0, [145.0, 145.0])

@@ -485,7 +485,6 @@ def nominal_pose(geometry: Geometry) -> jax.Array:
     return check_mechanism(geometry, validate=False).nominal
 
 
-@jax.jit  # one program per shape when called outside a trace, not one per primitive
 def pose_from_centre(centre, azimuth, elevation, stylus_length) -> jax.Array:
     """End points from centre and direction (docs/stylus.md#workspace-coordinates).
 
@@ -500,11 +499,22 @@ def pose_from_centre(centre, azimuth, elevation, stylus_length) -> jax.Array:
     Returns:
         ``(..., 6)`` pose ``(p, q)`` in mm.
     """
+    from .._checks import batch_shape
+
+    # Checked here, outside the jit (which would hand a Python list over as a list of tracers).
     centre = jnp.asarray(real_array("centre", centre))
     azimuth, elevation = jnp.asarray(real_array("azimuth", azimuth)), jnp.asarray(real_array("elevation", elevation))
-    stylus_length = real_array("stylus_length", stylus_length)
+    stylus_length = jnp.asarray(real_array("stylus_length", stylus_length))
     if centre.ndim == 0 or centre.shape[-1] != 3:
         raise InputError(f"centre must have shape (..., 3), got {tuple(centre.shape)}")
+    if stylus_length.ndim != 0:
+        raise InputError(f"stylus_length must be a scalar (mm), got shape {tuple(stylus_length.shape)}")
+    batch_shape(("centre", centre.shape[:-1]), ("azimuth", azimuth.shape), ("elevation", elevation.shape))
+    return _pose_from_centre(centre, azimuth, elevation, stylus_length)
+
+
+@jax.jit  # one program per shape when called outside a trace, not one per primitive
+def _pose_from_centre(centre, azimuth, elevation, stylus_length) -> jax.Array:
     w = jnp.stack(
         [jnp.cos(elevation) * jnp.cos(azimuth), jnp.cos(elevation) * jnp.sin(azimuth), jnp.sin(elevation)],
         axis=-1,
@@ -513,7 +523,6 @@ def pose_from_centre(centre, azimuth, elevation, stylus_length) -> jax.Array:
     return jnp.concatenate([centre - half, centre + half], axis=-1)
 
 
-@jax.jit  # one program per shape when called outside a trace, not one per primitive
 def centre_direction(x) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Centre, azimuth and elevation of poses; the inverse of :func:`pose_from_centre`.
 
@@ -524,7 +533,13 @@ def centre_direction(x) -> tuple[jax.Array, jax.Array, jax.Array]:
         ``(centre (..., 3) mm, azimuth (...) rad in (-π, π], elevation (...) rad in [-π/2, π/2])``
         of the direction ``w = (q - p)/|q - p|``.
     """
-    x = jnp.asarray(x)
+    from .._checks import as_poses
+
+    return _centre_direction(as_poses("x", x))
+
+
+@jax.jit  # one program per shape when called outside a trace, not one per primitive
+def _centre_direction(x) -> tuple[jax.Array, jax.Array, jax.Array]:
     p, q = x[..., :3], x[..., 3:]
     d = q - p
     horizontal = jnp.hypot(d[..., 0], d[..., 1])

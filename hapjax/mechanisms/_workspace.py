@@ -80,10 +80,14 @@ def poses_from_coordinates(coords, stylus_length) -> jax.Array:
     return centre_pose(coords, stylus_length)
 
 
-@jax.jit  # one program per shape, not one per primitive
 def workspace_coordinates(x) -> jax.Array:
     """``(..., 6)`` poses -> ``(..., 5)`` (centre x, y, z mm; azimuth, elevation deg)."""
-    return centre_coordinates(as_poses("x", x))
+    return _workspace_coordinates(as_poses("x", x))  # checked outside the jit (lists would arrive as tracers)
+
+
+@jax.jit  # one program per shape, not one per primitive
+def _workspace_coordinates(x) -> jax.Array:
+    return centre_coordinates(x)
 
 
 def _uniform_rows(key, indices, width, dtype):
