@@ -334,3 +334,18 @@ def test_bad_arguments_are_named_before_tracing(geometry):
     np.testing.assert_allclose(jax.jit(lambda y: B.sigma_e(geometry, y))(x), B.sigma_e(geometry, x), rtol=1e-12)
     g = jax.grad(lambda n: B.sigma_e(geometry, x, nominal=n).sum())(geometry.nominal)
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_the_stylus_covering_keeps_to_its_budget(geometry):
+    """A budget below the first covering (2^3 x 4^2 = 128 cells) was exceeded without a word
+    (budget 10 made 128 evaluations); bad ``initial`` pairs raised ZeroDivisionError or
+    unpacking errors. Within budget, the evaluations never exceed it."""
+    assert nb.min_budget(geometry) == 128
+    with pytest.raises(ValueError, match="first covering, 2\\^3 x 4\\^2 = 128 cells"):
+        nb.delta_certified(geometry, 2.0, budget=10)
+    for initial in ((0, 0), (1, 1, 1), (-1, 2), (1.5, 2)):
+        with pytest.raises(ValueError, match="initial must be two positive counts"):
+            nb.delta_certified(geometry, 2.0, initial=initial)
+    for budget in (10, 200, 1000):
+        cert = nb.delta_certified(geometry, 2.0, budget=budget, initial=(1, 1))
+        assert 1 <= cert.evaluations <= budget

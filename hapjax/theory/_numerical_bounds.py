@@ -354,6 +354,13 @@ def delta_certified(geometry, r, *, budget: int = DEFAULT_BUDGET, initial=None, 
     return _delta_certified_generic(geometry, r, budget=budget, initial=initial, nominal=nominal)
 
 
+def min_budget(mechanism) -> int:
+    """The fewest cell evaluations :func:`delta_certified` accepts for ``mechanism`` at its
+    default ``initial``: the stylus's first covering (2^3 x 4^2 cells); 1 for the others,
+    whose first grid follows the budget."""
+    return 2**3 * 4**2 if is_stylus(mechanism) else 1
+
+
 def _delta_certified_stylus(geometry, r, *, budget: int = DEFAULT_BUDGET, initial: tuple[int, int] = (2, 4),
                             nominal=None) -> CertifiedBound:
     """The stylus's covering (``docs/certified.md#cells``).
@@ -395,7 +402,13 @@ def _delta_certified_stylus(geometry, r, *, budget: int = DEFAULT_BUDGET, initia
     w0 = (nom[3:] - nom[:3]) / np.linalg.norm(nom[3:] - nom[:3])
     basis = jnp.asarray(np.stack([w0, *_tangent_basis(w0)]), nominal.dtype)
     t_max = math.tan(2.0 * math.asin(r / L))
-    n_m, n_t = initial
+    try:
+        n_m, n_t = (count("initial (cells per axis)", v, minimum=1) for v in initial)
+    except (TypeError, ValueError):
+        raise InputError(f"initial must be two positive counts (n_m, n_t) of cells per axis, got {initial!r}") from None
+    if n_m**3 * n_t**2 > budget:
+        raise InputError(f"the first covering, {n_m}^3 x {n_t}^2 = {n_m**3 * n_t**2} cells (initial = {initial!r}), "
+                         f"exceeds the budget of {budget} cell evaluations: give a larger budget or a smaller initial")
     cm = (np.arange(n_m) + 0.5) / n_m * 2.0 * r - r
     ct = (np.arange(n_t) + 0.5) / n_t * 2.0 * t_max - t_max
     coords = np.stack(np.meshgrid(cm, cm, cm, ct, ct, indexing="ij"), -1).reshape(-1, 5)
