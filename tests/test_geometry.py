@@ -218,6 +218,10 @@ def test_stylus_helpers_refuse_what_they_cannot_mean(geometry, tmp_path):
         (lambda: bounds.error_norm(geometry, x[:, :2]), r"shape \(\.\.\., 6\)"),
         (lambda: hj.pose_from_centre(np.zeros(3) + 1j, 0.0, 0.0, 145.0), "real"),
         (lambda: hj.save_nominals(np.asarray(geometry.nominal)[None] + 0j, tmp_path / "n.json"), "real"),
+        # A file that load_nominals would refuse, and extras that are not JSON (a json TypeError).
+        (lambda: hj.save_nominals(np.asarray(geometry.nominal)[None], tmp_path / "n.json", count=5), "count is 5"),
+        (lambda: hj.save_nominals(np.asarray(geometry.nominal)[None], tmp_path / "n.json", settings=object()),
+         "JSON values"),
     ]
     for f, match in cases:
         with pytest.raises(ValueError, match=match):

@@ -240,11 +240,18 @@ def save_nominals(nominals, path: str | os.PathLike, *, table: dict | None = Non
     bad = [k for k in extra if k not in NOMINAL_FILE_KEYS]
     if bad:
         raise InputError(f"unknown nominal-file key {bad[0]!r}; known: {', '.join(NOMINAL_FILE_KEYS)}")
-    data = {"nominal_poses_mm": arr.tolist(), "count": int(arr.shape[0]), **extra}
+    if "count" in extra and extra["count"] != arr.shape[0]:  # load_nominals would refuse the file
+        raise InputError(f"count is {extra['count']!r} but there are {arr.shape[0]} nominal poses; leave count out")
+    data = {"nominal_poses_mm": arr.tolist(), "count": int(arr.shape[0]), **{k: v for k, v in extra.items() if k != "count"}}
     if table is not None:
         data["table"] = table if isinstance(table, dict) else table.to_dict()
-    from .._files import write_json
+    from .._files import json_text, write_json
 
+    try:
+        json_text(data)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"the nominal file's extra keys must hold JSON values (finite numbers, text, lists, "
+                         f"dicts): {err}") from None
     write_json(path, data)
 
 
