@@ -349,3 +349,15 @@ def test_the_stylus_covering_keeps_to_its_budget(geometry):
     for budget in (10, 200, 1000):
         cert = nb.delta_certified(geometry, 2.0, budget=budget, initial=(1, 1))
         assert 1 <= cert.evaluations <= budget
+
+
+def test_rate_formulas_refuse_nan_and_negative_constants():
+    """``ρ = |1 - α| + α(δ + ε)`` and ``ρ^N`` returned NaN for a NaN constant and a
+    negative 'rate' for a negative one; an infinite constant (no bound) stays allowed."""
+    for call in (lambda: bounds.rho_theorem(float("nan"), 0.1), lambda: bounds.rho_theorem(-1.0, 0.1),
+                 lambda: bounds.rho_theorem(0.3, -0.1), lambda: bounds.n_step_factor(float("nan"), 8)):
+        with pytest.raises(ValueError, match="non-negative bound"):
+            call()
+    assert float(bounds.rho_theorem(float("inf"), 0.1)) == math.inf
+    assert float(bounds.rho_theorem(0.3, 0.1)) == pytest.approx(0.4)
+    assert float(jax.grad(lambda d: bounds.rho_theorem(d, 0.1))(0.3)) == pytest.approx(1.0)

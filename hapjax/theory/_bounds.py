@@ -172,6 +172,14 @@ def _check_alpha(alpha):
         raise InputError(f"the Theorem needs alpha > 0, got {alpha!r}")
 
 
+def _non_negative_bound(name, value) -> None:
+    """``ValueError`` where a concrete bound is NaN or negative (``inf``, no bound, is allowed)."""
+    if is_concrete(value):
+        a = np.asarray(value, np.float64)
+        if np.any(np.isnan(a)) or np.any(a < 0):
+            raise InputError(f"{name} must be a non-negative bound (inf allowed), got {value!r}")
+
+
 def rho_theorem(delta_, epsilon_, alpha=1.0) -> jax.Array:
     """The Theorem's contraction factor from any valid constants (``docs/theory.md#theorem``),
 
@@ -183,6 +191,8 @@ def rho_theorem(delta_, epsilon_, alpha=1.0) -> jax.Array:
     """
     _check_alpha(alpha)
     delta_, epsilon_ = jnp.asarray(real_array("delta", delta_)), real_array("epsilon", epsilon_)
+    _non_negative_bound("delta", delta_)
+    _non_negative_bound("epsilon", epsilon_)
     alpha = jnp.asarray(alpha, delta_.dtype)
     return jnp.abs(1.0 - alpha) + alpha * (delta_ + jnp.asarray(epsilon_, delta_.dtype))
 
@@ -481,6 +491,7 @@ def n_step_factor(rho_, iters) -> jax.Array:
         iters: ``N >= 1`` iterations per interval.
     """
     rho_, iters = real_array("rho", rho_), real_array("iters", iters)
+    _non_negative_bound("rho", rho_)
     if is_concrete(iters) and (np.any(np.asarray(iters) < 1) or not np.all(np.asarray(iters) % 1 == 0)):
         raise InputError(f"iters must be a positive integer, got {iters!r}")
     rho_ = jnp.asarray(rho_)
