@@ -38,7 +38,8 @@ def roundoff_floor(x_true_soa: jax.Array) -> jax.Array:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Contraction:
-    """Per-sample contraction metrics, each ``(n,)``.
+    """Per-sample contraction metrics, each ``(n,)`` for ``n`` samples (the batch shape
+    ``(...)`` from :func:`measure_contraction`).
 
     Attributes:
         rho_max: ``ρ̂ = max_k ρ_k`` over counted steps (the quantity the Theorem bounds);
@@ -225,8 +226,8 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     if iters > MAX_ITERS:
         raise InputError(f"iters must be at most {MAX_ITERS}, got {iters}")
     _check_alpha(alpha)
-    tol = _default_tol(tol, None)
     x_true = as_poses("x_true", x_true, width=geometry.n)
+    tol = _default_tol(tol, x_true.dtype, " (the error norm's units, mm)")
     e0 = as_poses("e0", e0, x_true.dtype, width=geometry.n)
     named = [("x_true", x_true.shape[:-1]), ("e0", e0.shape[:-1])]
     if nominal is not None:

@@ -55,10 +55,10 @@ def _check_alpha(alpha):
     return alpha
 
 
-def _default_tol(tol, dtype) -> float:
+def _default_tol(tol, dtype, unit: str = " (actuator units)") -> float:
     if tol is None:
         return DEFAULT_TOL_MM[np.dtype(dtype)]
-    return positive("tol", tol, unit=" (mm)")
+    return positive("tol", tol, unit=unit)
 
 
 def _check_nominal_jacobian(geometry, nominal) -> None:
