@@ -469,3 +469,19 @@ def test_native_loop_map_equals_the_jax_loop_map(name, monkeypatch):
             np.testing.assert_array_equal(np.isfinite(u), np.isfinite(v), err_msg=k)
             ok = np.isfinite(u)
             np.testing.assert_allclose(v[ok], u[ok], rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+def test_map_spec_checks_its_fields():
+    """axes given as one name were split into letters, and a non-boolean worst_direction
+    or a malformed table ended in TypeError, KeyError or a wrong count of errors per pose."""
+    MapSpec = hj.MapSpec
+    assert MapSpec(axes="azimuth").axes == ("azimuth",)
+    assert MapSpec(axes="x, y").axes == ("x", "y")
+    assert MapSpec(r=np.float32(6)).r == 6.0 and type(MapSpec(r=np.float32(6)).r) is float
+    for kw, match in ((dict(axes=3), "axes must be a sequence"), (dict(axes=[1, 2]), "axes must be map coordinate"),
+                      (dict(worst_direction="no"), "worst_direction must be True or False"),
+                      (dict(worst_direction=5), "worst_direction must be True or False"),
+                      (dict(table={}), "table must hold axes, edges and assignment"),
+                      (dict(table="x"), "table must be a NominalTable"), (dict(r=True), "r must be a positive")):
+        with pytest.raises(ValueError, match=match):
+            MapSpec(**kw)

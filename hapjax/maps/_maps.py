@@ -108,12 +108,29 @@ class MapSpec:
 
     def __post_init__(self):
         if self.axes is not None:
-            object.__setattr__(self, "axes", tuple(self.axes))
+            axes = self.axes.split(",") if isinstance(self.axes, str) else self.axes  # "x,y" as on the command line
+            try:
+                axes = tuple(axes)
+            except TypeError:
+                raise InputError(f"axes must be a sequence of map coordinate names, got {self.axes!r}") from None
+            if not all(isinstance(a, str) for a in axes):
+                raise InputError(f"axes must be map coordinate names, got {self.axes!r}")
+            object.__setattr__(self, "axes", tuple(a.strip() for a in axes))
+        if not isinstance(self.worst_direction, (bool, np.bool_)):
+            raise InputError(f"worst_direction must be True or False, got {self.worst_direction!r}")
+        object.__setattr__(self, "worst_direction", bool(self.worst_direction))
         if self.table is not None and not isinstance(self.table, tuple):
             # Held as nested tuples (axes, edges, assignment): hashable, and exact in the fingerprint.
+            if not (isinstance(self.table, dict) or hasattr(self.table, "to_dict")):
+                raise InputError(f"table must be a NominalTable or its dict (load_table), got {type(self.table).__name__}")
             t = self.table if isinstance(self.table, dict) else self.table.to_dict()
-            object.__setattr__(self, "table", (tuple(t["axes"]), tuple(tuple(float(v) for v in e) for e in t["edges"]),
-                                               tuple(int(a) for a in t["assignment"])))
+            try:
+                table = (tuple(t["axes"]), tuple(tuple(float(v) for v in e) for e in t["edges"]),
+                         tuple(int(a) for a in t["assignment"]))
+            except (KeyError, TypeError, ValueError) as err:
+                raise InputError(f"table must hold axes, edges and assignment (a NominalTable's dict), "
+                                 f"got {type(err).__name__}: {err}") from None
+            object.__setattr__(self, "table", table)
         if self.kind not in ("box", "ball"):
             raise InputError(f"workspace kind must be 'box' or 'ball', got {self.kind!r}")
         if self.poses not in ("random", "grid"):
@@ -136,8 +153,10 @@ class MapSpec:
             raise InputError(f"seed must be in 0..2^32-1, got {self.seed}")
         for name in ("r", "d", "alpha", "tol", "other_pose"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if isinstance(v, (bool, np.bool_)) or not (isinstance(v, (int, float, np.integer, np.floating))
+                                                         and math.isfinite(v) and v > 0):
                 raise InputError(f"{name} must be a positive finite number, got {v!r}")
+            object.__setattr__(self, name, float(v))
         if self.dtype not in ("float64", "float32"):
             raise InputError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
         if self.axes is not None and (not 1 <= len(self.axes) <= 3 or len(set(self.axes)) != len(self.axes)):
