@@ -102,7 +102,10 @@ def atomic_write(path: str | os.PathLike, write: Callable, *, text: bool = False
     fsync it, and move it over ``path``; on any error the temporary file is removed and
     ``path`` is left as it was. A folder that is missing or not writable, or a ``path``
     that is a folder: :class:`FileProblem` naming ``path``."""
-    path = os.fspath(path)
+    try:
+        path = os.fspath(path)
+    except TypeError:
+        raise FileProblem(f"the file name must be text or a path, got {type(path).__name__}") from None
     folder, name = os.path.split(path)
     fd, tmp = _temp_in(folder, name)
     try:

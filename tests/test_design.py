@@ -505,3 +505,16 @@ def test_a_bad_nominal_is_refused_not_spread(geometry, bad, why):
             hj.nearest_nominal(x, noms)
     idx, r = hj.nearest_nominal(x, noms[:1])  # the good one alone still serves every pose
     assert np.all(np.asarray(idx) == 0) and np.all(np.isfinite(np.asarray(r)))
+
+
+def test_counts_of_the_design_loops_are_checked(geometry):
+    """TrainingSamples took 4.5 base samples (total 12.5); place_nominals(count=1.5) failed
+    deep in JAX; held_out_set took factor '5' to a TypeError."""
+    with pytest.raises(ValueError, match="TrainingSamples.n_base must be a positive integer"):
+        pl.TrainingSamples(n_base=4.5)
+    assert pl.TrainingSamples(n_base=np.int64(8)).n_base == 8
+    for count in (1.5, "2", 0):
+        with pytest.raises(ValueError, match=r"count \(nominals\) must be a positive integer"):
+            hj.place_nominals(jax.random.key(0), geometry, WS, count)
+    with pytest.raises(ValueError, match="factor must be a positive integer"):
+        de.held_out_set(jax.random.key(0), WS, SMALL, geometry, "5")

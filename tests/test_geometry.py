@@ -315,3 +315,19 @@ def test_pose_conversions_take_lists_and_name_bad_shapes(geometry):
         hj.centre_direction(x0[:5])
     with pytest.raises(ValueError, match="stylus_length must be a scalar"):
         hj.pose_from_centre(np.zeros(3), 0.0, 0.0, [145.0, 145.0])
+
+
+def test_constructors_and_files_name_bad_values(geometry):
+    """Text, booleans and complex numbers in a workspace or box, a mechanism named by a
+    list and a file name that is not a path reached NumPy's or Python's own errors."""
+    from hapjax.mechanisms._base import Box
+
+    for call, match in ((lambda: hj.Workspace(centre="abc"), "Workspace.centre must hold real numbers"),
+                        (lambda: hj.Workspace(centre=True), "Workspace.centre must hold numbers"),
+                        (lambda: hj.Workspace(centre=(0, 0, 400j)), "Workspace.centre must be real"),
+                        (lambda: Box("ab", "cd"), "Box.lower must hold real numbers"),
+                        (lambda: hj.default_geometry(["stylus"]), "named by text"),
+                        (lambda: hj.save_geometry(geometry, None), "file name must be text or a path")):
+        with pytest.raises(ValueError, match=match):
+            call()
+    assert hj.Workspace(centre=[0, 0, 400]).centre == (0.0, 0.0, 400.0)

@@ -214,3 +214,16 @@ def test_certify_says_plainly_when_nothing_is_certified(tmp_path, capsys):
     res = json.loads((out / "certify.json").read_text())
     assert code == 0 and res["K_workspace"] == 0 and res["K_upper"] > 0 and res["inversions_per_s"] is None
     assert "no interval is certified at every nominal" in text and "--bounds" in text
+
+
+def test_tracking_check_names_bad_counts_and_durations():
+    """starts=0 raised ZeroDivisionError and a negative duration ran silently."""
+    g = hj.default_geometry()
+    for kw, match in ((dict(starts=0), "starts must be a positive integer"),
+                      (dict(duration=-1.0), "duration must be a finite positive"),
+                      (dict(duration=float("nan")), "duration must be a finite positive"),
+                      (dict(per_start=1.5), "per_start must be a positive integer")):
+        with pytest.raises(ValueError, match=match):
+            wr.tracking_check(g, 2, jax.random.key(0), **kw)
+    with pytest.raises(ValueError, match="key must be a jax.random key"):
+        wr.tracking_check(g, 2, 0)

@@ -40,6 +40,11 @@ STEP_MM = 0.5
 def held_out_set(key, workspace, samples: pl.TrainingSamples, mechanism, factor: int = 5) -> jax.Array:
     """``(factor * samples.total, n)`` uniform poses of the workspace box disjoint from every
     training index (``mechanism``: the mechanism, or for the stylus its length)."""
+    from .._checks import count
+
+    if not isinstance(samples, pl.TrainingSamples):
+        raise InputError(f"samples must be a TrainingSamples, got {type(samples).__name__}")
+    factor = count("factor", factor, minimum=1)
     if factor < 5:
         raise InputError(f"the held-out set must be at least 5x the training set, got factor {factor}")
     return pl.sample_box(key, workspace, factor * samples.total, mechanism, start=samples.held_out_start)
@@ -265,10 +270,10 @@ def place_nominals(
 
     ``progress`` (optional): a callable ``total -> tqdm-like bar``.
     """
-    if count < 1:
-        raise InputError(f"count must be a positive number of nominals, got {count}")
-    if starts < 1:
-        raise InputError(f"starts must be >= 1, got {starts}")
+    from .._checks import count as _count
+
+    count = _count("count (nominals)", count, minimum=1)
+    starts = _count("starts", starts, minimum=1)
     workspace = pl.check_workspace(workspace, geometry)
     base = samples.base_set(key, workspace, geometry)
     selection = samples.selection_set(key, workspace, geometry)

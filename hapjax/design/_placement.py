@@ -737,8 +737,10 @@ class TrainingSamples:
     rounds: int = 10
 
     def __post_init__(self):
-        if min(self.n_base, self.n_selection, self.n_pool, self.n_hard, self.rounds) < 1:
-            raise InputError(f"every TrainingSamples size must be positive, got {self}")
+        from .._checks import count
+
+        for name in ("n_base", "n_selection", "n_pool", "n_hard", "rounds"):
+            object.__setattr__(self, name, count(f"TrainingSamples.{name}", getattr(self, name), minimum=1))
         if self.n_hard > self.n_pool:
             raise InputError(f"n_hard ({self.n_hard}) cannot exceed n_pool ({self.n_pool})")
 

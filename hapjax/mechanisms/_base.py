@@ -63,7 +63,10 @@ class Box:
     upper: tuple
 
     def __post_init__(self):
-        lo, hi = np.asarray(self.lower, np.float64), np.asarray(self.upper, np.float64)
+        from .._strict import real_array
+
+        lo = np.asarray(real_array("Box.lower", self.lower), np.float64)
+        hi = np.asarray(real_array("Box.upper", self.upper), np.float64)
         if lo.ndim != 1 or lo.shape != hi.shape or lo.size == 0:
             raise InputError(f"Box.lower and Box.upper must be 1-D of one length, got {self.lower!r}, {self.upper!r}")
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):

@@ -31,6 +31,8 @@ def mechanism_names() -> tuple[str, ...]:
 
 
 def _module(name: str):
+    if not isinstance(name, str):
+        raise InputError(f"the mechanism must be named by text ({', '.join(_MODULES)}), got {name!r}")
     if name not in _MODULES:
         from .._strict import closest
 

@@ -43,8 +43,10 @@ class Workspace:
     elevation_deg: tuple = (-30.0, 30.0)
 
     def __post_init__(self):
+        from .._strict import real_array
+
         for name, n in (("centre", 3), ("half_widths", 3), ("azimuth_deg", 2), ("elevation_deg", 2)):
-            v = np.asarray(getattr(self, name), np.float64)
+            v = np.asarray(real_array(f"Workspace.{name}", getattr(self, name)), np.float64)
             if v.shape != (n,) or not np.all(np.isfinite(v)):
                 raise InputError(f"Workspace.{name} must be {n} finite numbers, got {getattr(self, name)!r}")
             object.__setattr__(self, name, tuple(float(a) for a in v))

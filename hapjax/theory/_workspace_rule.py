@@ -574,7 +574,13 @@ def tracking_check(mechanism, k: int, key, workspace=None, *, starts: int = 16, 
     from ..design import _placement as pl
     from ..theory import _tracking
 
+    from .._checks import positive, prng_key
+
     k = count("k (intervals)", k, minimum=1)
+    starts, per_start = count("starts", starts, minimum=1), count("per_start", per_start, minimum=1)
+    iters = count("iters", iters, minimum=1)
+    duration = positive("duration", duration, unit=" (s)")
+    prng_key(key)
     motion = motion or _tracking.MotionSettings()
     workspace = pl.check_workspace(workspace, mechanism)
     lo, hi = (np.asarray(a, np.float64) for a in pl._box(workspace))
