@@ -172,13 +172,14 @@ def sha256_text(text: str) -> str:
 # ----------------------------------------------------------------------------- paths
 
 
-def check_path_text(path, what: str) -> str:
-    """``path`` as a string, or :class:`FileProblem` for an empty name or a NUL byte."""
+def check_path_text(path, what: str, kind: str = "folder") -> str:
+    """``path`` as a string, or :class:`FileProblem` for an empty name or a NUL byte (the
+    message asks for a ``kind``: ``"folder"`` or ``"file"``)."""
     path = os.fspath(path) if isinstance(path, os.PathLike) else path
     if not isinstance(path, str) or not path.strip():
-        raise FileProblem(f"{what} is empty: name a folder")
+        raise FileProblem(f"{what} is empty: name a {kind}")
     if "\x00" in path:
-        raise FileProblem(f"{what} {path!r} contains a NUL character: name a real folder")
+        raise FileProblem(f"{what} {path!r} contains a NUL character: name a real {kind}")
     return path
 
 

@@ -141,7 +141,7 @@ def check_range(option: str, value, lo=None, hi=None, what: str = "") -> None:
 def read_json(path, option: str):
     """The JSON value in the file ``path`` named by ``option``, read strictly."""
     name = f"{option} {path}"
-    path = _files.check_path_text(path, option)
+    path = _files.check_path_text(path, option, "file")
     try:
         st = os.stat(path)
     except FileNotFoundError:

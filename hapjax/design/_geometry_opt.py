@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._checks import condition_limit
+from .._checks import condition_limit, non_negative, positive
 from .._errors import InputError
 from ..design import _objectives as obj
 from ..design import _placement as pl
@@ -121,8 +121,9 @@ class GeometryConstraints:
         lo, hi = self.rod_range
         if not (0 <= lo < hi) or self.margin < 0 or 2 * self.margin >= hi - lo:
             raise InputError(f"rod_range must be 0 <= lo < hi with room for the margin, got {self.rod_range}, {self.margin}")
-        if not self.radius_max > 0 or self.min_separation < 0 or self.min_sigma_j < 0:
-            raise InputError("radius_max must be positive, min_separation and min_sigma_j non-negative")
+        positive("radius_max", self.radius_max, unit=" (mm)")
+        non_negative("min_separation", self.min_separation, unit=" (mm)")
+        non_negative("min_sigma_j", self.min_sigma_j)
         if not self.z_range[0] < self.z_range[1]:
             raise InputError(f"z_range must be (lo, hi) with lo < hi, got {self.z_range}")
         object.__setattr__(self, "ring_centre", tuple(float(v) for v in self.ring_centre))

@@ -369,8 +369,8 @@ class PlacementSettings:
             raise InputError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
         if self.steps < 0 or self.batch < 1 or self.probes < 0:
             raise InputError(f"steps and probes must be >= 0 and batch >= 1, got {self.steps}, {self.probes}, {self.batch}")
-        if not (self.learning_rate > 0 and self.temperature_start > 0 and self.d > 0):
-            raise InputError("learning_rate, temperature_start and d must be positive")
+        for name in ("learning_rate", "temperature_start", "d"):
+            positive(name, getattr(self, name))
         if self.reassign_every < 1:
             raise InputError(f"reassign_every must be >= 1 round, got {self.reassign_every}")
         for name in ("corner_rounds", "corner_steps", "corner_top"):
@@ -737,8 +737,6 @@ class TrainingSamples:
     rounds: int = 10
 
     def __post_init__(self):
-        from .._checks import count
-
         for name in ("n_base", "n_selection", "n_pool", "n_hard", "rounds"):
             object.__setattr__(self, name, count(f"TrainingSamples.{name}", getattr(self, name), minimum=1))
         if self.n_hard > self.n_pool:
