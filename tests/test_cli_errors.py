@@ -580,3 +580,19 @@ def test_stylus_only_design_options_are_refused_for_the_delta(tmp_path, capsys, 
     refused(["optimize", "geometry", "--geometry", path, "--workspace-budget", "100", "--out", tmp_path / "o"], capsys,
             "--workspace-budget", "delta")
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("extra, geometry", [
+    (["--rod-range", "600", "610"], None), (["--min-separation", "500"], None), (["--min-sigma-j", "5"], None),
+    (["--max-condition", "1.01"], "delta"), (["--actuator-range", "5", "6"], "delta"),
+])
+def test_an_infeasible_start_is_refused_before_the_folder(extra, geometry, tmp_path, capsys, no_compute):
+    """Constraints the start geometry violates at the workspace's corners were found only by
+    the dense check, after the output folder was claimed (and about 8 s of work)."""
+    args = ["optimize", "geometry", *extra, "--out", tmp_path / "o"]
+    if geometry is not None:
+        path = tmp_path / f"{geometry}.json"
+        hj.save_geometry(hj.default_geometry(geometry), path)
+        args += ["--geometry", path]
+    refused(args, capsys, "the start geometry violates", "corner lattice")
+    assert not (tmp_path / "o").exists()

@@ -667,9 +667,11 @@ def _default_constraints(start):
 def check_start(start, constraints=None, workspace=None, settings: GeometrySettings | None = None) -> None:
     """The checks :func:`optimize_geometry` makes before computing anything: a valid start of a
     mechanism, constraints of the right kind, a workspace box of its map coordinates, a start
-    the parametrisation represents (or ``project_start``) and an objective it supports;
-    ``ValueError`` naming the problem. (Feasibility on the workspace needs the dense set and is
-    checked by :func:`optimize_geometry` before its first step.)"""
+    the parametrisation represents (or ``project_start``), an objective it supports, and the
+    constraints met on the workspace box's ``3^k`` lattice (its corners, edge midpoints and
+    centre: where a start violates them grossly); ``ValueError`` naming the problem. (Full
+    feasibility on the workspace needs the dense set and is checked by
+    :func:`optimize_geometry` before its first step.)"""
     from ..mechanisms._base import check_mechanism
 
     check_mechanism(start, "the start geometry")
@@ -683,11 +685,23 @@ def check_start(start, constraints=None, workspace=None, settings: GeometrySetti
             raise InputError(f"GeometryConstraints describe the stylus's base points; use DesignConstraints for the "
                              f"{start.name} mechanism")
         _stylus_start(start, constraints, workspace)
+        x = check_set(workspace, start.stylus_length, 3)
+        slacks = jax.jit(lambda g: constraint_slacks(g, constraints, x, 0.5 * constraints.margin))(start)
     elif isinstance(constraints, DesignConstraints):
-        _Design(start, constraints, workspace).params(start)
+        design = _Design(start, constraints, workspace)
+        design.params(start)
+        x = check_set(workspace, start, 3)
+        design.resolve(x)
+        slacks = jax.jit(lambda g: design.slacks(g, x, 0.5 * constraints.margin))(start)
     else:
         raise InputError(f"constraints must be GeometryConstraints (stylus) or DesignConstraints, got "
                          f"{type(constraints).__name__}")
+    slacks = {k: float(v) for k, v in slacks.items()}
+    bad = [k for k, v in slacks.items() if not v >= 0]
+    if bad:
+        raise InputError(f"the start geometry violates {', '.join(bad)} on the workspace's corner lattice (slacks "
+                         f"{', '.join(f'{k} {v:.4g}' for k, v in slacks.items())}); start from a feasible one or "
+                         "relax the constraints")
 
 
 def _stylus_start(start, c, workspace):
