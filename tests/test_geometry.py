@@ -331,3 +331,8 @@ def test_constructors_and_files_name_bad_values(geometry):
         with pytest.raises(ValueError, match=match):
             call()
     assert hj.Workspace(centre=[0, 0, 400]).centre == (0.0, 0.0, 400.0)
+
+
+def test_theorem_distance_names_clashing_batches(geometry):
+    with pytest.raises(ValueError, match=r"do not broadcast: x \(4,\), nominal \(3,\)"):
+        hj.theorem_distance(np.zeros((4, 6)), np.zeros((3, 6)))

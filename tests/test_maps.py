@@ -485,3 +485,14 @@ def test_map_spec_checks_its_fields():
                       (dict(table="x"), "table must be a NominalTable"), (dict(r=True), "r must be a positive")):
         with pytest.raises(ValueError, match=match):
             MapSpec(**kw)
+
+
+def test_run_map_names_a_bad_spec_or_device_list():
+    """spec=None raised AttributeError, devices=[] ZeroDivisionError, devices='cpu' an
+    AttributeError on a character."""
+    g = hj.default_geometry()
+    with pytest.raises(ValueError, match="spec must be a hapjax MapSpec"):
+        hj.run_map(None, g)
+    for devices in ([], "cpu", [1]):
+        with pytest.raises(ValueError, match="devices must be a"):
+            hj.run_map(hj.MapSpec(samples=64), g, devices=devices)

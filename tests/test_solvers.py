@@ -218,3 +218,12 @@ def test_singular_geometry_is_rejected():
     )
     with pytest.raises(ValueError, match="singular|conditioned"):
         hj.fk_fixed_jacobian(collinear, jnp.ones(6), collinear.nominal)
+
+
+@pytest.mark.parametrize("alpha", ["1", None, 1j, True])
+def test_alpha_must_be_a_real_positive_scalar(alpha):
+    """Text, None and complex step sizes ended in NumPy's TypeError; True was taken as 1."""
+    g = hj.default_geometry()
+    x = jnp.asarray(g.nominal)[None]
+    with pytest.raises(ValueError, match="alpha must be a finite positive scalar"):
+        hj.fk_fixed_jacobian(g, hj.inverse_kinematics(g, x), x, alpha=alpha)

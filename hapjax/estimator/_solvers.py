@@ -49,6 +49,8 @@ class Solution:
 
 def _check_alpha(alpha):
     if is_concrete(alpha):
+        if alpha is None or isinstance(alpha, (str, bytes, bool)) or np.iscomplexobj(alpha):
+            raise InputError(f"alpha must be a finite positive scalar, got {alpha!r}")
         a = np.asarray(alpha)
         if a.shape != () or not np.isfinite(a) or not a > 0:
             raise InputError(f"alpha must be a finite positive scalar, got {alpha!r}")

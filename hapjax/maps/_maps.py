@@ -310,10 +310,27 @@ def contraction_loop(geometry: Mechanism, dtype) -> str | None:
     return _native.contract_target(geometry, jnp.dtype(dtype))
 
 
+def _check_devices(devices) -> list:
+    """``devices`` (default ``jax.devices()``) as a non-empty list of JAX devices, or ``ValueError``."""
+    if devices is None:
+        return list(jax.devices())
+    if isinstance(devices, (str, bytes)):
+        raise InputError(f"devices must be a list of JAX devices (jax.devices()), got {devices!r}")
+    try:
+        devs = list(devices)
+    except TypeError:
+        raise InputError(f"devices must be a list of JAX devices (jax.devices()), got {devices!r}") from None
+    if not devs or not all(isinstance(d, jax.Device) for d in devs):
+        raise InputError(f"devices must be a non-empty list of JAX devices (jax.devices()), got {devices!r}")
+    return devs
+
+
 def make_problem(spec: MapSpec, geometry: Mechanism, nominals=None) -> _Problem:
     """Validate the inputs (``ValueError`` before any tracing) and precompute constants."""
     if not jax.config.jax_enable_x64:
         raise InputError("maps need 64-bit integers for exact aggregates: enable jax_enable_x64")
+    if not isinstance(spec, MapSpec):
+        raise InputError(f"spec must be a hapjax MapSpec, got {type(spec).__name__}")
     geometry = check_mechanism(geometry)
     spec = spec.for_mechanism(geometry)
     nominals = validate_nominals(geometry, np.asarray(geometry.nominal)[None] if nominals is None else nominals)
@@ -630,7 +647,7 @@ def prepare(
     prob = make_problem(spec, geometry, nominals)
     spec = prob.spec
     k = spec.per_pose
-    devs = list(jax.devices() if devices is None else devices)
+    devs = _check_devices(devices)
     mesh = Mesh(np.array(devs), ("d",))
     nd = len(devs)
     bp = max(1, block_samples_ // k)

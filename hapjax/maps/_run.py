@@ -269,7 +269,7 @@ def _prepare(spec, geometry, nominals, fp, chunk_size, block_samples, devices, i
     """:func:`hapjax.maps._maps.prepare`, reusing the compiled programs of an earlier run of
     the same settings and block size in this process (the chunk size is a runtime value)."""
     _maps.check_sizes(chunk_size, block_samples)
-    devs = list(jax.devices() if devices is None else devices)
+    devs = _maps._check_devices(devices)
     # The class too: a subclass may change the kinematics without changing the JSON form.
     key = (fp, type(geometry), block_samples, tuple(str(d) for d in devs), jax.process_index())
     cached = _PREPARED.pop(key, None)
@@ -407,6 +407,8 @@ def _plan(spec, geometry, nominals):
     """``(problem, nominals, fingerprint, aggregate shapes)``: every check of the inputs,
     nothing compiled; remembered for the last few settings (the command line plans a map
     once to check it and once to run it)."""
+    if not isinstance(spec, _maps.MapSpec):
+        raise InputError(f"spec must be a hapjax MapSpec, got {type(spec).__name__}")
     gdict = geometry_to_dict(geometry)
     key = _checkpoint.fingerprint({"spec": spec.to_dict(), "geometry": gdict,
                                    "nominals": None if nominals is None else np.asarray(nominals, np.float64).tolist()})

@@ -182,8 +182,11 @@ def grid_workspace(workspace: Workspace, shape, stylus_length=145.0, dtype=None)
 
 def theorem_distance(x, nominal) -> jax.Array:
     """The Theorem's metric ``max(|p - p0|, |q - q0|)``, mm; broadcasts ``(..., 6)``."""
+    from .._checks import batch_shape
+
     x = as_poses("x", x)
     nominal = as_poses("nominal", nominal, x.dtype)
+    batch_shape(("x", x.shape[:-1]), ("nominal", nominal.shape[:-1]))
     dp = jnp.linalg.norm(x[..., :3] - nominal[..., :3], axis=-1)
     dq = jnp.linalg.norm(x[..., 3:] - nominal[..., 3:], axis=-1)
     return jnp.maximum(dp, dq)
