@@ -384,6 +384,13 @@ def test_negative_values_as_written(tmp_path, capsys):
     (["optimize", "nominals", "--count-max", "4"], ["--count-max", "--search-count"]),
     (["optimize", "geometry", "--z-range", "-10", "10"], ["--z-range", "--mode free"]),
     (["nosuch"], ["invalid choice"]),
+    (["map", "extra"], ["hapjax map: error: unrecognized arguments: extra", "see 'hapjax map --help'"]),
+    # Settings objects' field names said in the command line's words.
+    (["map", "--errors-per-pose", "0"], ["--errors-per-pose=0"]),
+    (["map", "--half-widths", "-1,1,1"], ["--half-widths must be non-negative"]),
+    (["track", "--v", "0"], ["--v must be a positive number"]),
+    (["optimize", "nominals", "--mode", "ring"], ["unrecognized arguments: --mode ring",
+                                                  "see 'hapjax optimize nominals --help'"]),
     (["optimize"], ["TARGET"]),
     # argparse drops a lone "--" from an option's values: no value at all, not an empty list.
     (["track", "--duration=--"], ["--duration", "expected one argument"]),

@@ -57,12 +57,40 @@ class Parser(argparse.ArgumentParser):
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {one_line(message)} (see '{self.prog} --help')\n")
 
+    def parse_args(self, args=None, namespace=None):
+        # Unknown arguments are found by the top parser; the remedy is the subcommand's help.
+        ns, extras = self.parse_known_args(args, namespace)
+        if extras:
+            cmd = " ".join(str(c) for c in (getattr(ns, "command", None), getattr(ns, "target", None)) if c)
+            prog = f"{self.prog} {cmd}" if cmd else self.prog
+            self.exit(2, f"{prog}: error: unrecognized arguments: {one_line(' '.join(extras))} (see '{prog} --help')\n")
+        return ns
+
     def _get_values(self, action, arg_strings):
         # argparse drops a lone "--" from an option's values, which leaves "--x=--" an empty
         # list where one value belongs.
         if action.option_strings and action.nargs is None and [a for a in arg_strings if a != "--"] == []:
             raise argparse.ArgumentError(action, "expected one argument")
         return super()._get_values(action, arg_strings)
+
+
+def in_options(names: dict):
+    """A context that re-raises an :class:`InputError` of a settings object with its field
+    names (``names``: field -> option, e.g. ``{"MotionSettings.v": "--v"}``) in the command
+    line's words."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def context():
+        try:
+            yield
+        except InputError as err:
+            text = str(err)
+            for field in sorted(names, key=len, reverse=True):  # "Workspace.centre" before "centre"
+                text = re.sub(rf"(?<![\w.-]){re.escape(field)}(?![\w])", names[field], text)
+            raise InputError(text) from None
+
+    return context()
 
 
 def one_line(text) -> str:

@@ -165,20 +165,27 @@ def _inputs(args):
     """Geometry, nominals, spec and whether the geometry is the reconstructed default."""
     from ..maps import _maps, _run
     from ..mechanisms._io import geometry_to_dict
-    from ._common import load_geometry, load_nominals
+    from ._common import in_options, load_geometry, load_nominals
 
     g = load_geometry(args.geometry)
     is_default = geometry_to_dict(g) == _run._default_dict(g.name)
     nominals, table = (None, None) if args.nominals is None else load_nominals(args.nominals, g)
-    kind, ws = _workspace(args, g)
-    spec = _maps.MapSpec(
+    with in_options({"Workspace.centre": "--centre", "Workspace.half_widths": "--half-widths",
+                     "Workspace.azimuth_deg": "--azimuth", "Workspace.elevation_deg": "--elevation"}):
+        kind, ws = _workspace(args, g)
+    with in_options({"errors_per_pose": "--errors-per-pose", "other_pose": "--other-pose"}):
+        spec = _make_spec(args, _maps, ws, kind, table)
+    return g, nominals, spec, is_default
+
+
+def _make_spec(args, _maps, ws, kind, table):
+    return _maps.MapSpec(
         workspace=ws, kind=kind, r=args.r, poses=args.poses,
         samples=args.samples, errors_per_pose=args.errors_per_pose, worst_direction=args.worst_direction,
         d=args.d, iters=args.iters, alpha=args.alpha, tol=args.tol, other_pose=args.other_pose,
         axes=None if args.axes is None else tuple(a.strip() for a in args.axes.split(",")), bins=args.bins, seed=args.seed, dtype=args.dtype,
         table=table,
     )
-    return g, nominals, spec, is_default
 
 
 def _check_run_options(args) -> None:

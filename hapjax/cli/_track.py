@@ -53,7 +53,10 @@ def _plan(args):
     geometry = load_geometry(args.geometry)
     check_range("--seed", args.seed, 0, 2**63 - 1)
     check_range("--cert-budget", args.cert_budget, 1, MAX_CERT_BUDGET)
-    motion = _tracking.MotionSettings(v=args.v, T=args.T)
+    from ._common import in_options
+
+    with in_options({"MotionSettings.v": "--v", "MotionSettings.T": "--T"}):
+        motion = _tracking.MotionSettings(v=args.v, T=args.T)
     settings = _tracking.TrackSettings(
         trajectories=args.trajectories, duration=args.duration, iters=args.iters, noise=args.noise,
         quantisation=args.quantisation, rho_target=args.rho_target, seed=args.seed, motion=motion,
