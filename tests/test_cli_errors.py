@@ -353,6 +353,7 @@ def test_negative_values_as_written(tmp_path, capsys):
     (["demo", "--poses", "1e12"], ["--poses"]),
     (["demo", "--poses", "abc"], ["whole number"]),
     (["demo", "--d", "nan"], ["finite"]),
+    (["demo", "--d", "0"], ["--d must be a length in (0, 1e6] mm, got 0"]),
     (["track", "--trajectories", "1e9"], ["--trajectories"]),
     (["track", "--duration", "1e300", "--T", "1e-300"], ["intervals"]),
     (["track", "--cert-budget", "1e12"], ["--cert-budget"]),

@@ -59,8 +59,8 @@ def run(args) -> int:
         raise InputError(f"--iters must be in 0..{MAX_ITERS} (the solvers converge in a handful), got {args.iters}")
     if not 0 <= args.seed < 2**63:
         raise InputError(f"--seed must be in 0..2^63-1, got {args.seed}")
-    if not (np.isfinite(args.d) and 0 <= args.d <= 1e6):
-        raise InputError(f"--d must be a length in 0..1e6 mm, got {args.d}")
+    if not (np.isfinite(args.d) and 0 < args.d <= 1e6):
+        raise InputError(f"--d must be a length in (0, 1e6] mm, got {args.d:g}")
     dtype = jnp.dtype(args.dtype)
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise InputError("float64 needs x64: jax.config.update('jax_enable_x64', True)")
