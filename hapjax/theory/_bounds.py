@@ -102,7 +102,6 @@ def gamma(geometry, r, nominal=None) -> jax.Array:
     rods' rows are differences of unit vectors whose arguments differ by at most ``r``
     (Dunkl-Williams: ``<= 2r/(2 l_i0 - r)``); the stylus row's is at most ``2√2 r/L``.
     """
-    check_mechanism(geometry, validate=False)
     _check_radius(geometry, r, _nominal(geometry, nominal))
     return _gamma(geometry, r, nominal)
 
@@ -118,7 +117,6 @@ def _gamma(geometry, r, nominal):
 def delta(geometry, r, nominal=None) -> jax.Array:
     """Lemma 1: ``σ(E(x)) <= δ(r) = γ(r) r`` for poses with both end points within ``r``
     of the nominal's and ``|p - q| = L`` (dimensionless)."""
-    check_mechanism(geometry, validate=False)
     return gamma(geometry, r, nominal) * jnp.asarray(r, geometry.stylus_length.dtype)
 
 
@@ -132,7 +130,6 @@ def epsilon(geometry, r, d, nominal=None) -> jax.Array:
     remainder is at most ``|h|^2/(2ℓ)``; rods 2, 3 see ``e_p``, rods 4-6 ``e_q``, the stylus
     ``e_p - e_q``, and ``|e_p|^4 + |e_q|^4 <= |e|^4``.
     """
-    check_mechanism(geometry, validate=False)
     nominal_ = _nominal(geometry, nominal)
     _check_radius(geometry, r, nominal_)
     d = real_array("d", d)
@@ -199,7 +196,6 @@ def rho_theorem(delta_, epsilon_, alpha=1.0) -> jax.Array:
 
 def jacobian_error(geometry, x, nominal=None) -> jax.Array:
     """``E(x) = I - J_0^{-1} J(x)``, ``(..., n, n)``; any mechanism."""
-    check_mechanism(geometry, validate=False)
     nominal = _nominal(geometry, nominal)
     x = as_poses("x", x, width=geometry.n)
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
@@ -225,7 +221,6 @@ def _weights(mechanism, dtype):
 def error_matrix(geometry, x, nominal=None) -> jax.Array:
     """``W E(x) W^{-1}``, ``(..., n, n)``: the Jacobian error in the error norm ``|W e|``
     (``W = diag(error_weights)``; ``E(x)`` itself when the mechanism declares none)."""
-    check_mechanism(geometry, validate=False)
     E = jacobian_error(geometry, x, nominal)
     w = _weights(geometry, E.dtype)
     if w is None:
@@ -317,7 +312,6 @@ def metric_lipschitz(mechanism, *, weighted: bool = False) -> float:
     (``docs/theory.md#error-norm``): the mechanism's ``metric_lipschitz_weighted()`` where it
     has one, else ``Λ / min(w)`` (``|x - y| <= |W (x - y)| / min(w)``); ``Λ`` without weights.
     """
-    check_mechanism(mechanism, validate=False)
     w = error_weights(mechanism)
     if weighted and w is not None:
         own = getattr(mechanism, "metric_lipschitz_weighted", None)
@@ -400,7 +394,6 @@ def second_order_constant(mechanism, r, d, nominal=None) -> float:
     scaled chart gives ``H' = Λ_W H_W(r + Λ_W d)`` (:func:`metric_lipschitz`,
     :func:`jacobian_lipschitz` with ``weighted=True``), bounding ``|R| <= (H'/2)|W e|^2``.
     """
-    check_mechanism(mechanism, validate=False)
     r, d = _radius("r", r), _radius("d", d)
     lam = metric_lipschitz(mechanism, weighted=True)
     return lam * jacobian_lipschitz(mechanism, r + lam * d, nominal, weighted=True)
@@ -425,7 +418,6 @@ def epsilon_bound(mechanism, r, d, nominal=None) -> float:
     """The second-order term that the certified and sampled rates use: Lemma 2's ``ε`` where
     the mechanism has Lemma constants (sharper, and the stylus figures' term), else
     :func:`epsilon_lipschitz`. Host-side float."""
-    check_mechanism(mechanism, validate=False)
     if has_lemma_constants(mechanism):
         return float(epsilon(mechanism, r, d, nominal))
     return epsilon_lipschitz(mechanism, r, d, nominal)
