@@ -81,9 +81,9 @@ def _plan(args):
                              f"({first} cells): give at least {first}")
     check_range("--cert-grid", args.cert_grid, 1, MAX_CERT_GRID)
     check_range("--cert-budget", args.cert_budget, 1, MAX_BUDGET)
-    from ..theory._reproduce import _check_cert_budget
+    from ..theory._numerical_bounds import check_budget
 
-    _check_cert_budget(geometry, args.cert_budget, "--cert-budget")
+    check_budget(geometry, args.cert_budget, "--cert-budget")
     names = tuple(geometry.workspace_axes)
     axes = tuple(geometry.default_map_axes) if args.axes is None else tuple(a.strip() for a in args.axes.split(","))
     if len(axes) != 2 or len(set(axes)) != 2 or any(a not in names for a in axes):

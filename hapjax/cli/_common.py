@@ -74,23 +74,17 @@ class Parser(argparse.ArgumentParser):
         return super()._get_values(action, arg_strings)
 
 
+@contextlib.contextmanager
 def in_options(names: dict):
-    """A context that re-raises an :class:`InputError` of a settings object with its field
-    names (``names``: field -> option, e.g. ``{"MotionSettings.v": "--v"}``) in the command
-    line's words."""
-    import contextlib
-
-    @contextlib.contextmanager
-    def context():
-        try:
-            yield
-        except InputError as err:
-            text = str(err)
-            for field in sorted(names, key=len, reverse=True):  # "Workspace.centre" before "centre"
-                text = re.sub(rf"(?<![\w.-]){re.escape(field)}(?![\w])", names[field], text)
-            raise InputError(text) from None
-
-    return context()
+    """Re-raise an :class:`InputError` of a settings object with its field names (``names``:
+    field -> option, e.g. ``{"MotionSettings.v": "--v"}``) in the command line's words."""
+    try:
+        yield
+    except InputError as err:
+        text = str(err)
+        for field in sorted(names, key=len, reverse=True):  # "Workspace.centre" before "centre"
+            text = re.sub(rf"(?<![\w.-]){re.escape(field)}(?![\w])", names[field], text)
+        raise InputError(text) from None
 
 
 def one_line(text) -> str:

@@ -174,18 +174,14 @@ def _inputs(args):
                      "Workspace.azimuth_deg": "--azimuth", "Workspace.elevation_deg": "--elevation"}):
         kind, ws = _workspace(args, g)
     with in_options({"errors_per_pose": "--errors-per-pose", "other_pose": "--other-pose"}):
-        spec = _make_spec(args, _maps, ws, kind, table)
+        spec = _maps.MapSpec(
+            workspace=ws, kind=kind, r=args.r, poses=args.poses,
+            samples=args.samples, errors_per_pose=args.errors_per_pose, worst_direction=args.worst_direction,
+            d=args.d, iters=args.iters, alpha=args.alpha, tol=args.tol, other_pose=args.other_pose,
+            axes=None if args.axes is None else tuple(a.strip() for a in args.axes.split(",")), bins=args.bins,
+            seed=args.seed, dtype=args.dtype, table=table,
+        )
     return g, nominals, spec, is_default
-
-
-def _make_spec(args, _maps, ws, kind, table):
-    return _maps.MapSpec(
-        workspace=ws, kind=kind, r=args.r, poses=args.poses,
-        samples=args.samples, errors_per_pose=args.errors_per_pose, worst_direction=args.worst_direction,
-        d=args.d, iters=args.iters, alpha=args.alpha, tol=args.tol, other_pose=args.other_pose,
-        axes=None if args.axes is None else tuple(a.strip() for a in args.axes.split(",")), bins=args.bins, seed=args.seed, dtype=args.dtype,
-        table=table,
-    )
 
 
 def _check_run_options(args) -> None:

@@ -129,11 +129,10 @@ def evaluate_nominals(
     """
     from .._checks import as_poses, count, positive, prng_key
     from .._strict import real_array
+    from ..maps._maps import validate_nominals
     from ..mechanisms._base import check_mechanism
 
     prng_key(key)
-    from ..maps._maps import validate_nominals
-
     check_mechanism(geometry, validate=False)
     x = as_poses("x", x, width=geometry.n)
     nominals = jnp.asarray(real_array("nominals", nominals), x.dtype)

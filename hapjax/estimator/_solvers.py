@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_poses, batch_shape, count, float_dtype, is_concrete, positive
+from .._checks import _as_float, as_poses, batch_shape, count, float_dtype, is_concrete, positive
 from .._errors import InputError
 from ..mechanisms._base import check_mechanism
 from ..mechanisms._stylus import MAX_NOMINAL_CONDITION
@@ -49,10 +50,8 @@ class Solution:
 
 def _check_alpha(alpha):
     if is_concrete(alpha):
-        if alpha is None or isinstance(alpha, (str, bytes, bool)) or np.iscomplexobj(alpha):
-            raise InputError(f"alpha must be a finite positive scalar, got {alpha!r}")
-        a = np.asarray(alpha)
-        if a.shape != () or not np.isfinite(a) or not a > 0:
+        a = _as_float(alpha)  # None for text, None, bool, complex and non-scalars
+        if a is None or not (math.isfinite(a) and a > 0):
             raise InputError(f"alpha must be a finite positive scalar, got {alpha!r}")
     return alpha
 

@@ -118,6 +118,11 @@ def _check_workspace(workspace) -> None:
 def _check_length_and_dtype(stylus_length, dtype) -> None:
     if is_concrete(stylus_length):
         positive("stylus_length", stylus_length, unit=" (mm)")
+    _check_dtype(dtype)
+
+
+def _check_dtype(dtype) -> None:
+    """``None`` (the default float) or float32/float64, else ``ValueError``."""
     if dtype is not None:
         try:
             dt = jnp.dtype(dtype)
@@ -205,9 +210,10 @@ def nearest_nominal(x, nominals) -> tuple[jax.Array, jax.Array]:
     nominals = as_poses("nominals", nominals, x.dtype)
     if nominals.ndim != 2 or nominals.shape[0] < 1:
         raise InputError(f"nominals must be (M, 6) with M >= 1, got {tuple(nominals.shape)}")
-    if is_concrete(nominals) and not bool(jnp.all(jnp.isfinite(nominals))):
-        bad = int(np.argmin(np.all(np.isfinite(np.asarray(nominals)), axis=1)))
-        raise InputError(f"nominals must be finite: nominal {bad} holds NaN or inf")
+    if is_concrete(nominals):
+        finite = np.all(np.isfinite(np.asarray(nominals)), axis=1)
+        if not finite.all():
+            raise InputError(f"nominals must be finite: nominal {int(np.argmin(finite))} holds NaN or inf")
     r = theorem_distance(x[..., None, :], nominals)
     idx = jnp.argmin(r, axis=-1).astype(jnp.int32)
     return idx, jnp.take_along_axis(r, idx[..., None], axis=-1)[..., 0]
@@ -216,7 +222,7 @@ def nearest_nominal(x, nominals) -> tuple[jax.Array, jax.Array]:
 def random_directions(key, shape, d=1.0, dtype=None) -> jax.Array:
     """``shape + (6,)`` vectors uniform on the sphere of radius ``d`` (mm) in R^6."""
     prng_key(key)
-    _check_length_and_dtype(1.0, dtype)
+    _check_dtype(dtype)
     dtype = jnp.result_type(float) if dtype is None else dtype
     try:
         shape = tuple(count("shape", s) for s in shape)

@@ -349,19 +349,33 @@ def delta_certified(geometry, r, *, budget: int = DEFAULT_BUDGET, initial=None, 
         A :class:`CertifiedBound`.
     """
     if is_stylus(geometry):
-        return _delta_certified_stylus(geometry, r, budget=budget, initial=(2, 4) if initial is None else initial,
+        return _delta_certified_stylus(geometry, r, budget=budget, initial=STYLUS_INITIAL if initial is None else initial,
                                        nominal=nominal)
     return _delta_certified_generic(geometry, r, budget=budget, initial=initial, nominal=nominal)
 
 
+#: The stylus covering's first cells per axis ``(n_m, n_t)`` (:func:`delta_certified`).
+STYLUS_INITIAL = (2, 4)
+
+
 def min_budget(mechanism) -> int:
     """The fewest cell evaluations :func:`delta_certified` accepts for ``mechanism`` at its
-    default ``initial``: the stylus's first covering (2^3 x 4^2 cells); 1 for the others,
-    whose first grid follows the budget."""
-    return 2**3 * 4**2 if is_stylus(mechanism) else 1
+    default ``initial``: the stylus's first covering (``n_m^3 n_t^2`` cells); 1 for the
+    others, whose first grid follows the budget."""
+    n_m, n_t = STYLUS_INITIAL
+    return n_m**3 * n_t**2 if is_stylus(mechanism) else 1
 
 
-def _delta_certified_stylus(geometry, r, *, budget: int = DEFAULT_BUDGET, initial: tuple[int, int] = (2, 4),
+def check_budget(mechanism, budget: int, name: str = "budget") -> None:
+    """``ValueError`` where ``budget`` is below :func:`min_budget`, named ``name`` (a setting
+    or an option), before anything that will spend it starts."""
+    least = min_budget(mechanism)
+    if budget < least:
+        raise InputError(f"{name} = {budget} is below the {least} cell evaluations of the {mechanism.name}'s first "
+                         f"certified covering: give at least {least}")
+
+
+def _delta_certified_stylus(geometry, r, *, budget: int = DEFAULT_BUDGET, initial: tuple[int, int] = STYLUS_INITIAL,
                             nominal=None) -> CertifiedBound:
     """The stylus's covering (``docs/certified.md#cells``).
 

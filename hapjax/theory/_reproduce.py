@@ -112,20 +112,13 @@ class ReproduceSettings:
         return float(_bounds.initial_error(self.v, self.T)) if self.d is None else float(self.d)
 
 
-def _check_cert_budget(geometry, budget: int, option: str = "cert_budget") -> None:
-    least = _numerical_bounds.min_budget(geometry)
-    if budget < least:
-        raise InputError(f"{option} = {budget} is below the {least} cell evaluations of the {geometry.name}'s first "
-                         f"certified covering: give at least {least}")
-
-
 def check_settings(geometry, settings: ReproduceSettings) -> None:
     """``ValueError`` unless every radius of ``settings`` is within the assumptions of the
     bounds :func:`reproduce` evaluates for ``geometry`` (for the stylus ``r < min_i l_i0``
     and ``r < L/sqrt(2)``) and, with Lemma constants, ``ρ*`` is attainable at ``d`` (the
     Lemmas' ``r*`` exists), so that these are refused before anything is computed."""
     _numerical_bounds._check_r(geometry, max(settings.radii), None)
-    _check_cert_budget(geometry, settings.cert_budget)
+    _numerical_bounds.check_budget(geometry, settings.cert_budget, "cert_budget")
     if _bounds.has_lemma_constants(geometry):
         _bounds.r_star(geometry, settings.rho_target, settings.initial_error)
 

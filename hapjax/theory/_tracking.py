@@ -474,9 +474,7 @@ def check_settings(geometry, settings: TrackSettings) -> None:
     """``ValueError`` where :func:`track` would refuse ``settings`` for ``geometry`` after
     starting: a ``cert_budget`` below the first certified covering, and with Lemma constants a
     ``ρ*`` unattainable at ``d = 2 v T`` (no ``r*``)."""
-    from . import _reproduce
-
-    _reproduce._check_cert_budget(geometry, settings.cert_budget)
+    _numerical_bounds.check_budget(geometry, settings.cert_budget, "cert_budget")
     if _bounds.has_lemma_constants(geometry):
         _bounds.r_star(geometry, settings.rho_target, float(_bounds.initial_error(settings.motion.v, settings.motion.T)))
 
