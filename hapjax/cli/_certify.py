@@ -14,7 +14,7 @@ import time
 
 from .._errors import InputError
 from ._common import (add_output_arguments, add_workspace_bounds, check_output, check_range, claim_output, count,
-                      elapsed, load_geometry, print_dry_run, real, settings_fingerprint, workspace_from_bounds)
+                      elapsed, function_default, load_geometry, print_dry_run, real, settings_fingerprint, workspace_from_bounds)
 
 HELP = "certify the Jacobian-refresh interval K over the whole workspace"
 DESCRIPTION = (
@@ -52,15 +52,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_output_arguments(parser, "hapjax-out/certify")
 
 
-def _initial_cells() -> int:
-    """Cells per map axis of ``workspace_refresh``'s first grid (its default)."""
-    import inspect
-
-    from ..theory._workspace_rule import workspace_refresh
-
-    return int(inspect.signature(workspace_refresh).parameters["initial"].default)
-
-
 def _plan(args):
     """Geometry, workspace, rule and heatmap axes, every check done (nothing computed)."""
     from ..theory._workspace_rule import RefreshRule
@@ -75,7 +66,9 @@ def _plan(args):
     check_range("--iters", args.iters, 1, 10_000)
     if args.budget is not None:
         check_range("--budget", args.budget, 1, MAX_BUDGET)
-        first = _initial_cells() ** len(geometry.workspace_axes)
+        from ..theory._workspace_rule import workspace_refresh
+
+        first = function_default(workspace_refresh, "initial") ** len(geometry.workspace_axes)
         if args.budget < first:
             raise InputError(f"--budget {args.budget} is below the first grid of the {geometry.name} workspace "
                              f"({first} cells): give at least {first}")

@@ -140,6 +140,13 @@ def fmt_numbers(values) -> str:
     return ",".join(f"{float(v):g}" for v in values)
 
 
+def function_default(fn, name: str):
+    """The default of parameter ``name`` of ``fn`` (the library's defaults are the command line's)."""
+    import inspect
+
+    return inspect.signature(fn).parameters[name].default
+
+
 def field_default(cls, name: str):
     """The default of the dataclass field ``cls.name`` (the settings classes are the one
     source of the command line's defaults)."""

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import functools
-import inspect
 import math
 import os
 import time
 
 from .._errors import InputError
 from ._common import (add_output_arguments, add_workspace_bounds, check_output, check_range, claim_output, count,
-                      field_default, load_geometry, print_dry_run, real, workspace_from_bounds, settings_fingerprint)
+                      field_default, function_default, load_geometry, print_dry_run, real, workspace_from_bounds, settings_fingerprint)
 
 HELP = "optimise nominal-pose placement or the mechanism's geometry"
 DESCRIPTION = (
@@ -46,10 +45,6 @@ GENERIC_OPTIONS = {"parameters": "parameters", "relative_range": "relative_range
                    "actuator_range": "actuator_range"}
 
 
-def _default(fn, name):
-    return inspect.signature(fn).parameters[name].default
-
-
 def _common(p: argparse.ArgumentParser, out: str, settings_cls) -> None:
     from ..design import _design as de
 
@@ -65,7 +60,7 @@ def _common(p: argparse.ArgumentParser, out: str, settings_cls) -> None:
     p.add_argument("--smooth-parameter", type=real, default=None,
                    help=f"final log-sum-exp temperature (default: {field_default(settings_cls, 'smooth').parameter:g}) "
                         f"or CVaR level (default: {DEFAULT_CVAR:g})")
-    p.add_argument("--held-out-factor", type=count, default=_default(de.held_out_set, "factor"),
+    p.add_argument("--held-out-factor", type=count, default=function_default(de.held_out_set, "factor"),
                    help="held-out samples per training sample (>= 5)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plot", action="store_true", help="skip the figures")
@@ -94,7 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     n.add_argument("--count", type=count, default=DEFAULT_COUNT, help="number of nominals M")
     n.add_argument("--objective", choices=("sigma", "rho"), default=ps("objective"),
                    help="minimise the worst sigma(E) or the unrolled measured rate at d")
-    n.add_argument("--starts", type=count, default=_default(de.place_nominals, "starts"),
+    n.add_argument("--starts", type=count, default=function_default(de.place_nominals, "starts"),
                    help="optimiser starts, from the baselines with the lowest top-1%% sigma(E)")
     n.add_argument("--selection", choices=("table", "nearest"), default="table",
                    help="run-time selection rule: table (the estimate's cell of a table over the workspace "
@@ -137,7 +132,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         f"at d = {de.ERROR_MM:g} mm (slow)")
     n.add_argument("--count-max", type=count, default=None,
                    help=f"largest M of --search-count and --certify-target (default "
-                        f"{_default(de.smallest_count, 'count_max')})")
+                        f"{function_default(de.smallest_count, 'count_max')})")
     g = sub.add_parser("geometry", help="optimise the design parameters",
                        description="Optimise the mechanism's design parameters under constraints.", formatter_class=formatter)
     _common(g, os.path.join("hapjax-out", "optimize-geometry"), go.GeometrySettings)
@@ -261,8 +256,8 @@ def _plan(args) -> dict:
         check_range("--starts", args.starts, 1, 64)
         if args.count_max is not None and not args.search_count and args.certify_target is None:
             raise InputError("--count-max bounds the search of --search-count or --certify-target; give one of them")
-        if args.count_max is None:
-            args.count_max = _default(de.smallest_count, "count_max")
+        if args.count_max is None:  # resolved into args, as the defaults were, for the run's fingerprint
+            args.count_max = function_default(de.smallest_count, "count_max")
         check_range("--count-max", args.count_max, 1, MAX_COUNT)
         if args.selection != "table" and (args.table_shape is not None or args.table_training is not None):
             raise InputError(f"{'--table-shape' if args.table_shape is not None else '--table-training'} sets the "
