@@ -155,6 +155,21 @@ def test_measured_contraction_runs_and_is_below_one_near_nominal(mech):
     np.testing.assert_array_equal(np.asarray(c2.rho_max)[keep], np.asarray(c1.rho_max)[keep])
 
 
+def test_measured_contraction_default_tol_follows_the_dtype(mech):
+    """``iters_to_tol`` counts down to 1e-6 mm in float64 and 1e-3 mm in float32: float32
+    round-off near the nominal (about 1e-5 mm) never reached the float64 default, so every
+    float32 sample read as never within tolerance."""
+    x = jnp.broadcast_to(mech.nominal, (16, mech.n))
+    e = jax.random.normal(jax.random.key(9), x.shape) / _w(mech)
+    e = 0.2 * e / jnp.linalg.norm(e * _w(mech), axis=-1, keepdims=True)
+    for dtype, tol in ((jnp.float64, 1e-6), (jnp.float32, 1e-3)):
+        xd, ed = x.astype(dtype), e.astype(dtype)
+        c = hj.measure_contraction(mech, xd, ed, iters=12)
+        ref = hj.measure_contraction(mech, xd, ed, iters=12, tol=tol)
+        np.testing.assert_array_equal(c.iters_to_tol, ref.iters_to_tol)
+        assert np.all(np.asarray(c.iters_to_tol) <= 12), dtype  # all converge near the nominal
+
+
 def test_map_is_bit_identical_across_chunkings(mech):
     spec = hj.MapSpec(samples=1200, axes=mech.workspace_axes[:2], bins=2, worst_direction=True)
     dev = [jax.devices()[0]]

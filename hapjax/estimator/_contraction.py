@@ -204,7 +204,7 @@ def contraction_soa(
     return _kernel.blocked(run, *args, block=block)
 
 
-def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: int = 8, *, tol=TOL) -> Contraction:
+def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: int = 8, *, tol=None) -> Contraction:
     """Measured contraction for poses ``x_true (..., n)`` and initial errors ``e0 (..., n)``
     of any mechanism.
 
@@ -215,6 +215,10 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     ``x_true``. Runs the native loop (:func:`contract_native`) where the native estimator
     runs (``hapjax.kernel_info``), whose last bits may differ from the JAX loop's; its
     derivatives (``jax.grad``, ``jax.jvp``) are the JAX loop's on either path.
+
+    ``tol`` (mm, the error norm's units) is the error that ``iters_to_tol`` counts down
+    to; default ``None``: 1e-6 in float64 and 1e-3 in float32, whose round-off near poses
+    of 100 mm is about 1e-5 mm (the solvers' ``DEFAULT_TOL_MM``).
     """
     from .._checks import as_poses, batch_shape, count, is_concrete
     from ..mechanisms._base import check_mechanism
