@@ -47,7 +47,9 @@ CASES = {
                    ("56027bb827966abe4f55c6d48a3d0380b1c9db6822dcf992fac5c801c90e5e70",
                     "d9617e862e993da61135233da5727dc9b83fe084d5d6e352aa35633ead8bb899",
                     "26a80d6a9da4e6ca3b502d0a36861a09dcf204f3105dc9cb881edeb76ec28ab6")),
-    "grid_f32": (dict(poses="grid", samples=4000, dtype="float32", axes=("z",), bins=4), 2**20,
+    # Pinned with the float64 tolerances, float32's defaults until they followed the dtype.
+    "grid_f32": (dict(poses="grid", samples=4000, dtype="float32", axes=("z",), bins=4, tol=1e-6, other_pose=1e-3),
+                 2**20,
                  ("7b2efe20a09a0fe813c4feac04833e7efd739caf8b3657678205aa441a673d77",
                   "761a73cdee4bc86d814b266b0b58417c92453ca2e1b75d7e5a92a5541d3ef726")),
 }

@@ -376,6 +376,15 @@ def test_float32_map_has_no_nan():
     assert st["count"].sum() == 2000
     assert all(not np.isnan(v).any() for k, v in st.items() if k != "edges")
     assert 0 < st["rho_max"].max() < float(hj.bounds.rho(g, 6.0, 1.0))
+    # Its tolerances follow the dtype: float32 round-off (1e-5 to 1e-4 mm here) never
+    # reaches the float64 default, which left every sample NOT_CONVERGED.
+    spec = _maps.MapSpec(dtype="float32")
+    assert (spec.tol, spec.other_pose) == (1e-3, 1.0)
+    assert (_maps.MapSpec().tol, _maps.MapSpec().other_pose) == (1e-6, 1e-3)
+    assert (_maps.MapSpec(dtype="float32", tol=1e-4).tol, _maps.MapSpec(tol=1e-5).other_pose) == (1e-4, 1e-3)
+    counts = st["status_counts"].sum(axis=0)
+    assert counts[hj.Status.OK] > 0.9 * 2000, counts
+    assert counts[hj.Status.OTHER_POSE] == 0, counts
 
 
 @pytest.mark.slow

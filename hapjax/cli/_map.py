@@ -120,11 +120,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--d", type=real, default=spec.d, metavar="MM", help="initial error size, mm")
     p.add_argument("--iters", type=count, default=spec.iters, metavar="N", help="estimator iterations per sample")
     p.add_argument("--alpha", type=real, default=spec.alpha, help="step size α")
-    p.add_argument("--tol", type=real, default=spec.tol, metavar="MM",
-                   help="error tolerance for OK and iterations-to-tol, mm; also the actuator residual of a settled estimate")
-    p.add_argument("--other-pose", type=real, default=spec.other_pose, metavar="MM",
+    tol, other = _maps.DEFAULT_TOL, _maps.DEFAULT_OTHER_POSE
+    p.add_argument("--tol", type=real, default=None, metavar="MM",
+                   help="error tolerance for OK and iterations-to-tol, mm; also the actuator residual of a settled "
+                        f"estimate (default: {tol['float64']:g} in float64, {tol['float32']:g} in float32)")
+    p.add_argument("--other-pose", type=real, default=None, metavar="MM",
                    help="final error above which a settled estimate counts as OTHER_POSE (converged to another "
-                        "assembly mode), mm")
+                        f"assembly mode), mm (default: {other['float64']:g} in float64, {other['float32']:g} in float32)")
     p.add_argument("--axes", default=None,
                    help="1-3 map axes from the mechanism's coordinates (stylus: x,y,z,azimuth,elevation); "
                         "default: the mechanism's (stylus: azimuth,elevation; others: their first two)")

@@ -51,6 +51,10 @@ MAX_AGGREGATE_BYTES = 256 * 2**20
 
 _STREAM_POSE, _STREAM_ERROR = _soa.POSE_STREAM, 2
 
+#: ``MapSpec.tol`` and ``MapSpec.other_pose`` (mm) by dtype, where the spec gives none.
+DEFAULT_TOL = {"float64": 1e-6, "float32": 1e-3}
+DEFAULT_OTHER_POSE = {"float64": 1e-3, "float32": 1.0}
+
 
 @dataclasses.dataclass(frozen=True)
 class MapSpec:
@@ -74,9 +78,14 @@ class MapSpec:
         alpha: step size ``α``.
         tol: mm, error for the iterations-to-tolerance count and ``Status.OK``; also the
             actuator residual (actuator units) below which an estimate counts as settled.
+            ``None`` (the default): :data:`DEFAULT_TOL` of the dtype, 1e-6 in float64 and
+            1e-3 in float32 (whose round-off near poses of 100-400 mm is 1e-5 to 1e-4 mm,
+            so a float64 tolerance would leave every float32 sample ``NOT_CONVERGED``).
         other_pose: mm (error norm), final error above which a settled estimate (actuator
             residual ``<= tol``) is ``Status.OTHER_POSE``: it converged to another pose with
-            the same actuator coordinates (docs/maps.md#statuses).
+            the same actuator coordinates (docs/maps.md#statuses). ``None`` (the default):
+            :data:`DEFAULT_OTHER_POSE` of the dtype, 1e-3 in float64 and 1 in float32
+            (``1000 tol`` in both).
         axes: 1-3 of the mechanism's ``workspace_axes`` (stylus: ``x, y, z, azimuth,
             elevation``): the axes of the cell grid; ``None`` (the default): the mechanism's
             ``default_map_axes`` (stylus: azimuth, elevation; otherwise its first two).
@@ -98,8 +107,8 @@ class MapSpec:
     d: float = 1.0
     iters: int = 8
     alpha: float = 1.0
-    tol: float = 1e-6
-    other_pose: float = 1e-3
+    tol: float | None = None
+    other_pose: float | None = None
     axes: tuple | None = None
     bins: int = 24
     seed: int = 0
@@ -151,6 +160,9 @@ class MapSpec:
             raise InputError(f"bins must be in 1..1024, got {self.bins}")
         if not 0 <= self.seed < 2**32:
             raise InputError(f"seed must be in 0..2^32-1, got {self.seed}")
+        for name, default in (("tol", DEFAULT_TOL), ("other_pose", DEFAULT_OTHER_POSE)):
+            if getattr(self, name) is None:  # by dtype (a bad dtype is refused below)
+                object.__setattr__(self, name, default.get(self.dtype, default["float64"]))
         for name in ("r", "d", "alpha", "tol", "other_pose"):
             v = getattr(self, name)
             if isinstance(v, (bool, np.bool_)) or not (isinstance(v, (int, float, np.integer, np.floating))
