@@ -193,6 +193,8 @@ def test_certify_command_writes_its_json(tmp_path, capsys):
     (["--axes", "x,q"], ["--axes", "x, y, z"]),
     (["--rho-target", "1.5"], ["--rho-target"]),
     (["--speed-m-s", "0"], ["--speed-m-s"]),
+    (["--v", "-5"], ["--v", "-5"]),
+    (["--v", "1000", "--speed-m-s", "1"], ["--speed-m-s", "not allowed with", "--v"]),
     (["--bounds", "w=0,1"], ["--bounds", "w"]),
 ])
 def test_certify_refuses_bad_arguments_in_one_line(tmp_path, capsys, argv, words):
@@ -201,6 +203,16 @@ def test_certify_refuses_bad_arguments_in_one_line(tmp_path, capsys, argv, words
     code = cli.main(["certify", "--geometry", str(path), *argv, "--out", str(tmp_path / "o"), "--dry-run"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and all(w in err[0] for w in words), err
+
+
+def test_certify_takes_the_speed_interval_and_error_as_reproduce_and_track_name_them(tmp_path, capsys):
+    """``--v`` (mm/s), ``--T`` (s) and ``--d`` (mm), as in reproduce and track, give the rule
+    that ``--speed-m-s``, ``--interval-s`` and ``--d-mm`` give."""
+    plans = []
+    for argv in (["--speed-m-s", "1.5", "--interval-s", "0.0005", "--d-mm", "2"], ["--v", "1500", "--T", "0.0005", "--d", "2"]):
+        assert cli.main(["certify", *argv, "--out", str(tmp_path / "o"), "--dry-run"]) == 0
+        plans.append(capsys.readouterr().out)
+    assert plans[0] == plans[1] and "v = 1500 mm/s, T = 0.0005 s" in plans[0] and "d = 2 mm" in plans[0]
 
 
 def test_certify_says_plainly_when_nothing_is_certified(tmp_path, capsys):

@@ -27,18 +27,25 @@ DESCRIPTION = (
 )
 OUTPUTS = ("certify.json", "certify_k_workspace.png", "certify_k_cert.png")
 MAX_BUDGET = 1 << 22
+#: Default greatest attachment-point speed, m/s.
+SPEED_M_S = 2.0
 MAX_CERT_GRID = 15
 PIXELS = 48
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--geometry", metavar="FILE.json", help="mechanism JSON (default: the reconstructed stylus)")
-    parser.add_argument("--speed-m-s", type=real, default=2.0, help="greatest attachment-point speed v, m/s")
-    parser.add_argument("--interval-s", type=real, default=0.25e-3, help="sensor interval T, s")
+    speed = parser.add_mutually_exclusive_group()
+    speed.add_argument("--speed-m-s", type=real, default=None,
+                       help=f"greatest attachment-point speed v, m/s (default: {SPEED_M_S:g})")
+    speed.add_argument("--v", type=real, default=None, metavar="MM_S",
+                       help="the same speed in mm/s, as reproduce and track take it")
+    parser.add_argument("--interval-s", "--T", type=real, default=0.25e-3, dest="interval_s",
+                        help="sensor interval T, s")
     parser.add_argument("--rho-target", type=real, default=0.5, help="guaranteed contraction per iteration rho*")
-    parser.add_argument("--d-mm", type=real, default=1.0, help="initial error bound d of each interval, mm, taken as "
-                                                               "given: it does not follow --speed-m-s (the paper's "
-                                                               "rule d = 2 v T is 1 mm at the default v and T)")
+    parser.add_argument("--d-mm", "--d", type=real, default=1.0, dest="d_mm",
+                        help="initial error bound d of each interval, mm, taken as given: it does not follow the "
+                             "speed (the paper's rule d = 2 v T is 1 mm at the default v and T)")
     parser.add_argument("--iters", type=count, default=4, help="estimator iterations per interval N (reported "
                                                                "per-interval factor and time constant)")
     add_workspace_bounds(parser)
@@ -58,7 +65,8 @@ def _plan(args):
 
     geometry = load_geometry(args.geometry)
     workspace = workspace_from_bounds(geometry, args.bounds)
-    for option, value in (("--speed-m-s", args.speed_m_s), ("--interval-s", args.interval_s), ("--d-mm", args.d_mm)):
+    speed = ("--v", args.v) if args.v is not None else ("--speed-m-s", SPEED_M_S if args.speed_m_s is None else args.speed_m_s)
+    for option, value in (speed, ("--interval-s", args.interval_s), ("--d-mm", args.d_mm)):
         if not (math.isfinite(value) and value > 0):
             raise InputError(f"{option} must be a positive number, got {value!r}")
     if not 0 < args.rho_target < 1:
@@ -82,7 +90,7 @@ def _plan(args):
     if len(axes) != 2 or len(set(axes)) != 2 or any(a not in names for a in axes):
         raise InputError(f"--axes must name two different map coordinates of the {geometry.name} mechanism "
                          f"({', '.join(names)}), got {args.axes!r}")
-    rule = RefreshRule(v=1000.0 * args.speed_m_s, T=args.interval_s, rho_target=args.rho_target, d=args.d_mm,
+    rule = RefreshRule(v=speed[1] if speed[0] == "--v" else 1000.0 * speed[1], T=args.interval_s, rho_target=args.rho_target, d=args.d_mm,
                        iters=args.iters)
     return geometry, workspace, rule, axes
 
