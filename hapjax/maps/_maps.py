@@ -188,6 +188,8 @@ class MapSpec:
         if np.asarray(ws.lower).shape != (len(names),):
             raise InputError(f"the {mechanism.name} workspace has {len(names)} coordinates ({', '.join(names)}), "
                              f"got a box of {np.asarray(ws.lower).size}")
+        mechanism.check_coordinate_box(np.asarray(ws.lower, np.float64), np.asarray(ws.upper, np.float64),
+                                       "the map's workspace")
         return dataclasses.replace(self, workspace=ws, axes=axes)
 
     @property

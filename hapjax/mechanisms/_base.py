@@ -294,6 +294,10 @@ class Mechanism:
         """Inverse of :meth:`coordinates`."""
         return jnp.asarray(c)
 
+    def check_coordinate_box(self, lower, upper, what: str = "the workspace") -> None:
+        """``ValueError`` if the box of map coordinates ``[lower, upper]`` leaves the range
+        that :meth:`coordinates` returns (periodic coordinates); default: nothing to check."""
+
     def default_workspace(self) -> Box:
         """A box of map coordinates centred on the nominal pose."""
         raise NotImplementedError

@@ -187,6 +187,12 @@ def poses_from_coords_soa(coords, L) -> jax.Array:
     return jnp.stack([coords[i] - h * w[i] for i in range(3)] + [coords[i] + h * w[i] for i in range(3)])
 
 
+def azimuth_branch(az, a0) -> jax.Array:
+    """Azimuths ``az`` (deg, from ``atan2``) on the branch ``(a0 - 180, a0 + 180]``: the
+    same bits inside it, ``∓ 360`` outside."""
+    return jnp.where(az > a0 + 180.0, az - 360.0, jnp.where(az <= a0 - 180.0, az + 360.0, az))
+
+
 def coords_soa(x) -> list[jax.Array]:
     """``(6, n)`` poses -> 5 rows (x, y, z mm, azimuth, elevation deg)."""
     d = [x[3 + i] - x[i] for i in range(3)]
@@ -333,8 +339,32 @@ class Geometry(Mechanism):
         return jnp.stack([x[..., :3], x[..., 3:]], axis=-2)
 
     def coordinates(self, x: jax.Array) -> jax.Array:
-        """``(..., 6)`` poses -> ``(..., 5)`` centre (mm), azimuth and elevation (deg)."""
-        return centre_coordinates(x)
+        """``(..., 6)`` poses -> ``(..., 5)`` centre (mm), azimuth and elevation (deg), the
+        azimuth on the branch ``(a0 - 180°, a0 + 180°]`` about the nominal's azimuth ``a0``
+        (:meth:`nominal_azimuth`), so that a box about the nominal never straddles the cut."""
+        c = centre_coordinates(x)
+        return c.at[..., 3].set(azimuth_branch(c[..., 3], self.nominal_azimuth()))
+
+    def nominal_azimuth(self) -> jax.Array:
+        """The nominal pose's azimuth, deg in ``(-180°, 180°]``: the centre of the branch
+        that :meth:`coordinates` puts azimuths on."""
+        d = jnp.asarray(self.nominal[3:]) - jnp.asarray(self.nominal[:3])
+        return jnp.rad2deg(jnp.arctan2(d[1], d[0]))
+
+    def check_coordinate_box(self, lower, upper, what: str = "the workspace") -> None:
+        """``ValueError`` if the box's azimuth range leaves the branch of :meth:`coordinates`
+        (``[a0 - 180°, a0 + 180°]``): its poses' coordinates would wrap out of the box."""
+        from .._checks import is_concrete
+
+        if not is_concrete(self):
+            return
+        a0 = float(self.nominal_azimuth())
+        lo, hi = float(np.asarray(lower)[3]), float(np.asarray(upper)[3])
+        if lo < a0 - 180.0 - 1e-9 or hi > a0 + 180.0 + 1e-9:
+            raise InputError(
+                f"{what}'s azimuth range [{lo:g}, {hi:g}] deg leaves [{a0 - 180.0:g}, {a0 + 180.0:g}], the 360 deg "
+                f"about the nominal's azimuth {a0:g} deg where map coordinates lie: keep it within 180 deg of "
+                "the nominal's azimuth (shifted by a multiple of 360 deg if need be)")
 
     def poses_from_coordinates(self, c: jax.Array) -> jax.Array:
         """Inverse of :meth:`coordinates`."""
@@ -368,7 +398,8 @@ class Geometry(Mechanism):
         return ball_soa(w, x0, r, self.stylus_length, dtype)
 
     def coords_soa(self, x):
-        return coords_soa(x)
+        rows = coords_soa(x)
+        return rows[:3] + [azimuth_branch(rows[3], self.nominal_azimuth()), rows[4]]
 
     def poses_soa(self, coords):
         return poses_from_coords_soa(coords, self.stylus_length)
