@@ -384,6 +384,11 @@ def test_float32_map_has_no_nan():
     assert (_maps.MapSpec(dtype="float32", tol=1e-4).tol, _maps.MapSpec(tol=1e-5).other_pose) == (1e-4, 1e-3)
     counts = st["status_counts"].sum(axis=0)
     assert counts[hj.Status.OK] > 0.9 * 2000, counts
+    # An initial error below float32's round-off floor here (about 0.05 mm) counts no step:
+    # ρ̂ = 0 everywhere, which read as perfect contraction. It is refused.
+    with pytest.raises(ValueError, match="round-off floor"):
+        _maps.run_map(_maps.MapSpec(samples=2000, dtype="float32", d=0.02, bins=2), g)
+    _maps.make_problem(_maps.MapSpec(samples=2000, d=0.02, bins=2), g)  # float64's floor is 1e-10 mm
     assert counts[hj.Status.OTHER_POSE] == 0, counts
 
 

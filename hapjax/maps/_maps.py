@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import itertools
 import math
 import time
 from typing import Callable
@@ -354,6 +355,11 @@ def make_problem(spec: MapSpec, geometry: Mechanism, nominals=None) -> _Problem:
             raise InputError(f"ball radius r = {spec.r} mm must be below the shortest nominal rod, {lmin[0]:.6g} mm")
     else:
         lmin = np.full(nominals.shape[0], np.inf)
+    floor = _roundoff_floor(spec, geometry, nominals)
+    if spec.d <= floor:
+        raise InputError(f"d = {spec.d:g} mm is at or below the {spec.dtype} round-off floor of this workspace, "
+                         f"{floor:.3g} mm (1e3 eps max|x|), below which no step is counted: its samples would read "
+                         f"rho_hat = 0, as if perfectly contracting. Use a larger d{' or float64' if spec.dtype == 'float32' else ''}")
     k = spec.per_pose
     if (spec.n_poses + 64 * BLOCK_SAMPLES) * k >= 2**32:
         raise InputError(f"at most about 4e9 samples per map, got {spec.n_samples}")
@@ -377,6 +383,18 @@ def make_problem(spec: MapSpec, geometry: Mechanism, nominals=None) -> _Problem:
     native = contraction_loop(geometry, spec.dtype)
     return _Problem(spec, geometry.astype(spec.dtype), geometry.astype(jnp.float64), nominals, jinv, lmin, edges,
                     native)
+
+
+def _roundoff_floor(spec: MapSpec, g: Mechanism, nominals: np.ndarray) -> float:
+    """The largest round-off floor (:func:`hapjax.estimator._contraction.roundoff_floor`) of
+    the map's poses: at the poses of the box's corners, or the ball's ``max|x0| + r``."""
+    if spec.kind == "ball":
+        biggest = float(np.max(np.abs(nominals[0]))) + spec.r
+    else:
+        lo, hi = (np.asarray(a, np.float64) for a in (spec.workspace.lower, spec.workspace.upper))
+        corners = np.array(list(itertools.product(*zip(lo, hi))))
+        biggest = float(np.max(np.abs(np.asarray(g.astype(jnp.float64).poses_from_coordinates(jnp.asarray(corners))))))
+    return _contraction.FLOOR_FACTOR * float(np.finfo(spec.dtype).eps) * biggest
 
 
 def _analytic_rate(prob: _Problem, r, nearest) -> jax.Array:
