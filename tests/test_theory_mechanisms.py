@@ -209,6 +209,13 @@ def test_tracking_on_a_chart_mechanism(m=M):
     assert result["policies"]["full Newton"]["error_max_mm"] <= run["error_max_mm"]
     assert [c["case"] for c in result["step_response"]] == ["J at the true pose", "J at r*_cert from it", "full Newton"]
     assert "n/a" in _tracking.format_table(result)
+    # Noise and quantisation are in the mechanism's actuator units (rad for a delta's motors,
+    # which the table and the JSON called mm), over its own number of actuators.
+    assert result["actuator_unit"] == _tracking.actuator_unit(m) and result["actuators"] == 3
+    noisy = _tracking.format_table({**result, "noise": 1e-3})
+    assert f"actuator noise 0.001 {result['actuator_unit']}" in noisy and "sqrt(3)" in noisy
+    assert [_tracking.actuator_unit(hj.default_geometry(k)) for k in ("stylus", "gough_stewart", "delta")] == [
+        "mm", "mm", "rad"]
 
 
 def test_reproduce_on_a_chart_mechanism(tmp_path, m=M):

@@ -34,8 +34,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trajectories", type=count, default=d("trajectories"), help="number of trajectories")
     parser.add_argument("--duration", type=real, default=d("duration"), help="simulated time, s")
     parser.add_argument("--iters", type=count, default=d("iters"), help="estimator iterations per interval")
-    parser.add_argument("--noise", type=real, default=d("noise"), help="length noise standard deviation, mm")
-    parser.add_argument("--quantisation", type=real, default=d("quantisation"), help="length quantisation step, mm (0: none)")
+    parser.add_argument("--noise", type=real, default=d("noise"),
+                        help="actuator noise standard deviation, in actuator units (mm for rods, rad for the delta's "
+                             "motors)")
+    parser.add_argument("--quantisation", type=real, default=d("quantisation"),
+                        help="actuator quantisation step, in actuator units (0: none)")
     parser.add_argument("--seed", type=count, default=d("seed"), help="PRNG seed")
     add_output_arguments(parser, "hapjax-out/track")
     parser.add_argument("--geometry", metavar="FILE.json", help="geometry JSON (default: the reconstructed default)")

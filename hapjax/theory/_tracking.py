@@ -300,7 +300,8 @@ def simulate_tracking(geometry, trajectories, key, *, policy: str = "fixed", ite
     iters = count("iters", iters, minimum=1)
     if policy == "refresh":
         refresh = count("refresh (K intervals, policy 'refresh')", refresh, minimum=1)
-    noise, quantisation = (non_negative(k, v, unit=" (mm; 0 for none)") for k, v in (("noise", noise), ("quantisation", quantisation)))
+    noise, quantisation = (non_negative(k, v, unit=" (actuator units; 0 for none)")
+                           for k, v in (("noise", noise), ("quantisation", quantisation)))
     dim = int(np.shape(geometry.nominal)[-1])
     traj = as_poses("trajectories", trajectories, width=dim)  # integer poses promoted to floats
     if traj.ndim != 3 or traj.shape[-1] != dim or traj.shape[0] < 2:
@@ -379,7 +380,9 @@ class TrackSettings:
     Attributes:
         trajectories: number of trajectories; duration: simulated time, s.
         iters: estimator iterations per interval ``N``.
-        noise: standard deviation of the length noise, mm; quantisation: length step, mm (0: none).
+        noise: standard deviation of the actuator noise, in the mechanism's actuator units
+            (``actuator_units``: mm for rods, rad for the delta's motors); quantisation: the
+            actuator step, in the same units (0: none).
         rho_target: ``ρ*`` of the design rule; seed: PRNG seed; motion: :class:`MotionSettings`.
         cert_budget: cell evaluations per certified bound (for ``K_cert``).
     """
@@ -401,7 +404,7 @@ class TrackSettings:
         if not (math.isfinite(self.duration) and self.duration >= self.motion.T):
             raise InputError(f"duration must be at least one interval T = {self.motion.T} s, got {self.duration!r}")
         for name in ("noise", "quantisation"):
-            non_negative(name, getattr(self, name), unit=" (mm; 0 for none)")
+            non_negative(name, getattr(self, name), unit=" (actuator units; 0 for none)")
         if not 0 < self.rho_target < 1:
             raise InputError(f"rho_target must lie in (0, 1), got {self.rho_target!r}")
 
@@ -542,7 +545,8 @@ def track(geometry, settings: TrackSettings = TrackSettings()) -> dict:
         "geometry_is_default": is_default_geometry(geometry),
         "v_mm_per_s": mo.v, "T_s": mo.T, "d_mm": d, "vT_mm": mo.v * mo.T, "iters": s.iters,
         "trajectories": s.trajectories, "duration_s": s.duration, "intervals": s.steps,
-        "noise_mm": s.noise, "quantisation_mm": s.quantisation, "seed": s.seed,
+        "noise": s.noise, "quantisation": s.quantisation, "actuator_unit": actuator_unit(geometry),
+        "actuators": int(np.shape(geometry.nominal)[-1]), "seed": s.seed,
         "motion": dataclasses.asdict(mo),
         "rho_target": s.rho_target, "r_star_mm": r_star, "K_intervals": K,
         "r_star_certified_mm": r_cert, "K_certified": K_cert, "r_star_lipschitz_mm": r_lip,
@@ -554,17 +558,25 @@ def track(geometry, settings: TrackSettings = TrackSettings()) -> dict:
     }
 
 
+def actuator_unit(geometry) -> str:
+    """The unit of the mechanism's actuator coordinates (``"mm"``, ``"rad"``), or
+    ``"actuator units"`` where they differ."""
+    units = set(getattr(geometry, "actuator_units", ("mm",)))
+    return units.pop() if len(units) == 1 else "actuator units"
+
+
 def format_table(result: dict) -> str:
     """The comparison table that ``hapjax track`` prints."""
 
     def f(x, w=10, p=3):
         return f"{'n/a':>{w}}" if x is None else f"{x:>{w}.{p}g}"
 
-    noisy = result["noise_mm"] > 0 or result["quantisation_mm"] > 0
+    noisy = result["noise"] > 0 or result["quantisation"] > 0
+    unit = result["actuator_unit"]
     lines = [
         f"{result['trajectories']} trajectories x {result['intervals']} intervals (T = {result['T_s'] * 1e3:g} ms, "
         f"end-point speed <= {result['v_mm_per_s']:g} mm/s), N = {result['iters']} iterations per interval, "
-        f"noise {result['noise_mm']:g} mm, quantisation {result['quantisation_mm']:g} mm",
+        f"actuator noise {result['noise']:g} {unit}, quantisation {result['quantisation']:g} {unit}",
         f"rule: rho* = {result['rho_target']:g}, r* = {f(result['r_star_mm'], 0, 4)} mm (K = {result['K_intervals']}), "
         f"r*_cert = {f(result['r_star_certified_mm'], 0, 4)} mm (K_cert = {result['K_certified']}); trajectories reach "
         f"{result['trajectory_distance_max_mm']:.3g} mm from the nominal",
@@ -576,8 +588,9 @@ def format_table(result: dict) -> str:
         lines.append(f"{name:<34}{f(p['error_max_mm'])}{f(p['error_rms_mm'])}{f(p['step_ratio_max'])}"
                      f"{p['intervals_above_rho_target']:>7}{f(p['nominal_distance_max_mm'])}{f(p['jump_max_mm'])}")
     if noisy:
-        lines.append("(noisy lengths: ratios counted only while the error is 10x above the measurement floor "
-                     "sigma(J0^-1) sqrt(6) (3 noise + q/2); below it the estimate follows the measured, not the true, pose)")
+        lines.append("(noisy actuators: ratios counted only while the error is 10x above the measurement floor "
+                     f"sigma(J0^-1) sqrt({result['actuators']}) (3 noise + q/2); below it the estimate follows the "
+                     "measured, not the true, pose)")
     lines += ["", f"step response to a jump of d = {result['d_mm']:g} mm: fitted lag vs tau from the measured rate "
                   f"(guaranteed tau(rho*) = {result['tau_guaranteed_s'] * 1e6:.4g} us)",
               f"{'case':<24}{'tau fit (us)':>14}{'tau rate (us)':>15}{'rate/step':>11}"]
