@@ -374,3 +374,25 @@ def test_map_cells_past_180_degrees_fill_evenly():
     count = np.asarray(st["count"])
     assert count.sum() == 4000 and count.min() > 0.5 * count.mean(), count  # the last 4 cells read 0 before
     assert np.all(np.asarray(st["rho_max"]) > 0)
+
+
+def test_theorem_distance_takes_the_mechanism_whose_poses_it_measures():
+    """A Gough-Stewart pose is six numbers, like the stylus's (p, q), but mixes mm and rad:
+    with its mechanism the distance is its metric (10 deg of roll: 0.17 "mm" read as a stylus)."""
+    gs = hj.default_geometry("gough_stewart")
+    x = jnp.asarray(gs.nominal).at[3].add(np.deg2rad(10.0))
+    want = float(gs.distance(x, gs.nominal))
+    assert want > 10.0 and float(hj.theorem_distance(x, gs.nominal)) < 1.0  # the stylus reading
+    np.testing.assert_allclose(hj.theorem_distance(x, gs.nominal, gs), want, rtol=1e-12)
+    noms = jnp.stack([jnp.asarray(gs.nominal), x])
+    idx, r = hj.nearest_nominal(jnp.stack([x, jnp.asarray(gs.nominal)]), noms, gs)
+    np.testing.assert_array_equal(idx, [1, 0])
+    np.testing.assert_allclose(r, 0.0, atol=1e-9)
+    delta = hj.default_geometry("delta")
+    y = jnp.asarray(delta.nominal) + jnp.array([3.0, 4.0, 0.0])
+    np.testing.assert_allclose(hj.theorem_distance(y, delta.nominal, delta), 5.0, rtol=1e-12)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):
+        hj.nearest_nominal(x, noms, delta)
+    g = hj.default_geometry()
+    z = jnp.asarray(g.nominal) + 1.0
+    np.testing.assert_allclose(hj.theorem_distance(z, g.nominal, g), hj.theorem_distance(z, g.nominal), rtol=1e-15)

@@ -185,10 +185,22 @@ def grid_workspace(workspace: Workspace, shape, stylus_length=145.0, dtype=None)
     return poses_from_coordinates(jnp.asarray(coords, dtype), jnp.asarray(stylus_length, dtype))
 
 
-def theorem_distance(x, nominal) -> jax.Array:
-    """The Theorem's metric ``max(|p - p0|, |q - q0|)``, mm; broadcasts ``(..., 6)``."""
+def theorem_distance(x, nominal, mechanism=None) -> jax.Array:
+    """The Theorem's metric ``max(|p - p0|, |q - q0|)``, mm; broadcasts ``(..., 6)``.
+
+    Without ``mechanism`` the poses are the stylus's ``(p, q)``. A Gough-Stewart pose is six
+    numbers too, but mixes mm and rad: pass its mechanism, whose metric
+    (:meth:`hapjax.Mechanism.distance`, the largest joint displacement) is then used."""
     from .._checks import batch_shape
 
+    if mechanism is not None:
+        from ._base import check_mechanism
+
+        mechanism = check_mechanism(mechanism, "mechanism", validate=False)
+        x = as_poses("x", x, width=mechanism.n)
+        nominal = as_poses("nominal", nominal, x.dtype, width=mechanism.n)
+        batch_shape(("x", x.shape[:-1]), ("nominal", nominal.shape[:-1]))
+        return mechanism.astype(x.dtype).distance(x, nominal)
     x = as_poses("x", x)
     nominal = as_poses("nominal", nominal, x.dtype)
     batch_shape(("x", x.shape[:-1]), ("nominal", nominal.shape[:-1]))
@@ -197,24 +209,31 @@ def theorem_distance(x, nominal) -> jax.Array:
     return jnp.maximum(dp, dq)
 
 
-def nearest_nominal(x, nominals) -> tuple[jax.Array, jax.Array]:
+def nearest_nominal(x, nominals, mechanism=None) -> tuple[jax.Array, jax.Array]:
     """Index of the nominal nearest each pose in the Theorem's metric, and that distance.
 
     Args:
-        x: ``(..., 6)`` poses; nominals: ``(M, 6)``.
+        x: ``(..., 6)`` poses; nominals: ``(M, 6)``; without ``mechanism``, the stylus's
+            ``(p, q)``. mechanism: the mechanism whose poses (``(..., n)``, ``(M, n)``) and
+            metric to use (:func:`theorem_distance`).
 
     Returns:
         ``(index (...) int32, r (...) mm)``; ties go to the lowest index.
     """
-    x = as_poses("x", x)
-    nominals = as_poses("nominals", nominals, x.dtype)
+    if mechanism is not None:
+        from ._base import check_mechanism
+
+        mechanism = check_mechanism(mechanism, "mechanism", validate=False)
+    n = 6 if mechanism is None else mechanism.n
+    x = as_poses("x", x, width=n)
+    nominals = as_poses("nominals", nominals, x.dtype, width=n)
     if nominals.ndim != 2 or nominals.shape[0] < 1:
-        raise InputError(f"nominals must be (M, 6) with M >= 1, got {tuple(nominals.shape)}")
+        raise InputError(f"nominals must be (M, {n}) with M >= 1, got {tuple(nominals.shape)}")
     if is_concrete(nominals):
         finite = np.all(np.isfinite(np.asarray(nominals)), axis=1)
         if not finite.all():
             raise InputError(f"nominals must be finite: nominal {int(np.argmin(finite))} holds NaN or inf")
-    r = theorem_distance(x[..., None, :], nominals)
+    r = theorem_distance(x[..., None, :], nominals, mechanism)
     idx = jnp.argmin(r, axis=-1).astype(jnp.int32)
     return idx, jnp.take_along_axis(r, idx[..., None], axis=-1)[..., 0]
 
