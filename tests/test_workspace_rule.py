@@ -213,6 +213,10 @@ def test_certify_takes_the_speed_interval_and_error_as_reproduce_and_track_name_
         assert cli.main(["certify", *argv, "--out", str(tmp_path / "o"), "--dry-run"]) == 0
         plans.append(capsys.readouterr().out)
     assert plans[0] == plans[1] and "v = 1500 mm/s, T = 0.0005 s" in plans[0] and "d = 2 mm" in plans[0]
+    # d does not follow the speed (reproduce and track take d = 2 v T): the plan says so.
+    assert "(as given; 2 v T = 1.5 mm)" in plans[0]
+    assert cli.main(["certify", "--out", str(tmp_path / "o"), "--dry-run"]) == 0
+    assert "as given" not in capsys.readouterr().out  # 2 v T = 1 mm at the defaults
 
 
 def test_certify_says_plainly_when_nothing_is_certified(tmp_path, capsys):

@@ -106,9 +106,11 @@ def run(args) -> int:
     fp = settings_fingerprint("certify", geometry=geometry_to_dict(geometry), settings=settings)
     if getattr(args, "dry_run", False):
         check_output(args, "certify", OUTPUTS, fp)
+        paper_d = 2.0 * rule.v * rule.T
+        given = "" if math.isclose(rule.d, paper_d, rel_tol=1e-9) else f" (as given; 2 v T = {paper_d:g} mm)"
         return print_dry_run("certify", [
             f"{geometry.name}: workspace-wide K over {', '.join(geometry.workspace_axes)} with v = {rule.v:g} mm/s, "
-            f"T = {rule.T:g} s, rho* = {rule.rho_target:g}, d = {rule.d:g} mm; K_cert on a {args.cert_grid}x"
+            f"T = {rule.T:g} s, rho* = {rule.rho_target:g}, d = {rule.d:g} mm{given}; K_cert on a {args.cert_grid}x"
             f"{args.cert_grid} grid of {', '.join(axes)}; writes {', '.join(OUTPUTS)} in {args.out}"])
     with claim_output(args, "certify", OUTPUTS, fp) as folder:
         folder.mark(fingerprint=fp, complete=False)

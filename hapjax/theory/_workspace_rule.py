@@ -535,7 +535,9 @@ def format_certify(res: dict) -> str:
     consts = "the stylus's Lemma constants" if res["route"] == "lemma" else "the generic Lipschitz constants"
     lines = [
         f"{res['mechanism']}: v = {rule['v_mm_s']:g} mm/s, T = {rule['T_s']:g} s (vT = {rule['step_mm']:g} mm), "
-        f"rho* = {rule['rho_target']:g}, d = {rule['d_mm']:g} mm, N = {rule['iters']}",
+        f"rho* = {rule['rho_target']:g}, d = {rule['d_mm']:g} mm, N = {rule['iters']}"
+        + ("" if math.isclose(rule["d_mm"], 2.0 * rule["step_mm"], rel_tol=1e-9) else
+           f" (d as given: the paper's rule d = 2 v T would be {2.0 * rule['step_mm']:g} mm)"),
         f"certified workspace-wide K = {res['K_workspace']} (r* >= {res['r_star_workspace_mm']:.4g} mm at every nominal, "
         f"{consts}; {res['cells']} cells, {res['evaluations']} evaluated)",
         *([f"  refreshing every {res['K_workspace']} intervals costs {res['inversions_per_s']:.0f} Jacobian inversions/s "
