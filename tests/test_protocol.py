@@ -155,6 +155,19 @@ def test_measured_contraction_runs_and_is_below_one_near_nominal(mech):
     np.testing.assert_array_equal(np.asarray(c2.rho_max)[keep], np.asarray(c1.rho_max)[keep])
 
 
+def test_measured_contraction_bits_do_not_depend_on_the_batch(mech):
+    """A sample's figures are the same bits in any batch: XLA compiles other code for other
+    batch lengths (the delta's inverse kinematics rounded otherwise in 1 sample of 8)."""
+    x = hj.sample_poses(jax.random.key(2), mech, 2048)
+    e = jax.random.normal(jax.random.key(3), x.shape) / _w(mech)
+    e = 0.5 * e / jnp.linalg.norm(e * _w(mech), axis=-1, keepdims=True)
+    ref = hj.measure_contraction(mech, x, e)
+    for n in (1, 300, 1999):
+        c = hj.measure_contraction(mech, x[:n], e[:n])
+        for name in ("rho_max", "rho_geo", "e_final", "iters_to_tol", "counted"):
+            np.testing.assert_array_equal(getattr(c, name), np.asarray(getattr(ref, name))[:n], err_msg=f"{name} {n}")
+
+
 def test_measured_contraction_default_tol_follows_the_dtype(mech):
     """``iters_to_tol`` counts down to 1e-6 mm in float64 and 1e-3 mm in float32: float32
     round-off near the nominal (about 1e-5 mm) never reached the float64 default, so every

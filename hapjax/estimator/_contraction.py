@@ -25,6 +25,9 @@ from ..estimator import _kernel, _native
 FLOOR_FACTOR = 1e3
 #: Default error (mm) for ``iters_to_tol``.
 TOL = 1e-6
+#: :func:`measure_contraction` pads its batch to a multiple of ``PAD_TO`` samples, and to at
+#: least ``MIN_PADDED`` (below 512, XLA's code for the inverse kinematics rounds otherwise).
+PAD_TO, MIN_PADDED = 256, 1024
 #: Most iterations a measurement runs (the native loop's limit).
 MAX_ITERS = 1 << 24
 
@@ -214,7 +217,9 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     (``Mechanism.error_weights``; Euclidean in the chart by default). Follows the dtype of
     ``x_true``. Runs the native loop (:func:`contract_native`) where the native estimator
     runs (``hapjax.kernel_info``), whose last bits may differ from the JAX loop's; its
-    derivatives (``jax.grad``, ``jax.jvp``) are the JAX loop's on either path.
+    derivatives (``jax.grad``, ``jax.jvp``) are the JAX loop's on either path. A sample's
+    figures do not depend on the batch it is measured in, bit for bit (the batch is padded
+    to whole compiled blocks).
 
     ``tol`` (mm, the error norm's units) is the error that ``iters_to_tol`` counts down
     to; default ``None``: 1e-6 in float64 and 1e-3 in float32, whose round-off near poses
@@ -260,7 +265,17 @@ def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native):
     xi = xt + jnp.broadcast_to(e0, shape + (m,)).reshape(-1, m)
     jinv = jnp.linalg.inv(g.jacobian(nominal))
     if nominal.ndim > 1:
-        jinv = jnp.moveaxis(jnp.broadcast_to(jinv, shape + (m, m)).reshape(-1, m, m), 0, -1)
+        jinv = jnp.broadcast_to(jinv, shape + (m, m)).reshape(-1, m, m)
+    # Padded (with the last sample) to a multiple of PAD_TO: XLA compiles other code for
+    # other lengths, which rounds otherwise, so a sample's bits would follow the batch size.
+    count = xt.shape[0]
+    pad = max(-count % PAD_TO, MIN_PADDED - count)
+    if pad:
+        rep = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])  # noqa: E731
+        xt, xi = rep(xt), rep(xi)
+        jinv = rep(jinv) if nominal.ndim > 1 else jinv
+    if nominal.ndim > 1:
+        jinv = jnp.moveaxis(jinv, 0, -1)
     out = contraction_soa(g.lengths_soa, xt.T, xi.T, jinv, jnp.asarray(alpha, dtype), iters, tol=tol,
                           weights=g.error_weights, native=None if native is None else (native, g))
-    return jax.tree_util.tree_map(lambda a: a.reshape(shape), out)
+    return jax.tree_util.tree_map(lambda a: a[:count].reshape(shape), out)
