@@ -510,3 +510,19 @@ def test_run_map_names_a_bad_spec_or_device_list():
     for devices in ([], "cpu", [1]):
         with pytest.raises(ValueError, match="devices must be a"):
             hj.run_map(hj.MapSpec(samples=64), g, devices=devices)
+
+
+def test_labels_name_the_mechanism_not_the_paper_stylus():
+    """Only the default stylus is a reconstruction of the paper's device, and only it has the
+    Lemma constants and the end-point metric that the stylus's labels describe."""
+    from hapjax.maps import _run
+    from hapjax.plots import _plot_theory
+
+    title = _plot_theory._title_geometry
+    assert title({"mechanism": "delta", "geometry_is_default": True}) == "default delta geometry"
+    assert title({"mechanism": "gough_stewart", "geometry_is_default": False}) == "user gough_stewart geometry"
+    assert "reconstructed" in title({"mechanism": "stylus", "geometry_is_default": True})
+    assert title({"mechanism": "stylus", "geometry_is_default": False}) == "user geometry"
+    stylus, delta = (_run.array_docs(("x", "y"), hj.default_geometry(k)) for k in ("stylus", "delta"))
+    assert "shortest nominal rod" in stylus["rho_analytic_max"]["meaning"] and "|p - p0|" in stylus["r_max"]["meaning"]
+    assert "no Lemma constants" in delta["rho_analytic_max"]["meaning"] and "|p - p0|" not in delta["r_max"]["meaning"]

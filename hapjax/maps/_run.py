@@ -91,6 +91,12 @@ def array_docs(axes, geometry) -> dict:
     """``{name: {"unit", "meaning"}}`` of every array of a ``map.npz`` of ``geometry`` (a
     mechanism) over ``axes``."""
     docs = {k: {"unit": u, "meaning": m} for k, (u, m) in MAP_ARRAYS.items()}
+    if geometry.name != "stylus":  # the metric and the guarantee as this mechanism has them
+        metric = "Theorem distance (largest attachment-point displacement, Mechanism.distance)"
+        docs["r_max"]["meaning"] = f"{_CELL}: largest {metric} to the nearest nominal"
+        if not getattr(geometry, "has_lemma_constants", False):
+            docs["rho_analytic_max"]["meaning"] = (f"{_CELL}: inf: the {geometry.name} mechanism has no Lemma "
+                                                   "constants, so no guaranteed rate (hapjax certify bounds it)")
     units = dict(zip(geometry.workspace_axes, geometry.workspace_units))
     for a in axes:
         docs[f"edges_{a}"] = {"unit": units.get(a, "?"), "meaning": f"bins + 1 cell edges along {a}"}
@@ -598,7 +604,8 @@ def _compute(folder, out, spec, geometry, nominals, prob, fp, ckpt, lead, is_def
         "device_count": jax.device_count(),
         "process_count": jax.process_count(),
         "chunk_poses": chunk_poses,
-        "geometry_is_default_reconstruction": is_default,
+        "geometry_is_default": is_default,
+        "geometry_is_default_reconstruction": is_default and geometry.name == "stylus",  # the paper's device
         "jax_version": jax.__version__,
         "numpy_version": np.__version__,
         "outputs": sorted(paths),

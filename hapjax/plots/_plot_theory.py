@@ -7,8 +7,11 @@ from ..plots._plots import pyplot as _pyplot
 
 
 def _title_geometry(result: dict) -> str:
-    return ("reconstructed default geometry (not the paper's device)" if result.get("geometry_is_default")
-            else "user geometry")
+    """Which geometry: only the default stylus is a reconstruction of the paper's device."""
+    name, default = result.get("mechanism", "stylus"), result.get("geometry_is_default")
+    if name == "stylus":
+        return "reconstructed default geometry (not the paper's device)" if default else "user geometry"
+    return f"{'default' if default else 'user'} {name} geometry"
 
 
 def plot_rates(result: dict, path: str) -> bool:
