@@ -526,3 +526,7 @@ def test_labels_name_the_mechanism_not_the_paper_stylus():
     stylus, delta = (_run.array_docs(("x", "y"), hj.default_geometry(k)) for k in ("stylus", "delta"))
     assert "shortest nominal rod" in stylus["rho_analytic_max"]["meaning"] and "|p - p0|" in stylus["r_max"]["meaning"]
     assert "no Lemma constants" in delta["rho_analytic_max"]["meaning"] and "|p - p0|" not in delta["r_max"]["meaning"]
+    # figure 5 of a mechanism without Lemma constants draws the generic Lipschitz rate
+    lemma, generic = (_plot_theory.rate_labels({"has_lemma_constants": v}) for v in (True, False))
+    assert "Lemmas" in lemma["line"] and lemma["r_star"] == "r*"
+    assert "Lipschitz" in generic["line"] and "Lemma" not in generic["line"] and generic["r_star"] == "r*_lip"

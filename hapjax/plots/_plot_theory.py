@@ -14,6 +14,16 @@ def _title_geometry(result: dict) -> str:
     return f"{'default' if default else 'user'} {name} geometry"
 
 
+def rate_labels(result: dict) -> dict:
+    """Legend and axis words of :func:`plot_rates`: the Lemmas' rate and ``r*`` for a
+    mechanism with Lemma constants (the stylus), else the generic Lipschitz ones."""
+    if result.get("has_lemma_constants", True):
+        return {"line": "guaranteed ρ = δ + ε (Lemmas 1, 2)", "r_star": "r*",
+                "x": "ball radius r (mm): both end points within r of the nominal"}
+    return {"line": "generic ρ_lip = δ_lip + ε_lip (Lipschitz constants)", "r_star": "r*_lip",
+            "x": "ball radius r (mm): every attachment point within r of the nominal's"}
+
+
 def plot_rates(result: dict, path: str) -> bool:
     """Guaranteed (Lemmas), certified and sampled rates as lines, measured worst and median
     ``ρ̂`` as points, against ``r`` on log-log axes, with ``ρ*``, ``r*`` and ``r*_cert``."""
@@ -22,8 +32,9 @@ def plot_rates(result: dict, path: str) -> bool:
         return False
     rows = result["rows"]
     r = [row["r_mm"] for row in rows]
+    words = rate_labels(result)
     fig, ax = plt.subplots(figsize=(7.5, 5.0), dpi=120)
-    ax.plot(r, [row["rho_analytic"] for row in rows], "-", color="C0", lw=2, label="guaranteed ρ = δ + ε (Lemmas 1, 2)")
+    ax.plot(r, [row["rho_analytic"] for row in rows], "-", color="C0", lw=2, label=words["line"])
     ax.plot(r, [row["rho_certified"] for row in rows], "--", color="C1", lw=2, label="certified ρ_cert = δ_cert + ε")
     ax.plot(r, [row["rho_sampled"] for row in rows], ":", color="C2", lw=2, label="sampled δ_num + ε (lower estimate)")
 
@@ -38,14 +49,15 @@ def plot_rates(result: dict, path: str) -> bool:
     ax.axvline(result["r_star_mm"], color="C0", lw=1, alpha=0.6)
     ax.axvline(result["r_star_certified_mm"], color="C1", lw=1, alpha=0.6)
     top = ax.get_xaxis_transform()  # x in data, y in axes fraction
-    ax.text(result["r_star_mm"], 0.97, f" r* = {result['r_star_mm']:.3g} mm", transform=top, fontsize=8, color="C0", va="top")
+    ax.text(result["r_star_mm"], 0.97, f" {words['r_star']} = {result['r_star_mm']:.3g} mm", transform=top, fontsize=8,
+            color="C0", va="top")
     ax.text(result["r_star_certified_mm"], 0.90, f" r*_cert = {result['r_star_certified_mm']:.3g} mm", transform=top,
             fontsize=8, color="C1", va="top")
     ax.text(0.01, result["rho_target"], f"ρ* = {result['rho_target']:g}", transform=ax.get_yaxis_transform(),
             fontsize=8, color="0.3", va="bottom")  # x in axes fraction, y in data
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("ball radius r (mm): both end points within r of the nominal")
+    ax.set_xlabel(words["x"])
     ax.set_ylabel("contraction per iteration (dimensionless)")
     ax.set_title(
         f"Convergence rate vs radius, d = {result['d_mm']:g} mm, ρ* = {result['rho_target']:g}\n{_title_geometry(result)}",
