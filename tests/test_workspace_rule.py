@@ -229,6 +229,8 @@ def test_certify_says_plainly_when_nothing_is_certified(tmp_path, capsys):
     text = capsys.readouterr().out
     res = json.loads((out / "certify.json").read_text())
     assert code == 0 and res["K_workspace"] == 0 and res["K_upper"] > 0 and res["inversions_per_s"] is None
+    # The rule at the nominal is the generic Lipschitz one here, and says so (K alone read as the Lemmas').
+    assert res["rule_at_nominal"] == "generic Lipschitz" and "the generic Lipschitz rule" in text
     assert "no interval is certified at every nominal" in text and "--bounds" in text
 
 

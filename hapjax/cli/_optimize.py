@@ -486,7 +486,8 @@ def _run_nominals(args, folder, jax, plan) -> int:
         "best_baseline": best,
         "gain_worst_sigma_e_percent": gain,
         "selection_scores": placement.selection_scores,
-        "paper_rule": {"r_star_mm": r_star, "K_intervals": k_refresh, "rho_target": de.RHO_TARGET, "d_mm": de.ERROR_MM},
+        "paper_rule": {"r_star_mm": r_star, "K_intervals": k_refresh, "rho_target": de.RHO_TARGET, "d_mm": de.ERROR_MM,
+                       "constants": de.rule_name(geometry)},
         "trace_count": placement.history["trace_count"],
     }
     if table_rule:
@@ -559,8 +560,8 @@ def _run_geometry(args, folder, jax, plan) -> int:
     b, a = before["sigma_e"]["worst"], after["sigma_e"]["worst"]
     rb, kb = de.r_star_and_k(res.start)
     ra, ka = de.r_star_and_k(res.geometry)
-    print(f"  refresh rule (rho* {de.RHO_TARGET}, d {de.ERROR_MM} mm, vT {de.STEP_MM} mm): r* {rb:.3f} -> {ra:.3f} mm, "
-          f"K {kb} -> {ka}")
+    print(f"  refresh rule (rho* {de.RHO_TARGET}, d {de.ERROR_MM} mm, vT {de.STEP_MM} mm, {de.rule_name(res.start)}): "
+          f"r* {rb:.3f} -> {ra:.3f} mm, K {kb} -> {ka}")
     rule = _workspace_rules(res, workspace, args.workspace_budget)
     if rule:
         b_, a_ = rule["before"], rule["after"]
@@ -583,7 +584,8 @@ def _run_geometry(args, folder, jax, plan) -> int:
         "gain_worst_sigma_e_percent": 100.0 * (b - a) / b,
         "dense_check_figures": res.figures,
         "paper_rule": {"before": {"r_star_mm": rb, "K_intervals": kb}, "after": {"r_star_mm": ra, "K_intervals": ka},
-                       "rho_target": de.RHO_TARGET, "d_mm": de.ERROR_MM, "vT_mm": de.STEP_MM},
+                       "rho_target": de.RHO_TARGET, "d_mm": de.ERROR_MM, "vT_mm": de.STEP_MM,
+                       "constants": de.rule_name(res.start)},
         "workspace_rule": rule,
         "slacks_dense": res.slacks,
         "slacks_dense_start": res.start_slacks,

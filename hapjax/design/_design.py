@@ -334,6 +334,12 @@ def place_nominals(
     return Placement(nominals, cands, scores, history, chosen, worst, tuple(start_order[:starts]), table)
 
 
+def rule_name(geometry) -> str:
+    """Which constants :func:`r_star_and_k` uses for ``geometry``: ``"Lemmas 1, 2"`` (the
+    stylus) or ``"generic Lipschitz"``."""
+    return "Lemmas 1, 2" if _bounds.has_lemma_constants(geometry) else "generic Lipschitz"
+
+
 def r_star_and_k(geometry, nominal=None, rho_target: float = RHO_TARGET, d: float = ERROR_MM, step_mm: float = STEP_MM):
     """``(r* mm, K)`` of the Jacobian-refresh rule ``K = floor(r* / (v T))`` (docs/theory.md#refresh).
 

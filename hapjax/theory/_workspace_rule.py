@@ -514,6 +514,7 @@ def certify(mechanism, workspace=None, rule: RefreshRule = RefreshRule(), *, bud
         "h_mm": {"min": float(ws.h_mm.min()), "max": float(ws.h_mm.max())},
         "K_at_nominal": k_nom,
         "r_star_at_nominal_mm": float(r_nom),
+        "rule_at_nominal": _design.rule_name(mechanism),
         "K_cert_at_nominal": k_cert_nom,
         "cert_budget": cert_budget,
         "K_cert_grid": {"axes": list(axes), "coordinates": [gi.tolist(), gj.tolist()],
@@ -549,7 +550,8 @@ def format_certify(res: dict) -> str:
         f"cell is at ({coords})",
         f"  smallest pointwise K at a cell centre or corner: {res['K_upper']} "
         + ("(the certificate is exact)" if res["exact"] else "(the workspace minimum lies between the two)"),
-        f"at the geometry's nominal: K = {res['K_at_nominal']} (r* = {res['r_star_at_nominal_mm']:.4g} mm), "
+        f"at the geometry's nominal: K = {res['K_at_nominal']} (r* = {res['r_star_at_nominal_mm']:.4g} mm"
+        f"{'' if res.get('rule_at_nominal', 'Lemmas 1, 2') == 'Lemmas 1, 2' else ', the generic Lipschitz rule'}), "
         f"K_cert = {res['K_cert_at_nominal']} (certified covering)",
         f"K_cert on the {len(res['K_cert_grid']['K_cert'])}^2 grid of {', '.join(res['K_cert_grid']['axes'])}: "
         f"smallest {res['K_cert_grid']['K_cert_min']} (certified at those nominals, not between them)",
