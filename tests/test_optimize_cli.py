@@ -118,6 +118,14 @@ def test_a_start_the_mode_cannot_hold_is_refused_unless_projected(tmp_path, caps
     code, _, err = run(["optimize", "geometry", "--geometry", f, "--project-start", "--dry-run", "--out",
                         tmp_path / "o"], capsys)
     assert code == 0, err
+    # A moved nominal that its parameters rebuild to within round-off (1e-6 mm here) is no
+    # reason to refuse, and was blamed on base points that lie exactly on z = 0.
+    moved = hj.hexagonal_geometry(nominal_centre=(30, -20, 380), nominal_azimuth_deg=20, nominal_elevation_deg=-15)
+    f = tmp_path / "moved.json"
+    hj.save_geometry(moved, f)
+    code, _, err = run(["optimize", "geometry", "--geometry", f, "--optimize-nominal", "--dry-run", "--out",
+                        tmp_path / "o2"], capsys)
+    assert code == 0, err
 
 
 SMALL_N = ["--steps", "4", "--n-base", "64", "--n-selection", "128", "--n-pool", "128", "--n-hard", "16", "--rounds",

@@ -547,8 +547,10 @@ def _run_geometry(args, folder, jax, plan) -> int:
     res = go.optimize_geometry(key, geometry, workspace, c, s, progress=bar)
     bar.close()
     if res.start_moved:
-        print(f"note: the optimiser started from the projection of the given geometry, which moved it by up to "
-              f"{res.start_moved:.6g} (--project-start); the 'before' figures are of the geometry as given")
+        how = " (--project-start)" if getattr(args, "project_start", False) else ""
+        print(f"note: the optimiser started from the nearest geometry its parameters represent, which moved the "
+              f"given one by up to {res.start_moved:.6g} (chart units: mm, rad){how}; the 'before' figures are of "
+              "the geometry as given")
     held = go.held_out_poses(key, workspace, geometry, s, args.held_out_factor)
     ekey = jax.random.fold_in(key, 1 << 21)
     before = de.evaluate_nominals(res.start, res.start.nominal[None], held, ekey)

@@ -709,15 +709,23 @@ def _stylus_start(start, c, workspace):
     if it moved and ``project_start`` is off)."""
     params = params_from_geometry(start, c, workspace)
     start_g = geometry_from_params(params, c, start, workspace)
-    moved = float(max(np.max(np.abs(np.asarray(start_g.base_points) - np.asarray(start.base_points))),
-                      np.max(np.abs(np.asarray(start_g.nominal) - np.asarray(start.nominal)))))
+    base = float(np.max(np.abs(np.asarray(start_g.base_points) - np.asarray(start.base_points))))
+    nominal = float(np.max(np.abs(np.asarray(start_g.nominal) - np.asarray(start.nominal))))
     tol = 1e-9 * max(1.0, c.radius_max, float(np.max(np.abs(np.asarray(start.base_points)))))
-    if moved > tol and not c.project_start:
+    # The nominal is rebuilt from its coordinates with |q0 - p0| = L exactly: it moves by the
+    # length gap that validation allows (1e-6 L), e.g. from a geometry file written in float32.
+    tol_nominal = max(tol, 1e-6 * float(start.stylus_length))
+    if base > tol and not c.project_start:
         why = {"plane": "base points off z = 0", "ring": "base points not on one ring about the ring centre",
                "free": "base points the parametrisation cannot represent"}[c.mode]
-        raise InputError(f"mode {c.mode!r} would move the start's base points by up to {moved:.6g} mm ({why}); "
+        raise InputError(f"mode {c.mode!r} would move the start's base points by up to {base:.6g} mm ({why}); "
                          "choose the mode that holds them, or allow project_start to start from the projection")
-    return params, start_g, (moved if moved > tol else 0.0)
+    if nominal > tol_nominal and not c.project_start:
+        raise InputError(f"the optimiser's parameters would move the start's nominal pose by up to {nominal:.6g} mm "
+                         "(it is rebuilt from its centre, azimuth and elevation with |q0 - p0| = stylus_length); "
+                         "allow project_start to start from the projection")
+    moved = max(base if base > tol else 0.0, nominal if nominal > tol_nominal else 0.0)
+    return params, start_g, moved
 
 
 def optimize_geometry(
@@ -798,6 +806,9 @@ def _optimize_design(key, start, workspace, constraints, settings, progress) -> 
     start_p = design.mechanism(params)
     moved = max(float(np.max(np.abs(np.asarray(getattr(start_p, n)) - np.asarray(getattr(start, n)))))
                 for n in design.names + (("nominal",) if constraints.optimize_nominal else ()))
+    # Round-off of the parameters' round trip is not a move (1e-17 read as a projection).
+    scale = max([1.0] + [float(np.max(np.abs(np.asarray(getattr(start, n))))) for n in design.names])
+    moved = moved if moved > 1e-9 * scale else 0.0
     x_train = pl.sample_box(key, workspace, settings.n_train, start)
     # Every training pose is checked (not a subset): a mechanism whose reach ends inside the
     # box (a delta) would otherwise give the objective a pose without a Jacobian.
