@@ -209,3 +209,19 @@ def test_nearest_selection_writes_nominals_without_a_table(tmp_path, capsys):
     data = json.loads((tmp_path / "k" / "nominals.json").read_text())
     assert "table" not in data and np.asarray(data["nominal_poses_mm"]).shape == (2, 6)
     assert json.loads((tmp_path / "k" / "result.json").read_text())["held_out"]["optimised"]["rule"] == "nearest"
+
+
+def test_suggested_maps_cover_the_optimisers_box(files):
+    """The before/after maps that ``optimize geometry`` suggests name the optimiser's box:
+    a map's default box follows its geometry's nominal, which --optimize-nominal moves."""
+    import shlex
+
+    from hapjax.cli import _map
+
+    for name in NAMES:
+        g = hj.load_geometry(files[name])
+        ws = g.default_workspace()
+        args = cli.build_parser().parse_args(["map", "--geometry", "x.json", *shlex.split(_optimize._bounds_text(g, ws))])
+        _, got = _map._workspace(args, g)  # every axis given: whatever the geometry's nominal
+        np.testing.assert_array_equal(np.asarray(got.lower), np.asarray(ws.lower))
+        np.testing.assert_array_equal(np.asarray(got.upper), np.asarray(ws.upper))

@@ -595,7 +595,10 @@ def _run_geometry(args, folder, jax, plan) -> int:
         "backtracked_fraction": res.backtracked,
         "trace_count": res.trace_count,
         "run_time_s": time.perf_counter() - t0,
-        "maps": f"hapjax map --geometry {start_path}  and  hapjax map --geometry {path}",
+        # Both over the optimiser's box: a map's default box follows its geometry's nominal,
+        # which --optimize-nominal moves.
+        "maps": f"hapjax map --geometry {start_path} {_bounds_text(geometry, workspace)}  and  "
+                f"hapjax map --geometry {path} {_bounds_text(geometry, workspace)}",
     }
     folder.write_json("result.json", _to_json(out))
     folder.write_json("history.json", _to_json(res.history))
@@ -607,6 +610,12 @@ def _run_geometry(args, folder, jax, plan) -> int:
                                  f"held-out figures, single nominal ({held.shape[0]} poses)")
     print(f"before/after maps: {out['maps']}")
     return 0
+
+
+def _bounds_text(geometry, workspace) -> str:
+    """``--bounds AXIS=LO,HI`` for every map coordinate of ``workspace`` (exact floats)."""
+    return " ".join(f"--bounds {a}={float(lo)!r},{float(hi)!r}"
+                    for a, lo, hi in zip(geometry.workspace_axes, workspace.lower, workspace.upper))
 
 
 def _workspace_rules(res, workspace, budget=None) -> dict | None:
