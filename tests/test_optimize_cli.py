@@ -187,6 +187,7 @@ def test_table_selection_writes_a_certified_table_that_map_reads(tmp_path, capsy
     assert table.shape == (1, 1, 2, 2, 1) and set(table.assignment) <= {0, 1}
     cells = data["certificate"]["cells"]["rho"]
     assert data["certified_workspace_rho"] == pytest.approx(max(cells))
+    assert data["pose_units"] == ["mm"] * 6 and data["table_units"] == ["mm", "mm", "mm", "deg", "deg"]
     result = json.loads((tmp_path / "n" / "result.json").read_text())
     assert result["selection"] == "table" and result["held_out"]["optimised"]["rule"] == "table"
     scores = result["table_scores"]
@@ -207,7 +208,7 @@ def test_nearest_selection_writes_nominals_without_a_table(tmp_path, capsys):
                           *SMALL_N], capsys)
     assert code == 0, err
     data = json.loads((tmp_path / "k" / "nominals.json").read_text())
-    assert "table" not in data and np.asarray(data["nominal_poses_mm"]).shape == (2, 6)
+    assert "table" not in data and "table_units" not in data and np.asarray(data["nominal_poses_mm"]).shape == (2, 6)
     assert json.loads((tmp_path / "k" / "result.json").read_text())["held_out"]["optimised"]["rule"] == "nearest"
 
 

@@ -514,10 +514,12 @@ def _run_nominals(args, folder, jax, plan) -> int:
               f"{_rate(bestc['certified_workspace_rho'])} at M = {bestc['count']}); smallest M with a held-out worst "
               f"rho <= {args.certify_target:g}: {found['smallest_sampled']}")
     out["run_time_s"] = time.perf_counter() - t0
-    extra = {"mechanism": geometry.name}
+    # The poses are in the mechanism's chart (a platform's rotation in rad, whatever the key
+    # says), the table's edges in its map coordinates (degrees for angles).
+    extra = {"mechanism": geometry.name, "pose_units": list(geometry.pose_units)}
     if table_rule:
-        extra.update(table=cert.table.to_dict(), certified_workspace_rho=certificate["certified_workspace_rho"],
-                     certificate=certificate)
+        extra.update(table=cert.table.to_dict(), table_units=list(geometry.workspace_units),
+                     certified_workspace_rho=certificate["certified_workspace_rho"], certificate=certificate)
     folder.write_json("nominals.json", {"nominal_poses_mm": noms.tolist(), "count": int(noms.shape[0]), **extra})
     folder.write_json("result.json", _to_json(out))
     folder.write_json("history.json", _to_json(placement.history))

@@ -143,7 +143,8 @@ def _check_rods(geometry) -> None:
 
 
 #: Keys a nominal-set file may hold besides ``nominal_poses_mm``.
-NOMINAL_FILE_KEYS = ("count", "mechanism", "table", "settings", "certificate", "certified_workspace_rho")
+NOMINAL_FILE_KEYS = ("count", "mechanism", "table", "settings", "certificate", "certified_workspace_rho",
+                     "pose_units", "table_units")
 
 
 def _read_json(path, what: str):
