@@ -228,6 +228,7 @@ def test_reproduce_on_a_chart_mechanism(tmp_path, m=M):
         assert "delta_analytic" not in row and "rho_analytic" not in row
         assert row["delta_sampled"] <= row["delta_certified"] <= row["delta_lipschitz"]
         assert row["epsilon"] == row["epsilon_lipschitz"]
+        assert row["poses"] == settings.samples and row["runs"] == 2 * settings.samples >= row["samples"]
         assert row["rho_empirical_median"] <= row["rho_empirical_max"] <= row["rho_certified"] <= row["rho_lipschitz"]
     g = result["guaranteed_over_measured"]
     assert g["bound"] == "certified" and g["r_mm"] == result["r_star_certified_mm"] and g["worst"] >= 1.0

@@ -217,7 +217,7 @@ def reproduce(geometry=None, settings: ReproduceSettings = ReproduceSettings(),
         ``rho_sampled = δ_num + ε`` (estimates, not bounds); ``delta_certified``,
         ``rho_certified`` and the covering's largest cell radius ``certified_h_max_mm``;
         ``rho_empirical_max``/``_median`` over the counted runs; ``samples`` (counted runs),
-        ``runs`` and ``diverged`` (runs whose error grew). ``r_star_mm`` and ``K_intervals``
+        ``poses`` (the settings' ``samples``: two runs each), ``runs`` and ``diverged`` (runs whose error grew). ``r_star_mm`` and ``K_intervals``
         are present with Lemma constants only.
     """
     geometry = default_geometry() if geometry is None else geometry
@@ -279,6 +279,7 @@ def reproduce(geometry=None, settings: ReproduceSettings = ReproduceSettings(),
             "rho_empirical_max": meas["max"],
             "rho_empirical_median": meas["median"],
             "samples": meas["counted"],
+            "poses": meas["runs"] // 2,  # --samples: each pose runs twice (a random and the worst direction)
             "runs": meas["runs"],
             "diverged": meas["diverged"],
         })
