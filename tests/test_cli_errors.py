@@ -604,3 +604,17 @@ def test_an_infeasible_start_is_refused_before_the_folder(extra, geometry, tmp_p
         args += ["--geometry", path]
     refused(args, capsys, "the start geometry violates", "corner lattice")
     assert not (tmp_path / "o").exists()
+
+
+def test_every_command_that_uses_the_default_stylus_says_it_is_a_reconstruction(capsys):
+    """Each command's description, which ``--help`` prints, names the default stylus a
+    reconstruction; demo, which runs only it, also says so when it runs, and its dry run
+    claims no inputs or output folder it does not have."""
+    for name in cli.SUBCOMMANDS:
+        assert cli.main([name, "--help"]) == 0
+        assert "reconstruction" in capsys.readouterr().out.replace("\n", " "), name
+    for target in ("nominals", "geometry"):
+        assert cli.main(["optimize", target, "--help"]) == 0
+        assert "reconstruction" in capsys.readouterr().out.replace("\n", " "), target
+    assert cli.main(["demo", "--dry-run"]) == 0
+    assert "writes none" in capsys.readouterr().out

@@ -360,8 +360,8 @@ def claim_output(args, command: str, outputs, fingerprint: str | None = None) ->
     return _files.OutputFolder.claim(args.out, command, outputs, overwrite=args.overwrite, fingerprint=fingerprint)
 
 
-def print_dry_run(command: str, lines) -> int:
-    print(f"hapjax {command} --dry-run: the arguments, inputs and output folder are usable")
+def print_dry_run(command: str, lines, what: str = "the arguments, inputs and output folder are usable") -> int:
+    print(f"hapjax {command} --dry-run: {what}")
     for ln in lines:
         print(f"  {ln}")
     return 0

@@ -17,6 +17,11 @@ from .._errors import InputError
 from ._common import count, print_dry_run, real
 
 HELP = "run the fixed-Jacobian, Newton and closed-form solvers on random workspace poses"
+DESCRIPTION = (
+    "Run the fixed-Jacobian, Newton and closed-form solvers of the default stylus on random poses of its "
+    "default workspace and report their errors, statuses and throughput. The stylus's default geometry is a "
+    "reconstruction of the paper's device, not its published parameters."
+)
 
 #: Poses per chunk: progress is shown chunk by chunk.
 CHUNK = 1 << 18
@@ -65,7 +70,8 @@ def run(args) -> int:
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise InputError("float64 needs x64: jax.config.update('jax_enable_x64', True)")
     if getattr(args, "dry_run", False):
-        return print_dry_run("demo", [f"{args.poses:,} poses, {args.iters} iterations, {args.dtype}, d = {args.d:g} mm"])
+        return print_dry_run("demo", [f"{args.poses:,} poses, {args.iters} iterations, {args.dtype}, d = {args.d:g} mm"],
+                             what="the arguments are usable (demo reads no files and writes none)")
 
     geometry = default_geometry()
     workspace = _pose.default_workspace()
@@ -91,7 +97,8 @@ def run(args) -> int:
 
     print(
         f"hapjax demo: {n} poses uniform in the default workspace (centre ±40 mm about (0, 0, 400), "
-        f"azimuth/elevation ±30°), {args.dtype}, initial error {args.d:g} mm, {args.iters} iterations"
+        f"azimuth/elevation ±30°) of the default stylus (a reconstruction, not the paper's device), {args.dtype}, "
+        f"initial error {args.d:g} mm, {args.iters} iterations"
     )
     t_start = time.perf_counter()
     # Progress in pose-solves, the first chunk once more for compiling outside the timings.

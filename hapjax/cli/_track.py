@@ -18,7 +18,8 @@ DESCRIPTION = (
     "coordinates every T "
     "(optionally noisy and quantised), run N estimator iterations per sample from the last estimate, and "
     "compare Jacobian policies: the fixed nominal, refreshed every K (Lemmas) or K_cert (certified) "
-    "intervals, and full Newton. Writes DIR/track.json and DIR/track.png."
+    "intervals, and full Newton. Writes DIR/track.json and DIR/track.png. The default geometry is the "
+    "stylus's, a reconstruction of the paper's device, not its published parameters."
 )
 OUTPUTS = ("track.json", "track.png")
 #: Largest trajectories x intervals (the trajectories are held in memory, 48 bytes each).
