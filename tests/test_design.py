@@ -418,9 +418,20 @@ def test_k_workspace_objective_keeps_dexterity_and_raises_the_smallest_r_star(ge
 
 
 def test_pareto_front_points_meet_their_limits_and_none_on_the_front_is_dominated(geometry):
-    s = go.GeometrySettings(objective="k-workspace", steps=2, n_train=32, n_dense=128, dense_grid=2)
+    s = go.GeometrySettings(objective="k-workspace", steps=2, n_train=32, n_dense=128, dense_grid=2, rho_target=0.3,
+                            d=0.5)
     out = hj.pareto_front(jax.random.key(0), geometry, WS, settings=s, levels=2, budget=512)
     pts = out["points"]
+    # K by the rule the points were optimised for, not the default rho* = 0.5, d = 1 mm.
+    from hapjax.design import _design as de
+    from hapjax.theory import _workspace_rule as wr
+
+    rule = wr.RefreshRule(rho_target=0.3, d=0.5)
+    assert out["rule"] == rule.as_dict()
+    w = wr.workspace_refresh(geometry, WS, rule, budget=512)
+    assert (pts[0]["K_workspace"], pts[0]["K_upper"]) == (w.k_workspace, w.k_upper)
+    assert pts[0]["K_at_nominal"] == de.r_star_and_k(geometry, rho_target=0.3, d=0.5)[1]
+    assert pts[0]["K_at_nominal"] < de.r_star_and_k(geometry)[1]  # the default rule's is larger
     assert [p["label"] for p in pts[:2]] == ["given", "largest min sigma_min(J)"] and len(pts) == 4 == len(out["geometries"])
     assert pts[1]["worst_cond_j"] <= pts[0]["worst_cond_j"]
     for p in pts[2:]:

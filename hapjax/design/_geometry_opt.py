@@ -874,7 +874,10 @@ def pareto_front(key, start, workspace=None, limits=None, constraints: GeometryC
     and ``K`` at its nominal; points no other point beats in both are marked
     ``"pareto": True``.
 
-    Returns ``{"points": [...], "geometries": [...]}`` (the geometries in the points' order).
+    ``K`` follows the settings' ``rho_target`` and ``d`` (the objective's), with ``v T = 0.5`` mm.
+
+    Returns ``{"points": [...], "geometries": [...], "rule"}`` (the geometries in the points'
+    order; ``rule`` the :class:`hapjax.bounds.RefreshRule` of the ``K``, as a dict).
     """
     from ..design import _design as de
     from ..theory import _workspace_rule as wr
@@ -896,10 +899,14 @@ def pareto_front(key, start, workspace=None, limits=None, constraints: GeometryC
         raise InputError(f"every limit must be at least the worst cond J of the geometry farthest from singularity, "
                          f"{c_dex:.6g}")
 
+    # K by the rule the points were optimised for (the settings' ρ* and d; v T = 0.5 mm).
+    rule = wr.RefreshRule(rho_target=settings.rho_target, d=settings.d)
+
     def point(label, m, cond, limit=None):
-        w = wr.workspace_refresh(m, workspace, budget=budget)
+        w = wr.workspace_refresh(m, workspace, rule, budget=budget)
+        k_nominal = de.r_star_and_k(m, rho_target=rule.rho_target, d=rule.d, step_mm=rule.v * rule.T)[1]
         return {"label": label, "max_condition": limit, "worst_cond_j": cond, "K_workspace": w.k_workspace,
-                "K_upper": w.k_upper, "exact": w.exact, "K_at_nominal": de.r_star_and_k(m)[1]}
+                "K_upper": w.k_upper, "exact": w.exact, "K_at_nominal": k_nominal}
 
     points = [point("given", start, c_start), point("largest min sigma_min(J)", dex.geometry, c_dex)]
     geometries = [start, dex.geometry]
@@ -914,4 +921,4 @@ def pareto_front(key, start, workspace=None, limits=None, constraints: GeometryC
         p["pareto"] = not any(q["K_workspace"] >= p["K_workspace"] and q["worst_cond_j"] <= p["worst_cond_j"]
                               and (q["K_workspace"] > p["K_workspace"] or q["worst_cond_j"] < p["worst_cond_j"])
                               for q in points)
-    return {"points": points, "geometries": geometries}
+    return {"points": points, "geometries": geometries, "rule": rule.as_dict()}
