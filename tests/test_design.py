@@ -529,3 +529,22 @@ def test_counts_of_the_design_loops_are_checked(geometry):
             hj.place_nominals(jax.random.key(0), geometry, WS, count)
     with pytest.raises(ValueError, match="factor must be a positive integer"):
         de.held_out_set(jax.random.key(0), WS, SMALL, geometry, "5")
+
+
+def test_smallest_count_measures_at_the_settings_error_size(geometry, monkeypatch):
+    """The held-out ρ̂ that decides M is measured from errors of ``settings.d`` (it was 1 mm
+    whatever the settings said)."""
+    from hapjax.design import _design as de
+
+    seen = []
+    monkeypatch.setattr(de, "place_nominals", lambda key, g, ws, m, **kw: de.Placement(
+        jnp.broadcast_to(g.nominal, (m, 6)), {}, {}, {}))
+
+    def evaluate(g, noms, held, key, *, d=de.ERROR_MM, **kw):
+        seen.append(d)
+        return {"rho": {"worst": 0.1}, "sigma_e": {"worst": 0.1}}
+
+    monkeypatch.setattr(de, "evaluate_nominals", evaluate)
+    small = pl.TrainingSamples(n_base=64, n_selection=64, n_pool=64, n_hard=8, rounds=1)
+    out = de.smallest_count(jax.random.key(0), geometry, None, samples=small, settings=pl.PlacementSettings(d=0.25))
+    assert out["smallest"] == 1 and seen == [0.25]

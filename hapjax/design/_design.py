@@ -369,6 +369,7 @@ def smallest_count(
     from the best of k-means and the small grids) reach a held-out worst measured ``ρ̂ <=
     rho_target``: doubling ``M = 1, 2, 4, ...``, then bisection between the last failure and the
     first success (which assumes the worst case falls with ``M``; every tried ``M`` is reported).
+    ``ρ̂`` is measured from initial errors of the settings' ``d`` (mm).
 
     Returns ``{"smallest": M or None, "tried": {M: held-out figures}}``.
     """
@@ -381,7 +382,7 @@ def smallest_count(
     def worst(m):
         p = place_nominals(jax.random.fold_in(key, m), geometry, workspace, m, samples=samples, settings=settings,
                            starts=1, max_grid_factor=4)
-        tried[m] = evaluate_nominals(geometry, p.nominals, held, jax.random.fold_in(key, 1 << 21))
+        tried[m] = evaluate_nominals(geometry, p.nominals, held, jax.random.fold_in(key, 1 << 21), d=settings.d)
         if progress is not None:
             progress(f"  M = {m}: held-out worst rho {tried[m]['rho']['worst']:.4f}, sigma(E) {tried[m]['sigma_e']['worst']:.4f}")
         return tried[m]["rho"]["worst"]
