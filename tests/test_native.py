@@ -98,18 +98,7 @@ def test_native_equals_the_jax_kernel(name, dtype):
     m, q, x_init, x = _problem(name, 16384, dtype)
     a = _solve("native", m, q, x_init, iters=8)
     b = _solve("jax", m, q, x_init, iters=8)
-    same = np.ones(q.shape[0], bool)
-    if name == "delta":
-        # Its residuals differ by a few units of q, so a residual within that of the default
-        # tolerance (1e-5 rad in float32) may fall on either side of it; nowhere else may the
-        # statuses differ.
-        from hapjax.estimator._solvers import DEFAULT_TOL_MM
-
-        tol = DEFAULT_TOL_MM[np.dtype(dtype)] * m.actuator_per_mm
-        ra, rb = np.asarray(a.residual, np.float64), np.asarray(b.residual, np.float64)
-        same = ~((np.minimum(ra, rb) <= tol) & (np.maximum(ra, rb) > tol))
-        assert same.mean() > 0.999
-    np.testing.assert_array_equal(np.asarray(a.status)[same], np.asarray(b.status)[same])
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
     assert np.mean(np.asarray(b.status) == Status.OK) > 0.5  # a test set that converges
     diff = _q_ulps(m, q, np.asarray(a.x, np.float64) - np.asarray(b.x, np.float64))
     if name != "delta":
