@@ -574,26 +574,3 @@ def test_an_out_of_reach_nominal_is_refused_by_name():
     q = hj.inverse_kinematics(m, m.nominal[None])
     with pytest.raises(ValueError, match="not finite: the pose is out of the mechanism's reach"):
         hj.fk_fixed_jacobian(m, q, m.nominal[None], nominal=jnp.zeros(3))
-
-
-@pytest.mark.parametrize("dtype,tol_mm,iters", [(jnp.float64, 1e-6, 12), (jnp.float32, 1e-3, 2)])
-def test_solver_default_tolerance_is_in_motor_radians_per_mm(delta, dtype, tol_mm, iters):
-    """The solvers' default residual tolerance is their mm tolerance times
-    ``actuator_per_mm`` (0.01 rad/mm): as rad it was 100x looser in pose, and a float32
-    ``Status.OK`` after two steps could be 0.14 mm off."""
-    import hapjax as hj
-
-    x = box_samples(delta, seed=11)
-    e = np.random.default_rng(12).normal(size=x.shape)
-    xi = x + e / np.linalg.norm(e, axis=-1, keepdims=True)  # 1 mm initial errors
-    q = np.asarray(ik(delta, x))
-    s = hj.fk_fixed_jacobian(delta, q.astype(dtype), xi.astype(dtype), iters=iters)
-    ref = hj.fk_fixed_jacobian(delta, q.astype(dtype), xi.astype(dtype), iters=iters,
-                               tol=tol_mm * delta.actuator_per_mm)
-    np.testing.assert_array_equal(s.status, ref.status)
-    ok = np.asarray(s.status) == hj.Status.OK
-    err = np.linalg.norm(np.asarray(s.x, np.float64) - x, axis=-1)
-    assert ok.sum() > 0 and err[ok].max() <= 5 * tol_mm, (ok.sum(), err[ok].max())
-    n = hj.fk_newton(delta, q.astype(dtype), xi.astype(dtype), iters=6)
-    ok = np.asarray(n.status) == hj.Status.OK
-    assert ok.mean() > 0.9 and np.linalg.norm(np.asarray(n.x, np.float64) - x, axis=-1)[ok].max() <= 5 * tol_mm

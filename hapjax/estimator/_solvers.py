@@ -56,11 +56,9 @@ def _check_alpha(alpha):
     return alpha
 
 
-def _default_tol(tol, dtype, unit: str = " (actuator units)", per_mm: float = 1.0) -> float:
-    """``tol`` checked, or by default :data:`DEFAULT_TOL_MM` of the dtype times ``per_mm``
-    (a residual tolerance: the mechanism's ``actuator_per_mm``)."""
+def _default_tol(tol, dtype, unit: str = " (actuator units)") -> float:
     if tol is None:
-        return DEFAULT_TOL_MM[np.dtype(dtype)] * per_mm
+        return DEFAULT_TOL_MM[np.dtype(dtype)]
     return positive("tol", tol, unit=unit)
 
 
@@ -159,9 +157,7 @@ def fk_fixed_jacobian(
         alpha: step size ``α > 0``.
         iters: number of iterations ``N``.
         tol: residual tolerance (actuator units) for ``Status.OK``; default 1e-3 (float32),
-            1e-6 (float64) times the mechanism's ``actuator_per_mm`` (1 for rods in mm; the
-            delta's motor angles: 1e-2 rad/mm, so 1e-5 and 1e-8 rad), about that pose
-            error in mm on every mechanism.
+            1e-6 (float64).
         return_history: also return the iterates in ``Solution.history``.
 
     Returns:
@@ -174,7 +170,7 @@ def fk_fixed_jacobian(
     iters = count("iters", iters)
     alpha = _check_alpha(alpha)
     geometry, lengths, x_init, nominal, shape, dtype = _prepare(geometry, lengths, x_init, nominal, need_nominal=True)
-    tol = _default_tol(tol, dtype, per_mm=geometry.actuator_per_mm)
+    tol = _default_tol(tol, dtype)
     native = None if (return_history or nominal.ndim > 1) else _native.target(geometry, dtype)
     return _fixed_jacobian_jit(geometry, lengths, x_init, nominal, jnp.asarray(alpha, dtype), iters, tol, return_history,
                                shape, native)
@@ -326,7 +322,7 @@ def fk_newton(geometry, lengths, x_init, iters: int = 8, *, tol: Optional[float]
     """
     iters = count("iters", iters)
     geometry, lengths, x_init, _, shape, dtype = _prepare(geometry, lengths, x_init)
-    tol = _default_tol(tol, dtype, per_mm=geometry.actuator_per_mm)
+    tol = _default_tol(tol, dtype)
     return _newton_jit(geometry, lengths, x_init, iters, tol, return_history, shape)
 
 

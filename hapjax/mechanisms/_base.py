@@ -110,10 +110,6 @@ class Mechanism:
     design_parameters: ClassVar[tuple] = ()
     has_closed_form: ClassVar[bool] = False
     has_lemma_constants: ClassVar[bool] = False
-    #: Actuator units per mm of pose motion, roughly (the smallest singular value of the
-    #: nominal Jacobian): the solvers' default residual tolerance is their mm tolerance
-    #: times this, so that ``Status.OK`` means about the same pose error on every mechanism.
-    actuator_per_mm: ClassVar[float] = 1.0
 
     # --- the chart ---------------------------------------------------------------------
     @property

@@ -167,8 +167,6 @@ class Delta(Mechanism):
     pose_units: ClassVar[tuple] = ("mm", "mm", "mm")
     actuator_names: ClassVar[tuple] = ("theta1", "theta2", "theta3")
     actuator_units: ClassVar[tuple] = ("rad", "rad", "rad")
-    #: The default delta's nominal Jacobian has singular values 0.009-0.013 rad/mm.
-    actuator_per_mm: ClassVar[float] = 1e-2
     workspace_axes: ClassVar[tuple] = ("x", "y", "z")
     workspace_units: ClassVar[tuple] = ("mm", "mm", "mm")
     design_parameters: ClassVar[tuple] = _DIMENSIONS
