@@ -157,7 +157,10 @@ def fk_fixed_jacobian(
         alpha: step size ``α > 0``.
         iters: number of iterations ``N``.
         tol: residual tolerance (actuator units) for ``Status.OK``; default 1e-3 (float32),
-            1e-6 (float64).
+            1e-6 (float64). In actuator units: mm for rods, rad for the delta's motors, whose
+            default delta turns by about 0.01 rad per mm, so there the defaults allow pose
+            errors of about 0.1 mm (float32) and 1e-4 mm (float64): pass ``tol`` in rad for
+            a tighter ``OK`` (``1e-2 * tol_mm``).
         return_history: also return the iterates in ``Solution.history``.
 
     Returns:
