@@ -338,44 +338,6 @@ def test_theorem_distance_names_clashing_batches(geometry):
         hj.theorem_distance(np.zeros((4, 6)), np.zeros((3, 6)))
 
 
-def test_stylus_azimuth_lies_on_the_branch_about_its_nominal():
-    """A nominal at azimuth 170 deg has its default box at 140..200 deg: map coordinates put
-    azimuths on (a0 - 180, a0 + 180], so poses past 180 deg keep their place in the box
-    (atan2's branch put a third of them at -180..-160, outside every cell)."""
-    g = hj.hexagonal_geometry(nominal_azimuth_deg=170.0)
-    ws = g.default_workspace()
-    np.testing.assert_allclose(ws.azimuth_deg, (140.0, 200.0), atol=1e-9)
-    x = hj.sample_workspace(jax.random.key(3), ws, 2000, g.stylus_length)
-    c = np.asarray(g.coordinates(x))
-    lo, hi = np.asarray(ws.lower), np.asarray(ws.upper)
-    assert np.all(c >= lo - 1e-9) and np.all(c <= hi + 1e-9) and (c[:, 3] > 180).mean() > 0.25
-    np.testing.assert_allclose(g.poses_from_coordinates(c), x, atol=1e-9)  # still the inverse
-    rows = g.coords_soa(jnp.asarray(x).T)
-    np.testing.assert_allclose(np.stack([np.asarray(r) for r in rows], axis=-1), c, rtol=1e-12, atol=1e-12)
-    # On the default geometry (nominal azimuth 0) the coordinates are atan2's, bit for bit.
-    d = hj.default_geometry()
-    x0 = hj.sample_workspace(jax.random.key(4), hj.default_workspace(), 500, d.stylus_length)
-    np.testing.assert_array_equal(d.coordinates(x0), hj.workspace_coordinates(x0))
-    # A box that leaves the branch is refused wherever a workspace meets the geometry.
-    far = hj.Workspace(azimuth_deg=(-30.0, 30.0))
-    with pytest.raises(ValueError, match="azimuth range"):
-        hj.MapSpec(workspace=far).for_mechanism(g)
-    from hapjax.design import _placement as pl
-
-    with pytest.raises(ValueError, match="azimuth range"):
-        pl.check_workspace(far, g)
-    with pytest.raises(ValueError, match="azimuth range"):
-        pl.check_workspace(ws, g.stylus_length)  # no geometry: atan2's own branch
-
-
-def test_map_cells_past_180_degrees_fill_evenly():
-    g = hj.hexagonal_geometry(nominal_azimuth_deg=170.0)
-    st = hj.run_map(hj.MapSpec(samples=4000, axes=("azimuth",), bins=12), g)
-    count = np.asarray(st["count"])
-    assert count.sum() == 4000 and count.min() > 0.5 * count.mean(), count  # the last 4 cells read 0 before
-    assert np.all(np.asarray(st["rho_max"]) > 0)
-
-
 def test_theorem_distance_takes_the_mechanism_whose_poses_it_measures():
     """A Gough-Stewart pose is six numbers, like the stylus's (p, q), but mixes mm and rad:
     with its mechanism the distance is its metric (10 deg of roll: 0.17 "mm" read as a stylus)."""
@@ -396,3 +358,32 @@ def test_theorem_distance_takes_the_mechanism_whose_poses_it_measures():
     g = hj.default_geometry()
     z = jnp.asarray(g.nominal) + 1.0
     np.testing.assert_allclose(hj.theorem_distance(z, g.nominal, g), hj.theorem_distance(z, g.nominal), rtol=1e-15)
+
+
+def test_stylus_boxes_that_cross_180_degrees_are_refused():
+    """Map coordinates take azimuths from atan2, in (-180, 180]: a box that crosses ±180 deg
+    (the default box of a nominal at 170 deg is 140..200) put a third of a map's samples
+    outside it, clipped into its first cell. Such boxes are refused; every box within
+    [-180, 180] still works, whatever the geometry's nominal."""
+    from hapjax.design import _placement as pl
+
+    g = hj.hexagonal_geometry(nominal_azimuth_deg=170.0)
+    for make in (lambda ws: hj.MapSpec(workspace=ws).for_mechanism(g), lambda ws: pl.check_workspace(ws, g),
+                 lambda ws: pl.check_workspace(ws, g.stylus_length)):
+        with pytest.raises(ValueError, match=r"crosses \+-180"):
+            make(g.default_workspace())
+        for ws in (hj.Workspace(azimuth_deg=(140.0, 180.0)), hj.Workspace(azimuth_deg=(-180.0, 180.0)),
+                   hj.default_workspace()):
+            make(ws)  # accepted
+    with pytest.raises(ValueError, match=r"crosses \+-180"):  # a ball about a nominal at 178 deg
+        hj.run_map(hj.MapSpec(kind="ball", r=6.0, samples=400, bins=2),
+                   hj.hexagonal_geometry(nominal_azimuth_deg=178.0))
+    # Inside the range, the cells fill evenly, also for a ball about another nominal than the geometry's.
+    st = hj.run_map(hj.MapSpec(samples=4000, axes=("azimuth",), bins=8,
+                               workspace=hj.Workspace(centre=(0.0, 0.0, 400.0), azimuth_deg=(140.0, 180.0))), g)
+    count = np.asarray(st["count"])
+    assert count.sum() == 4000 and count.min() > 0.5 * count.mean(), count
+    other = np.asarray(hj.hexagonal_geometry(nominal_azimuth_deg=-120.0).nominal)[None]
+    st = hj.run_map(hj.MapSpec(kind="ball", r=6.0, samples=2000, axes=("azimuth",), bins=4),
+                    hj.hexagonal_geometry(nominal_azimuth_deg=120.0), other)
+    assert np.asarray(st["count"]).max() < 0.6 * 2000, st["count"]

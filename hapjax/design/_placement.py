@@ -53,6 +53,7 @@ from .._checks import count, positive
 from .._errors import InputError
 from ..design import _objectives as obj
 from ..mechanisms._base import Mechanism
+from ..mechanisms._stylus import check_azimuth_range
 from ..mechanisms._workspace import (WORKSPACE_AXES, _uniform_rows, poses_from_coordinates, sample_workspace,
                                      workspace_coordinates)
 
@@ -111,10 +112,8 @@ def check_workspace(workspace, mechanism):
                          f"got one of {lo.size}")
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
         raise InputError(f"the workspace box must be finite with lower <= upper, got {lo.tolist()}, {hi.tolist()}")
-    if _is_length(mechanism):  # the stylus's own coordinates, azimuth in (-180, 180]
-        if lo[3] < -180.0 - 1e-9 or hi[3] > 180.0 + 1e-9:
-            raise InputError(f"the workspace's azimuth range [{lo[3]:g}, {hi[3]:g}] deg leaves [-180, 180] deg, where "
-                             "map coordinates lie without a geometry: pass the geometry, or shift it by 360 deg")
+    if _is_length(mechanism):  # the stylus's own coordinates
+        check_azimuth_range(lo, hi)
     else:
         mechanism.check_coordinate_box(lo, hi)
     return workspace
@@ -133,9 +132,9 @@ def poses_from_map(mechanism, coords) -> jax.Array:
 def map_coordinates(mechanism, x) -> jax.Array:
     """Poses ``(..., n)`` -> map coordinates ``(..., k)`` (``Mechanism.coordinates``; ``None`` or
     a number: the stylus's workspace coordinates)."""
-    if mechanism is None or _is_length(mechanism):
+    if mechanism is None or _is_length(mechanism) or obj.is_stylus(mechanism):
         return workspace_coordinates(x)
-    return mechanism.coordinates(x)  # the stylus's azimuth on the branch about its nominal
+    return mechanism.coordinates(x)
 
 
 def nominals_from_params(u: jax.Array, workspace, mechanism) -> jax.Array:

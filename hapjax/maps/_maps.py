@@ -189,8 +189,9 @@ class MapSpec:
         if np.asarray(ws.lower).shape != (len(names),):
             raise InputError(f"the {mechanism.name} workspace has {len(names)} coordinates ({', '.join(names)}), "
                              f"got a box of {np.asarray(ws.lower).size}")
-        mechanism.check_coordinate_box(np.asarray(ws.lower, np.float64), np.asarray(ws.upper, np.float64),
-                                       "the map's workspace")
+        if self.kind == "box":  # the ball's box is checked with its nominal (make_problem)
+            mechanism.check_coordinate_box(np.asarray(ws.lower, np.float64), np.asarray(ws.upper, np.float64),
+                                           "the map's workspace")
         return dataclasses.replace(self, workspace=ws, axes=axes)
 
     @property
@@ -378,6 +379,8 @@ def make_problem(spec: MapSpec, geometry: Mechanism, nominals=None) -> _Problem:
             raise InputError(f"the table assigns nominal indices up to {table.assignment.max()}, but there are "
                              f"{nominals.shape[0]} nominals")
         table.check_covers(spec.workspace, "the map's workspace")
+    if spec.kind == "ball":
+        geometry.check_coordinate_box(*geometry.ball_coordinate_box(nominals[0], spec.r), f"the ball of r = {spec.r:g} mm")
     jinv = np.linalg.inv(np.asarray(geometry.astype(jnp.float64).jacobian(jnp.asarray(nominals))))
     edges = tuple(cell_edges(spec, geometry, nominals))
     native = contraction_loop(geometry, spec.dtype)

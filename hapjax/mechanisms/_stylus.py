@@ -187,10 +187,16 @@ def poses_from_coords_soa(coords, L) -> jax.Array:
     return jnp.stack([coords[i] - h * w[i] for i in range(3)] + [coords[i] + h * w[i] for i in range(3)])
 
 
-def azimuth_branch(az, a0) -> jax.Array:
-    """Azimuths ``az`` (deg, from ``atan2``) on the branch ``(a0 - 180, a0 + 180]``: the
-    same bits inside it, ``∓ 360`` outside."""
-    return jnp.where(az > a0 + 180.0, az - 360.0, jnp.where(az <= a0 - 180.0, az + 360.0, az))
+def check_azimuth_range(lower, upper, what: str = "the workspace") -> None:
+    """``ValueError`` unless a box of stylus map coordinates keeps its azimuth (index 3) within
+    [-180°, 180°]: the coordinates take azimuths from ``atan2``, in (-180°, 180°], so the poses
+    of a box that crosses ±180° would land outside it (and in the wrong cells of a map)."""
+    lo, hi = float(np.asarray(lower)[3]), float(np.asarray(upper)[3])
+    if lo < -180.0 - 1e-9 or hi > 180.0 + 1e-9:
+        raise InputError(
+            f"{what}'s azimuth range [{lo:g}, {hi:g}] deg crosses +-180 deg, where the stylus's map coordinates "
+            "(atan2, in (-180, 180]) wrap: poses past it would fall outside the box. Keep it within [-180, 180] "
+            "(shifted by 360 deg, or with the geometry turned about z so that its nominal points away from -x)")
 
 
 def coords_soa(x) -> list[jax.Array]:
@@ -256,8 +262,10 @@ def ball_coordinate_box(x0, r, L) -> tuple[np.ndarray, np.ndarray]:
     az0, el0 = math.degrees(math.atan2(w[1], w[0])), math.degrees(math.atan2(w[2], math.hypot(w[0], w[1])))
     ang = math.degrees(2 * math.asin(min(1.0, r / L)))  # angle between w and w0
     daz = 180.0 if abs(el0) + ang >= 89.0 else ang / math.cos(math.radians(abs(el0) + ang))
-    lo = np.concatenate([m0 - r, [az0 - min(daz, 180.0), max(el0 - ang, -90.0)]])
-    hi = np.concatenate([m0 + r, [az0 + min(daz, 180.0), min(el0 + ang, 90.0)]])
+    # Every azimuth (near a pole): atan2's whole range, whatever the nominal's azimuth.
+    az_lo, az_hi = (-180.0, 180.0) if daz >= 180.0 else (az0 - daz, az0 + daz)
+    lo = np.concatenate([m0 - r, [az_lo, max(el0 - ang, -90.0)]])
+    hi = np.concatenate([m0 + r, [az_hi, min(el0 + ang, 90.0)]])
     return lo, hi
 
 
@@ -339,32 +347,12 @@ class Geometry(Mechanism):
         return jnp.stack([x[..., :3], x[..., 3:]], axis=-2)
 
     def coordinates(self, x: jax.Array) -> jax.Array:
-        """``(..., 6)`` poses -> ``(..., 5)`` centre (mm), azimuth and elevation (deg), the
-        azimuth on the branch ``(a0 - 180°, a0 + 180°]`` about the nominal's azimuth ``a0``
-        (:meth:`nominal_azimuth`), so that a box about the nominal never straddles the cut."""
-        c = centre_coordinates(x)
-        return c.at[..., 3].set(azimuth_branch(c[..., 3], self.nominal_azimuth()))
-
-    def nominal_azimuth(self) -> jax.Array:
-        """The nominal pose's azimuth, deg in ``(-180°, 180°]``: the centre of the branch
-        that :meth:`coordinates` puts azimuths on."""
-        d = jnp.asarray(self.nominal[3:]) - jnp.asarray(self.nominal[:3])
-        return jnp.rad2deg(jnp.arctan2(d[1], d[0]))
+        """``(..., 6)`` poses -> ``(..., 5)`` centre (mm), azimuth and elevation (deg)."""
+        return centre_coordinates(x)
 
     def check_coordinate_box(self, lower, upper, what: str = "the workspace") -> None:
-        """``ValueError`` if the box's azimuth range leaves the branch of :meth:`coordinates`
-        (``[a0 - 180°, a0 + 180°]``): its poses' coordinates would wrap out of the box."""
-        from .._checks import is_concrete
-
-        if not is_concrete(self):
-            return
-        a0 = float(self.nominal_azimuth())
-        lo, hi = float(np.asarray(lower)[3]), float(np.asarray(upper)[3])
-        if lo < a0 - 180.0 - 1e-9 or hi > a0 + 180.0 + 1e-9:
-            raise InputError(
-                f"{what}'s azimuth range [{lo:g}, {hi:g}] deg leaves [{a0 - 180.0:g}, {a0 + 180.0:g}], the 360 deg "
-                f"about the nominal's azimuth {a0:g} deg where map coordinates lie: keep it within 180 deg of "
-                "the nominal's azimuth (shifted by a multiple of 360 deg if need be)")
+        """``ValueError`` if the box's azimuth range crosses ±180° (:func:`check_azimuth_range`)."""
+        check_azimuth_range(lower, upper, what)
 
     def poses_from_coordinates(self, c: jax.Array) -> jax.Array:
         """Inverse of :meth:`coordinates`."""
@@ -398,8 +386,7 @@ class Geometry(Mechanism):
         return ball_soa(w, x0, r, self.stylus_length, dtype)
 
     def coords_soa(self, x):
-        rows = coords_soa(x)
-        return rows[:3] + [azimuth_branch(rows[3], self.nominal_azimuth()), rows[4]]
+        return coords_soa(x)
 
     def poses_soa(self, coords):
         return poses_from_coords_soa(coords, self.stylus_length)
