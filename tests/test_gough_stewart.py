@@ -834,6 +834,7 @@ def test_maps_count_convergence_to_another_assembly_mode(dietmaier):
     sol = hj.fk_fixed_jacobian(dietmaier, q, x_init, nominal=dietmaier.nominal, iters=100)
     res = np.max(np.abs(np.asarray(dietmaier.lengths(sol.x)) - np.asarray(q)), axis=-1)
     apart = np.asarray(dietmaier.distance(sol.x, x_true))
+    spec = spec.for_mechanism(dietmaier)  # tol and other_pose by dtype
     assert np.all(res[other] <= spec.tol) and np.all(apart[other] > spec.other_pose)
     ok = status == hj.Status.OK
     assert ok.sum() > 100 and np.all(apart[ok] < 1e-6)

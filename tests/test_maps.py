@@ -89,7 +89,7 @@ def test_per_sample_metrics_match_library(small):
         np.testing.assert_allclose(s["e_final"][m], np.asarray(ref.e_final), rtol=1e-6)
         rate = np.asarray(hj.bounds.rho(g, s["r"][m], spec.d, nominal=noms[j]))
         np.testing.assert_allclose(s["rho_analytic"][m], rate, rtol=1e-12)
-    status = np.where(s["e_final"] > 1.0, Status.DIVERGED, np.where(s["e_final"] <= spec.tol, Status.OK, Status.NOT_CONVERGED))
+    status = np.where(s["e_final"] > 1.0, Status.DIVERGED, np.where(s["e_final"] <= spec.for_mechanism(g).tol, Status.OK, Status.NOT_CONVERGED))
     np.testing.assert_array_equal(s["status"], status)
 
 
@@ -378,10 +378,15 @@ def test_float32_map_has_no_nan():
     assert 0 < st["rho_max"].max() < float(hj.bounds.rho(g, 6.0, 1.0))
     # Its tolerances follow the dtype: float32 round-off (1e-5 to 1e-4 mm here) never
     # reaches the float64 default, which left every sample NOT_CONVERGED.
-    spec = _maps.MapSpec(dtype="float32")
-    assert (spec.tol, spec.other_pose) == (1e-3, 1.0)
-    assert (_maps.MapSpec().tol, _maps.MapSpec().other_pose) == (1e-6, 1e-3)
-    assert (_maps.MapSpec(dtype="float32", tol=1e-4).tol, _maps.MapSpec(tol=1e-5).other_pose) == (1e-4, 1e-3)
+    def resolved(**kw):
+        spec = _maps.MapSpec(**kw).for_mechanism(g)
+        return spec.tol, spec.other_pose
+
+    assert resolved(dtype="float32") == (1e-3, 1.0) and resolved() == (1e-6, 1e-3)
+    assert resolved(dtype="float32", tol=1e-4) == (1e-4, 1.0) and resolved(tol=1e-5) == (1e-5, 1e-3)
+    # A dtype replaced later changes the defaults too (they were fixed when the spec was built).
+    replaced = dataclasses.replace(_maps.MapSpec(), dtype="float32").for_mechanism(g)
+    assert (replaced.tol, replaced.other_pose) == (1e-3, 1.0)
     counts = st["status_counts"].sum(axis=0)
     assert counts[hj.Status.OK] > 0.9 * 2000, counts
     # An initial error below float32's round-off floor here (about 0.05 mm) counts no step:

@@ -219,7 +219,8 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     runs (``hapjax.kernel_info``), whose last bits may differ from the JAX loop's; its
     derivatives (``jax.grad``, ``jax.jvp``) are the JAX loop's on either path. A sample's
     figures do not depend on the batch it is measured in, bit for bit (the batch is padded
-    to whole compiled blocks).
+    to whole compiled blocks; inside the caller's ``jit`` or ``vmap`` it is not padded, and
+    the bits are the caller's program's).
 
     ``tol`` (mm, the error norm's units) is the error that ``iters_to_tol`` counts down
     to; default ``None``: 1e-6 in float64 and 1e-3 in float32, whose round-off near poses
@@ -250,11 +251,13 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
         _check_nominal_jacobian(geometry, nominal)
     batch_shape(*named)
     native = _native.contract_target(geometry, x_true.dtype)
-    return _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native)
+    # Padded only outside a trace: under the caller's vmap every mapped call would pad.
+    pad = is_concrete(x_true, e0, nominal)
+    return _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native, pad)
 
 
-@functools.partial(jax.jit, static_argnames=("iters", "tol", "native"))
-def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native):
+@functools.partial(jax.jit, static_argnames=("iters", "tol", "native", "pad"))
+def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native, pad=True):
     dtype = x_true.dtype
     g = geometry.astype(dtype)
     e0 = jnp.asarray(e0, dtype)
@@ -269,7 +272,7 @@ def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native):
     # Padded (with the last sample) to a multiple of PAD_TO: XLA compiles other code for
     # other lengths, which rounds otherwise, so a sample's bits would follow the batch size.
     count = xt.shape[0]
-    pad = max(-count % PAD_TO, MIN_PADDED - count)
+    pad = max(-count % PAD_TO, MIN_PADDED - count) if pad else 0
     if pad:
         rep = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])  # noqa: E731
         xt, xi = rep(xt), rep(xi)

@@ -161,11 +161,10 @@ class MapSpec:
             raise InputError(f"bins must be in 1..1024, got {self.bins}")
         if not 0 <= self.seed < 2**32:
             raise InputError(f"seed must be in 0..2^32-1, got {self.seed}")
-        for name, default in (("tol", DEFAULT_TOL), ("other_pose", DEFAULT_OTHER_POSE)):
-            if getattr(self, name) is None:  # by dtype (a bad dtype is refused below)
-                object.__setattr__(self, name, default.get(self.dtype, default["float64"]))
         for name in ("r", "d", "alpha", "tol", "other_pose"):
             v = getattr(self, name)
+            if v is None and name in ("tol", "other_pose"):
+                continue  # by dtype, in for_mechanism (so that a replaced dtype changes it too)
             if isinstance(v, (bool, np.bool_)) or not (isinstance(v, (int, float, np.integer, np.floating))
                                                          and math.isfinite(v) and v > 0):
                 raise InputError(f"{name} must be a positive finite number, got {v!r}")
@@ -192,7 +191,9 @@ class MapSpec:
         if self.kind == "box":  # the ball's box is checked with its nominal (make_problem)
             mechanism.check_coordinate_box(np.asarray(ws.lower, np.float64), np.asarray(ws.upper, np.float64),
                                            "the map's workspace")
-        return dataclasses.replace(self, workspace=ws, axes=axes)
+        tol = DEFAULT_TOL[self.dtype] if self.tol is None else self.tol
+        other = DEFAULT_OTHER_POSE[self.dtype] if self.other_pose is None else self.other_pose
+        return dataclasses.replace(self, workspace=ws, axes=axes, tol=tol, other_pose=other)
 
     @property
     def per_pose(self) -> int:
