@@ -40,6 +40,13 @@ def first(x: jax.Array, n: int) -> jax.Array:
     return x if x.shape[0] == n else jax.lax.slice_in_dim(x, 0, n)
 
 
+def pad_rows(a: jax.Array, size: int) -> jax.Array:
+    """``a`` with its first axis padded to ``size`` rows by repeating its last row (a valid
+    sample, no NaNs); ``a`` itself when it has at least ``size``."""
+    n = a.shape[0]
+    return jnp.concatenate([a, jnp.repeat(a[-1:], size - n, axis=0)]) if n < size else a
+
+
 def words(key_data, index, stream: int, n: int) -> list[jax.Array]:
     """``n`` uint32 words, each ``(len(index),)``, Threefry-2x32 of ``(index, stream·2^16 + b)``."""
     out = []

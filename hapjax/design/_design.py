@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .. import _soa
 from .._errors import InputError
 from .._parallel import side_by_side
 from ..estimator import _contraction, _native
@@ -52,11 +53,6 @@ def held_out_set(key, workspace, samples: pl.TrainingSamples, mechanism, factor:
 
 def _chunks(n: int, size: int):
     return [(s, min(s + size, n)) for s in range(0, n, size)]
-
-
-def _pad(a: jax.Array, size: int) -> jax.Array:
-    """Pad the first axis to ``size`` by repeating the last row (a valid pose, no NaNs)."""
-    return jnp.concatenate([a, jnp.repeat(a[-1:], size - a.shape[0], axis=0)]) if a.shape[0] < size else a
 
 
 @functools.partial(jax.jit, static_argnames=("iters", "random_directions", "native"))
@@ -151,7 +147,7 @@ def evaluate_nominals(
     size = min(chunk, n)
     sig, rho, rmax = [], [], []
     for c, (a, b) in enumerate(_chunks(n, size)):
-        xc = _pad(x[a:b], size)
+        xc = _soa.pad_rows(x[a:b], size)
         if table is None:
             idx = jnp.full((size,), -1, jnp.int32)
         else:

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _soa
 from .._checks import count
 from .._errors import InputError
 from ..design import _objectives as obj
@@ -641,7 +642,7 @@ def sigma_e_table(mechanism, nominals, table: NominalTable, x, chunk: int = 6553
         xx = x[a:a + chunk]
         n = xx.shape[0]
         if n < chunk and x.shape[0] > chunk:
-            xx = jnp.concatenate([xx, jnp.repeat(xx[-1:], chunk - n, axis=0)])
+            xx = _soa.pad_rows(xx, chunk)
         idx = jnp.asarray(table_indices(m, table, xx), jnp.int32)
         out.append(np.asarray(_assigned_sigma_chunk(m, noms, xx, idx))[:n])
     return np.concatenate(out)

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _soa
 from .._errors import InputError
 from ..estimator import _kernel, _native
 
@@ -252,12 +253,11 @@ def measure_contraction(geometry, x_true, e0, nominal=None, alpha=1.0, iters: in
     batch_shape(*named)
     native = _native.contract_target(geometry, x_true.dtype)
     # Padded only outside a trace: under the caller's vmap every mapped call would pad.
-    pad = is_concrete(x_true, e0, nominal)
-    return _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native, pad)
+    return _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native, is_concrete(x_true, e0, nominal))
 
 
-@functools.partial(jax.jit, static_argnames=("iters", "tol", "native", "pad"))
-def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native, pad=True):
+@functools.partial(jax.jit, static_argnames=("iters", "tol", "native", "pad_batch"))
+def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native, pad_batch=True):
     dtype = x_true.dtype
     g = geometry.astype(dtype)
     e0 = jnp.asarray(e0, dtype)
@@ -272,11 +272,10 @@ def _measure_jit(geometry, x_true, e0, nominal, alpha, iters, tol, native, pad=T
     # Padded (with the last sample) to a multiple of PAD_TO: XLA compiles other code for
     # other lengths, which rounds otherwise, so a sample's bits would follow the batch size.
     count = xt.shape[0]
-    pad = max(-count % PAD_TO, MIN_PADDED - count) if pad else 0
-    if pad:
-        rep = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])  # noqa: E731
-        xt, xi = rep(xt), rep(xi)
-        jinv = rep(jinv) if nominal.ndim > 1 else jinv
+    if pad_batch:
+        size = max(count + -count % PAD_TO, MIN_PADDED)
+        xt, xi = _soa.pad_rows(xt, size), _soa.pad_rows(xi, size)
+        jinv = _soa.pad_rows(jinv, size) if nominal.ndim > 1 else jinv
     if nominal.ndim > 1:
         jinv = jnp.moveaxis(jinv, 0, -1)
     out = contraction_soa(g.lengths_soa, xt.T, xi.T, jinv, jnp.asarray(alpha, dtype), iters, tol=tol,

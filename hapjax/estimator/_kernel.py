@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _soa
+
 #: Samples per column block: large enough to amortise loop overhead, small enough for cache.
 BLOCK = 16384
 
@@ -252,7 +254,7 @@ def sharded(fn: Callable, *arrays: jax.Array, shard=None):
     nd = len(devices)
     pad = -n % nd
     if pad:
-        arrays = tuple(jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) for a in arrays)
+        arrays = tuple(_soa.pad_rows(a, n + pad) for a in arrays)
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     spec = jax.sharding.PartitionSpec("batch")
     out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*arrays)
