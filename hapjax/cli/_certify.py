@@ -13,8 +13,8 @@ import math
 import time
 
 from .._errors import InputError
-from ._common import (add_output_arguments, add_workspace_bounds, check_output, check_range, claim_output, count,
-                      elapsed, function_default, load_geometry, print_dry_run, real, settings_fingerprint, workspace_from_bounds)
+from ._common import (RECONSTRUCTION_NOTE, add_output_arguments, add_workspace_bounds, check_output, check_range,
+                      claim_output, count, elapsed, function_default, load_geometry, print_dry_run, real, settings_fingerprint, workspace_from_bounds)
 
 HELP = "certify the Jacobian-refresh interval K over the whole workspace"
 DESCRIPTION = (
@@ -22,8 +22,7 @@ DESCRIPTION = (
     "it is. This command certifies a K that holds for every nominal pose of the workspace (a covering of the "
     "workspace by cells, each bounding the Theorem's constants at every nominal in it), reports the pose where "
     "it binds, the existing rules at the geometry's nominal, and the certified covering's K_cert on a grid of "
-    "nominals. Writes DIR/certify.json, DIR/certify_k_workspace.png and DIR/certify_k_cert.png. The stylus's "
-    "default geometry is a reconstruction of the paper's device, not its published parameters."
+    "nominals. Writes DIR/certify.json, DIR/certify_k_workspace.png and DIR/certify_k_cert.png. " + RECONSTRUCTION_NOTE
 )
 OUTPUTS = ("certify.json", "certify_k_workspace.png", "certify_k_cert.png")
 MAX_BUDGET = 1 << 22
@@ -65,7 +64,11 @@ def _plan(args):
 
     geometry = load_geometry(args.geometry)
     workspace = workspace_from_bounds(geometry, args.bounds)
-    speed = ("--v", args.v) if args.v is not None else ("--speed-m-s", SPEED_M_S if args.speed_m_s is None else args.speed_m_s)
+    if args.v is not None:
+        speed, v_mm_s = ("--v", args.v), args.v
+    else:
+        speed = ("--speed-m-s", SPEED_M_S if args.speed_m_s is None else args.speed_m_s)
+        v_mm_s = 1000.0 * speed[1]
     for option, value in (speed, ("--interval-s", args.interval_s), ("--d-mm", args.d_mm)):
         if not (math.isfinite(value) and value > 0):
             raise InputError(f"{option} must be a positive number, got {value!r}")
@@ -90,8 +93,7 @@ def _plan(args):
     if len(axes) != 2 or len(set(axes)) != 2 or any(a not in names for a in axes):
         raise InputError(f"--axes must name two different map coordinates of the {geometry.name} mechanism "
                          f"({', '.join(names)}), got {args.axes!r}")
-    rule = RefreshRule(v=speed[1] if speed[0] == "--v" else 1000.0 * speed[1], T=args.interval_s, rho_target=args.rho_target, d=args.d_mm,
-                       iters=args.iters)
+    rule = RefreshRule(v=v_mm_s, T=args.interval_s, rho_target=args.rho_target, d=args.d_mm, iters=args.iters)
     return geometry, workspace, rule, axes
 
 
@@ -106,7 +108,7 @@ def run(args) -> int:
     fp = settings_fingerprint("certify", geometry=geometry_to_dict(geometry), settings=settings)
     if getattr(args, "dry_run", False):
         check_output(args, "certify", OUTPUTS, fp)
-        paper_d = 2.0 * rule.v * rule.T
+        paper_d = 2.0 * rule.step  # the paper's d = 2 v T
         given = "" if math.isclose(rule.d, paper_d, rel_tol=1e-9) else f" (as given; 2 v T = {paper_d:g} mm)"
         return print_dry_run("certify", [
             f"{geometry.name}: workspace-wide K over {', '.join(geometry.workspace_axes)} with v = {rule.v:g} mm/s, "

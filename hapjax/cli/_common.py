@@ -360,6 +360,11 @@ def claim_output(args, command: str, outputs, fingerprint: str | None = None) ->
     return _files.OutputFolder.claim(args.out, command, outputs, overwrite=args.overwrite, fingerprint=fingerprint)
 
 
+#: The note every command's help carries (only the default stylus is a reconstruction).
+RECONSTRUCTION_NOTE = ("The default geometry is the stylus's, a reconstruction of the paper's device, not its "
+                       "published parameters.")
+
+
 def print_dry_run(command: str, lines, what: str = "the arguments, inputs and output folder are usable") -> int:
     print(f"hapjax {command} --dry-run: {what}")
     for ln in lines:

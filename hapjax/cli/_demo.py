@@ -14,13 +14,12 @@ import argparse
 import time
 
 from .._errors import InputError
-from ._common import count, print_dry_run, real
+from ._common import RECONSTRUCTION_NOTE, count, print_dry_run, real
 
 HELP = "run the fixed-Jacobian, Newton and closed-form solvers on random workspace poses"
 DESCRIPTION = (
     "Run the fixed-Jacobian, Newton and closed-form solvers of the default stylus on random poses of its "
-    "default workspace and report their errors, statuses and throughput. The stylus's default geometry is a "
-    "reconstruction of the paper's device, not its published parameters."
+    "default workspace and report their errors, statuses and throughput. " + RECONSTRUCTION_NOTE
 )
 
 #: Poses per chunk: progress is shown chunk by chunk.

@@ -15,8 +15,8 @@ import os
 import sys
 
 from .._errors import InputError
-from ._common import (add_output_arguments, add_workspace_bounds, count, fmt_numbers, numbers, print_dry_run, real,
-                      workspace_from_bounds)
+from ._common import (RECONSTRUCTION_NOTE, add_output_arguments, add_workspace_bounds, count, fmt_numbers, numbers,
+                      print_dry_run, real, workspace_from_bounds)
 
 HELP = "workspace-wide convergence map of the fixed-Jacobian estimator"
 DESCRIPTION = (
@@ -24,7 +24,7 @@ DESCRIPTION = (
     "size d per pose, and fold the measured contraction (ρ̂, geometric-mean rate, final error, "
     "status) and the Theorem's guaranteed rate into per-cell aggregates over 1-3 workspace axes. "
     "Streamed in chunks over all devices, checkpointed (also on Ctrl-C), resumable after a kill "
-    "with the same arguments. The default geometry is a reconstruction of the paper's device."
+    "with the same arguments. " + RECONSTRUCTION_NOTE
 )
 
 #: Largest --block-size: a block's arrays are materialised at once.

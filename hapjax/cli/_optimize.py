@@ -9,8 +9,8 @@ import os
 import time
 
 from .._errors import InputError
-from ._common import (add_output_arguments, add_workspace_bounds, check_output, check_range, claim_output, count,
-                      field_default, function_default, load_geometry, print_dry_run, real, workspace_from_bounds, settings_fingerprint)
+from ._common import (RECONSTRUCTION_NOTE, add_output_arguments, add_workspace_bounds, check_output, check_range,
+                      claim_output, count, field_default, function_default, load_geometry, print_dry_run, real, workspace_from_bounds, settings_fingerprint)
 
 HELP = "optimise nominal-pose placement or the mechanism's geometry"
 DESCRIPTION = (
@@ -23,11 +23,8 @@ DESCRIPTION = (
     "mechanism's fields within a box about the given values, under conditioning, separation and "
     "actuator-range constraints), optionally the nominal pose too. The workspace defaults to the "
     "mechanism's own box about its nominal pose (--bounds replaces an axis). Units: mm, degrees; actuator "
-    "ranges in the mechanism's own units. The default geometry is the stylus's, a reconstruction of the "
-    "paper's device, not its published parameters."
+    "ranges in the mechanism's own units. " + RECONSTRUCTION_NOTE
 )
-_RECONSTRUCTION = ("The default geometry is the stylus's, a reconstruction of the paper's device, not its "
-                   "published parameters.")
 
 
 #: Largest sample-set size, step count and nominal count accepted.
@@ -84,7 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     sub = parser.add_subparsers(dest="target", metavar="TARGET", required=True)
     formatter = parser.formatter_class
-    n = sub.add_parser("nominals", help="place M nominal poses", description="Place M nominal poses; compare with baselines. " + _RECONSTRUCTION,
+    n = sub.add_parser("nominals", help="place M nominal poses", description="Place M nominal poses; compare with baselines. " + RECONSTRUCTION_NOTE,
                        formatter_class=formatter)
     _common(n, os.path.join("hapjax-out", "optimize-nominals"), pl.PlacementSettings)
     ps = lambda name: field_default(pl.PlacementSettings, name)  # noqa: E731
@@ -137,7 +134,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"largest M of --search-count and --certify-target (default "
                         f"{function_default(de.smallest_count, 'count_max')})")
     g = sub.add_parser("geometry", help="optimise the design parameters",
-                       description="Optimise the mechanism's design parameters under constraints. " + _RECONSTRUCTION, formatter_class=formatter)
+                       description="Optimise the mechanism's design parameters under constraints. " + RECONSTRUCTION_NOTE, formatter_class=formatter)
     _common(g, os.path.join("hapjax-out", "optimize-geometry"), go.GeometrySettings)
     gs = lambda name: field_default(go.GeometrySettings, name)  # noqa: E731
     gc = lambda name: field_default(go.GeometryConstraints, name)  # noqa: E731

@@ -9,15 +9,15 @@ import argparse
 import time
 
 from .._errors import InputError
-from ._common import (add_output_arguments, check_output, check_range, claim_output, count, field_default,
-                      fmt_numbers, load_geometry, numbers, print_dry_run, real, settings_fingerprint)
+from ._common import (RECONSTRUCTION_NOTE, add_output_arguments, check_output, check_range, claim_output, count,
+                      field_default, fmt_numbers, load_geometry, numbers, print_dry_run, real, settings_fingerprint)
 
 HELP = "reproduce the paper's Section 3: guaranteed, certified and measured rates; r* and K"
 DESCRIPTION = (
     "Tabulate, against the ball radius r, the Theorem's guaranteed contraction rate (Lemmas 1 and 2), "
     "the certified and sampled numerical bounds and the measured worst and median rates; compute the "
     "design rule r*(rho*, d = 2vT), K = floor(r*/(vT)) and their certified versions. Writes "
-    "DIR/reproduce.json and DIR/figure5.png. The default geometry is a reconstruction, not the paper's device."
+    "DIR/reproduce.json and DIR/figure5.png. " + RECONSTRUCTION_NOTE
 )
 OUTPUTS = ("reproduce.json", "figure5.png")
 MAX_SAMPLES = 2**22

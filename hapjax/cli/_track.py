@@ -9,8 +9,8 @@ import argparse
 import time
 
 from .._errors import InputError
-from ._common import (add_output_arguments, check_range, claim_output, check_output, count, elapsed, field_default,
-                      load_geometry, print_dry_run, real, settings_fingerprint)
+from ._common import (RECONSTRUCTION_NOTE, add_output_arguments, check_range, claim_output, check_output, count,
+                      elapsed, field_default, load_geometry, print_dry_run, real, settings_fingerprint)
 
 HELP = "simulate real-time tracking: fixed, refreshed (K, K_cert) and Newton Jacobians"
 DESCRIPTION = (
@@ -18,8 +18,7 @@ DESCRIPTION = (
     "coordinates every T "
     "(optionally noisy and quantised), run N estimator iterations per sample from the last estimate, and "
     "compare Jacobian policies: the fixed nominal, refreshed every K (Lemmas) or K_cert (certified) "
-    "intervals, and full Newton. Writes DIR/track.json and DIR/track.png. The default geometry is the "
-    "stylus's, a reconstruction of the paper's device, not its published parameters."
+    "intervals, and full Newton. Writes DIR/track.json and DIR/track.png. " + RECONSTRUCTION_NOTE
 )
 OUTPUTS = ("track.json", "track.png")
 #: Largest trajectories x intervals (the trajectories are held in memory, 48 bytes each).

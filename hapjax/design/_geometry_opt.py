@@ -904,7 +904,7 @@ def pareto_front(key, start, workspace=None, limits=None, constraints: GeometryC
 
     def point(label, m, cond, limit=None):
         w = wr.workspace_refresh(m, workspace, rule, budget=budget)
-        k_nominal = de.r_star_and_k(m, rho_target=rule.rho_target, d=rule.d, step_mm=rule.v * rule.T)[1]
+        k_nominal = de.r_star_and_k(m, rho_target=rule.rho_target, d=rule.d, step_mm=rule.step)[1]
         return {"label": label, "max_condition": limit, "worst_cond_j": cond, "K_workspace": w.k_workspace,
                 "K_upper": w.k_upper, "exact": w.exact, "K_at_nominal": k_nominal}
 
