@@ -413,6 +413,30 @@ def test_native_contraction_equals_the_jax_loop(name):
     np.testing.assert_allclose(np.asarray(rb), np.asarray(ra), rtol=0, atol=float(np.max(np.asarray(C.roundoff_floor(xt)))))
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_roundoff_floor_is_the_nan_skipping_maximum(dtype):
+    """``1e3 eps max_i |x_i|`` per sample, bit for bit against NumPy, with NaN coordinates
+    skipped and ``-inf`` where all are NaN (infinities and -0.0 among them), under jit and
+    for one pose."""
+    from hapjax.estimator import _contraction as C
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(6, 4001)) * 300
+    x[rng.random(x.shape) < 0.2] = np.nan
+    x[rng.random(x.shape) < 0.05] = -np.inf
+    x[rng.random(x.shape) < 0.05] = -0.0
+    x[:, :7] = np.nan
+    x = x.astype(dtype)
+    a = np.abs(x)
+    biggest = np.where(np.isnan(a).all(axis=0), -np.inf, np.nanmax(np.where(np.isnan(a), -np.inf, a), axis=0))
+    want = (C.FLOOR_FACTOR * float(np.finfo(dtype).eps) * biggest.astype(dtype)).astype(dtype)
+    got = np.asarray(jax.jit(C.roundoff_floor)(jnp.asarray(x)))
+    np.testing.assert_array_equal(got.view(np.uint8), want.view(np.uint8))
+    assert np.isneginf(got[:7]).all() and np.isinf(got).sum() > 7 and np.isfinite(got).sum() > 2500
+    one = np.asarray(C.roundoff_floor(jnp.asarray(x[:, 9])))
+    assert one.shape == () and one == got[9]
+
+
 def test_native_contraction_bits_do_not_depend_on_the_batch_or_the_table():
     """A sample's metrics are the same bits alone in a short batch (padded), in a long one,
     and with its inverse Jacobian given per sample instead of shared; non-finite samples

@@ -34,9 +34,16 @@ MAX_ITERS = 1 << 24
 
 
 def roundoff_floor(x_true_soa: jax.Array) -> jax.Array:
-    """``(n,)``: ``1e3 · eps · max_i |x_i|`` for SoA poses ``(m, n)``."""
+    """``(n,)``: ``1e3 · eps · max_i |x_i|`` for SoA poses ``(m, n)``. NaN coordinates are
+    skipped (``-inf`` where all are NaN), whatever the batch size and the backend; such a
+    sample reads ``NONFINITE_INPUT`` whatever its floor."""
     eps = jnp.finfo(x_true_soa.dtype).eps
-    return FLOOR_FACTOR * eps * jnp.max(jnp.abs(x_true_soa), axis=0)
+    a = jnp.abs(x_true_soa)
+    # A select per row: XLA:CPU's reduction over the leading axis took ~30 ns per sample.
+    biggest = jnp.full(a.shape[1:], -jnp.inf, a.dtype)
+    for i in range(a.shape[0]):
+        biggest = jnp.where(a[i] > biggest, a[i], biggest)
+    return FLOOR_FACTOR * eps * biggest
 
 
 @jax.tree_util.register_dataclass

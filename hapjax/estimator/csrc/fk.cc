@@ -148,7 +148,10 @@ struct GoughStewart {
             const T d1 = (v[1] + p1) - k.b[3 * i + 1];
             const T d2 = (v[2] + p2) - k.b[3 * i + 2];
             const T ss = d0 * d0 + d1 * d1 + d2 * d2;
-            r[i] = L[i] - (ss > 0 ? std::sqrt(ss) : T(0) * ss);  // hapjax's safe square root
+            // hapjax's safe square root (ss > 0 ? sqrt(ss) : 0 * ss) has the same value for every
+            // ss >= 0 or NaN (a sum of squares is never negative); written as the select, the
+            // square root sinks into a branch and the loop does not vectorise.
+            r[i] = L[i] - std::sqrt(ss);
         }
     }
     template <typename T>
@@ -435,6 +438,51 @@ inline void metric_step(T& e, T& rmax, T& prod, C& rescales, C& count, C& first,
     e = e_next;
 }
 
+// metric_step over a block, bit for bit, in passes that vectorise. Under trapping math GCC
+// does not if-convert a select that it can fold into the arithmetic after it (e / (u ? e0 : 1)
+// becomes u ? e / e0 : e, a conditional division), nor one whose other arm is computed only for
+// it (the computation sinks into a branch). So each select is stored, and the arithmetic that
+// uses it runs in the next pass, on values the compiler cannot see.
+template <int B, typename T>
+inline void metric_steps(T* __restrict te, T* __restrict tr, T* __restrict tp, T* __restrict ts, T* __restrict tc,
+                         T* __restrict t1, const T* __restrict tq, const T* __restrict tf, T tol, T k, T never) {
+    alignas(64) T use[B], den[B], q[B], fac[B], scaled[B], inc[B];
+#pragma GCC ivdep
+    for (int s = 0; s < B; s++) {
+        const bool u = (te[s] > tf[s]) & (std::fabs(tq[s]) <= std::numeric_limits<T>::max());
+        use[s] = u ? T(1) : T(0);
+        den[s] = u ? te[s] : T(1);
+    }
+#pragma GCC ivdep
+    for (int s = 0; s < B; s++) q[s] = tq[s] / den[s];
+#pragma GCC ivdep
+    for (int s = 0; s < B; s++) {
+        const T ratio = use[s] != T(0) ? q[s] : T(0);
+        tr[s] = ratio > tr[s] ? ratio : tr[s];  // ratios are never NaN
+        fac[s] = ratio > T(0) ? ratio : T(1);  // ratio is 0 where unused
+    }
+#pragma GCC ivdep
+    for (int s = 0; s < B; s++) {
+        const T p = tp[s] * fac[s];
+        tp[s] = p;
+        scaled[s] = p * big_scale<T>();
+    }
+    const T tiny = T(1) / big_scale<T>(), next = k + T(1);
+#pragma GCC ivdep
+    for (int s = 0; s < B; s++) {
+        const bool small = tp[s] < tiny;
+        tp[s] = small ? scaled[s] : tp[s];
+        inc[s] = small ? T(1) : T(0);
+        t1[s] = ((t1[s] == never) & (tq[s] <= tol)) ? next : t1[s];
+    }
+#pragma GCC ivdep
+    for (int s = 0; s < B; s++) {
+        ts[s] = ts[s] + inc[s];
+        tc[s] = tc[s] + use[s];
+        te[s] = tq[s];
+    }
+}
+
 template <int M, typename T>
 inline T weighted_norm(const T* w, const T* a, const T* b) {  // |w (a - b)| as _norm_soa sums it
     T d = w[0] * (a[0] - b[0]);
@@ -537,13 +585,7 @@ struct Contract {
                 tb[s] |= Mech::exceptional(v);
                 tq[s] = weighted_norm<M>(w, v, x);
             }
-            const T k = static_cast<T>(it);
-#pragma GCC ivdep
-            for (int s = 0; s < B; s++) {
-                T e = te[s], rm = tr[s], pr = tp[s], rs = ts[s], ct = tc[s], fi = t1[s];
-                metric_step(e, rm, pr, rs, ct, fi, tq[s], tf[s], tol, k, never);
-                te[s] = e, tr[s] = rm, tp[s] = pr, ts[s] = rs, tc[s] = ct, t1[s] = fi;
-            }
+            metric_steps<B>(te, tr, tp, ts, tc, t1, tq, tf, tol, static_cast<T>(it), never);
         }
 #pragma GCC ivdep
         for (int s = 0; s < B; s++) {
@@ -723,14 +765,20 @@ void top_vector_block(int64_t n, int64_t start, const T* e, T* out) {
     for (int sweep = 0; sweep < SWEEPS; sweep++)
         for (int p = 0; p < K - 1; p++)
             for (int q = p + 1; q < K; q++) {
+                // In passes, so that they vectorise (see metric_steps): the selects are stored.
+#pragma GCC ivdep
+                for (int s = 0; s < B; s++) cs[s] = S[p][q][s] != 0 ? S[p][q][s] : T(1);
 #pragma GCC ivdep
                 for (int s = 0; s < B; s++) {
-                    const T apq = S[p][q][s];
-                    const T theta = (S[q][q][s] - S[p][p][s]) / (T(2) * (apq != 0 ? apq : T(1)));
-                    T t = (theta >= 0 ? T(1) : T(-1)) / (std::fabs(theta) + std::sqrt(theta * theta + T(1)));
-                    t = apq != 0 ? t : T(0);
-                    const T c = T(1) / std::sqrt(t * t + T(1));
-                    cs[s] = c, sn[s] = t * c, tt[s] = t;
+                    const T theta = (S[q][q][s] - S[p][p][s]) / (T(2) * cs[s]);
+                    tt[s] = (theta >= 0 ? T(1) : T(-1)) / (std::fabs(theta) + std::sqrt(theta * theta + T(1)));
+                }
+#pragma GCC ivdep
+                for (int s = 0; s < B; s++) tt[s] = S[p][q][s] != 0 ? tt[s] : T(0);
+#pragma GCC ivdep
+                for (int s = 0; s < B; s++) {
+                    const T c = T(1) / std::sqrt(tt[s] * tt[s] + T(1));
+                    cs[s] = c, sn[s] = tt[s] * c;
                 }
                 for (int r = 0; r < K; r++) {
                     if (r == p || r == q) continue;
