@@ -336,6 +336,29 @@ def test_top_vector_gives_the_largest_singular_value(k, dtype):
     np.testing.assert_array_equal(np.asarray(batched).reshape(699, k), np.asarray(v[:699], np.dtype(dtype)))
 
 
+@pytest.mark.parametrize("name", ("stylus", "gough_stewart"))
+def test_error_matrix_equals_xla_batched_dot_bit_for_bit(name):
+    """``I - table[idx] @ J(x)`` from the native kernel equals XLA's batched dot to the bit
+    (the held-out figures keep their digits), for one nominal and a table of them, under jit
+    and vmap; shapes where XLA sums otherwise get no target."""
+    m = hj.default_geometry(name)
+    rng = np.random.default_rng(2)
+    jx = m.jacobian(hj.sample_poses(jax.random.key(2), m, 3001))
+    base = np.linalg.inv(np.asarray(m.jacobian(m.nominal)))
+    target = _native.error_matrix_target(jnp.float64, 6)
+    assert target is not None
+    for t in (1, 5):
+        table = jnp.asarray(base[None] * (1 + 0.01 * rng.normal(size=(t, 6, 6))))
+        idx = jnp.asarray(rng.integers(0, t, jx.shape[0]), jnp.int32)
+        want = np.asarray(jax.jit(lambda a, i, b: jnp.eye(6) - a[i] @ b)(table, idx, jx))
+        got = np.asarray(jax.jit(lambda a, i, b: _native.error_matrix(target, a, i, b))(table, idx, jx))
+        np.testing.assert_array_equal(got, want)
+        mapped = jax.vmap(lambda i, b: _native.error_matrix(target, table, i, b))(idx[:3000].reshape(3, 1000),
+                                                                                 jx[:3000].reshape(3, 1000, 6, 6))
+        np.testing.assert_array_equal(np.asarray(mapped).reshape(3000, 6, 6), want[:3000])
+    assert _native.error_matrix_target(jnp.float32, 6) is None and _native.error_matrix_target(jnp.float64, 3) is None
+
+
 def test_sigma_e_and_its_gradient_match_the_eigh_path():
     """The design loops' sigma(E) (top_singular_value) on the native vector equals the eigh
     path's, and so does its gradient (the vector is held constant in both)."""

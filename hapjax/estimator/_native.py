@@ -53,6 +53,7 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
         names = [f"hapjax_fk_{mech}_{suffix}" for mech in _MECHANISMS for suffix in _DTYPES.values()]
         names += [f"hapjax_contract_{mech}_{suffix}" for mech in _MECHANISMS for suffix in _DTYPES.values()]
         names += [f"hapjax_top_vector_{suffix}" for suffix in _DTYPES.values()]
+        names += [f"hapjax_error_matrix_{suffix}" for suffix in _DTYPES.values()]
         names += [f"hapjax_feasible_{mech}_{suffix}" for mech in _FEASIBLE for suffix in _DTYPES.values()]
         for name in names:
             jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
@@ -130,6 +131,32 @@ def top_vector(name: str, a: jax.Array) -> jax.Array:
     callers hold it constant (``jax.lax.stop_gradient``)."""
     out = jax.ShapeDtypeStruct(a.shape[:-1], a.dtype)
     return jax.ffi.ffi_call(name, out, vmap_method="broadcast_all")(a)
+
+
+#: ``(dtype, k)`` where XLA's batched dot on the CPU sums in order without fused multiply-adds,
+#: so that :func:`error_matrix` equals it bit for bit (float64 6 x 6: the stylus and the
+#: Gough-Stewart platform); XLA sums other shapes and float32 in other orders.
+_ERROR_MATRIX_SHAPES = ((np.dtype(np.float64), 6),)
+
+
+def error_matrix_target(dtype, k: int) -> str | None:
+    """The FFI target of :func:`error_matrix` for ``(k, k)`` matrices in ``dtype``, or
+    ``None`` (XLA's batched dot): as :func:`top_vector_target`, for the shapes of
+    ``_ERROR_MATRIX_SHAPES`` only."""
+    name = top_vector_target(dtype, k)
+    if name is None or (np.dtype(dtype), k) not in _ERROR_MATRIX_SHAPES:
+        return None
+    return name.replace("top_vector", "error_matrix")
+
+
+def error_matrix(name: str, table: jax.Array, idx: jax.Array, jx: jax.Array) -> jax.Array:
+    """``E = I - table[idx] @ jx`` ``(n, k, k)`` for Jacobians ``jx (n, k, k)``, a table of
+    inverse nominal Jacobians ``(T, k, k)`` and each matrix's row ``idx (n,)`` (read only when
+    ``T > 1``), in the native kernel: equal bit for bit to XLA's batched dot on the CPU (each
+    sum in order, no fused multiply-adds), without its cost (~0.3 µs per 6 x 6 product).
+    Not differentiable: callers that need derivatives use the dot."""
+    out = jax.ShapeDtypeStruct(jx.shape, jx.dtype)
+    return jax.ffi.ffi_call(name, out, vmap_method="sequential")(table, idx.astype(jnp.int32), jx)
 
 
 def feasible_target(name: str, geometry) -> str | None:

@@ -847,6 +847,70 @@ ffi::Error top_vector(ffi::Buffer<DT> e, ffi::ResultBuffer<DT> v) {
     return ffi::Error::Success();
 }
 
+// --- the error matrix E = I - J0^-1 J(x) ---------------------------------------------------
+//
+// For Jacobians jx (n, k, k) and a table of inverse nominal Jacobians (T, k, k) with each
+// sample's row idx (n,) (read only when T > 1): E = I - table[idx] jx. Each entry's sum runs
+// over j = 0 .. k-1 in order and without fused multiply-adds, as XLA's batched dot on the CPU
+// sums it, so that E equals jnp.eye(k) - table[idx] @ jx bit for bit (tests/test_native.py).
+
+template <int K, typename T>
+__attribute__((optimize("fp-contract=off"))) void error_block(int64_t start, int64_t stop, const T* table,
+                                                              int64_t tables, const int32_t* idx, const T* jx,
+                                                              T* out) {
+    for (int64_t s = start; s < stop; s++) {
+        const T* A = table + (tables > 1 ? int64_t(idx[s]) * K * K : 0);
+        const T* J = jx + s * K * K;
+        T* E = out + s * K * K;
+        for (int i = 0; i < K; i++)
+            for (int j = 0; j < K; j++) {
+                T acc = A[i * K] * J[j];
+                for (int r = 1; r < K; r++) acc = acc + A[i * K + r] * J[r * K + j];
+                E[i * K + j] = (i == j ? T(1) : T(0)) - acc;
+            }
+    }
+}
+
+template <int K, typename T>
+void error_matrices(int64_t n, const T* table, int64_t tables, const int32_t* idx, const T* jx, T* out) {
+    constexpr int64_t B = 256;
+    const int64_t nblocks = (n + B - 1) / B;
+#pragma omp parallel for schedule(static) if (nblocks > 64)
+    for (int64_t b = 0; b < nblocks; b++)
+        error_block<K, T>(b * B, b * B + B < n ? b * B + B : n, table, tables, idx, jx, out);
+}
+
+template <ffi::DataType DT>
+ffi::Error error_matrix(ffi::Buffer<DT> table, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> jx,
+                        ffi::ResultBuffer<DT> e) {
+    using T = ffi::NativeType<DT>;
+    const auto tdims = table.dimensions(), dims = jx.dimensions();
+    if (tdims.size() != 3 || tdims[1] != tdims[2] || tdims[0] < 1)
+        return ffi::Error::InvalidArgument("table must be (T, k, k) with T >= 1");
+    const int64_t k = tdims[1];
+    if (dims.size() < 2 || dims[dims.size() - 1] != k || dims[dims.size() - 2] != k)
+        return ffi::Error::InvalidArgument("jx must be (..., k, k) with the table's k");
+    const int64_t n = static_cast<int64_t>(jx.element_count()) / (k * k);
+    if (static_cast<int64_t>(idx.element_count()) != n) return ffi::Error::InvalidArgument("idx must hold one row per matrix");
+    const int32_t* ix = idx.typed_data();
+    for (int64_t s = 0; tdims[0] > 1 && s < n; s++)
+        if (ix[s] < 0 || ix[s] >= tdims[0]) return ffi::Error::InvalidArgument("idx out of the table's range");
+    if (n == 0) return ffi::Error::Success();
+    const T *tb = table.typed_data(), *in = jx.typed_data();
+    T* out = e->typed_data();
+    switch (k) {
+        case 2: error_matrices<2>(n, tb, tdims[0], ix, in, out); break;
+        case 3: error_matrices<3>(n, tb, tdims[0], ix, in, out); break;
+        case 4: error_matrices<4>(n, tb, tdims[0], ix, in, out); break;
+        case 5: error_matrices<5>(n, tb, tdims[0], ix, in, out); break;
+        case 6: error_matrices<6>(n, tb, tdims[0], ix, in, out); break;
+        case 7: error_matrices<7>(n, tb, tdims[0], ix, in, out); break;
+        case 8: error_matrices<8>(n, tb, tdims[0], ix, in, out); break;
+        default: return ffi::Error::InvalidArgument("k must be 2 .. 8");
+    }
+    return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define HAPJAX_HANDLER(name, Mech, DT)                                                     \
@@ -917,6 +981,17 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(hapjax_top_vector_f32, top_vector<ffi::F32>,
                               ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(hapjax_top_vector_f64, top_vector<ffi::F64>,
                               ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>());
+
+#define HAPJAX_ERROR(name, DT)                                                             \
+    XLA_FFI_DEFINE_HANDLER_SYMBOL(name, error_matrix<DT>,                                  \
+                                  ffi::Ffi::Bind()                                         \
+                                      .Arg<ffi::Buffer<DT>>()   /* table */                \
+                                      .Arg<ffi::Buffer<ffi::S32>>() /* idx */              \
+                                      .Arg<ffi::Buffer<DT>>()   /* jx */                   \
+                                      .Ret<ffi::Buffer<DT>>()   /* e */);
+
+HAPJAX_ERROR(hapjax_error_matrix_f32, ffi::F32)
+HAPJAX_ERROR(hapjax_error_matrix_f64, ffi::F64)
 
 // The compiler, its flags and the thread count, for the benchmarks' records.
 extern "C" const char* hapjax_native_info() {
