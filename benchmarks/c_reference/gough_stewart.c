@@ -9,7 +9,9 @@
  * th^2 = SERIES_THETA2 A and B are eight-term Taylor series by Horner's rule (the
  * coefficients (-1)^k / (2k + m)!, computed in double and rounded to REAL, as hapjax does);
  * above, the closed forms A = sin th / th, B = 2 (sin(th/2) / th)^2. A leg's length is
- * sqrt(d . d) for d . d > 0, else 0 * (d . d) (hapjax's safe square root: 0, NaN stays NaN).
+ * sqrt(d . d): hapjax's safe square root (d . d > 0 ? sqrt(d . d) : 0 * (d . d)) has its value for
+ * every sum of squares (0 gives 0, NaN stays NaN), and written as that select the square root
+ * sinks into a branch and the loop does not vectorise.
  *
  * hapjax evaluates both branches for every sample and selects; here the vectorised loop
  * evaluates the series only and flags the samples whose th^2 reached SERIES_THETA2 (or
@@ -92,7 +94,7 @@ static inline REAL horner(const REAL *c, REAL s) {
         const REAL d1 = (v1 + p1) - K->b[3 * i + 1];                                       \
         const REAL d2 = (v2 + p2) - K->b[3 * i + 2];                                       \
         const REAL ss = d0 * d0 + d1 * d1 + d2 * d2;                                       \
-        r = L##i - (ss > 0 ? SQRT(ss) : (REAL)0 * ss);                                        \
+        r = L##i - SQRT(ss);                                                               \
     } while (0)
 #define RESIDUAL()                                                                         \
     do {                                                                                   \

@@ -31,7 +31,9 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <algorithm>
 #include <limits>
+#include <vector>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -501,12 +503,9 @@ struct Contract {
     typename Mech::template Consts<T> k;
     const T* table;
     int64_t tables;
-    const int32_t* idx;
     T w[M];
     T alpha, tol;
     int64_t iters;
-
-    inline const T* jinv_of(int64_t s) const { return table + (tables > 1 ? int64_t(idx[s]) * M * M : 0); }
 
     // One sample with the exact residual (the rare samples the vector path cannot take).
     void one(const T* L, const T* xt, T* v, const T* J, T floor, T& e, T& rmax, T& prod, T& rescales, T& count,
@@ -531,30 +530,27 @@ struct Contract {
         *resn = a;
     }
 
-    template <bool SHARED>
-    void block(int64_t n, int64_t start, const T* lm, const T* xt, const T* xi, const T* floor, T* e0, T* en,
-               T* rmax, T* prod, int32_t* rescales, int32_t* count, int32_t* first, T* resn) const {
+    // A block of count_ samples (at most BLOCK) that share the inverse Jacobian J0: samples
+    // rows[0 .. count_) of the batch, or start .. start + count_ where rows is null. Padded by
+    // repeating the block's last sample; a sample's arithmetic depends on nothing else.
+    void block(int64_t n, const int64_t* rows, int64_t start, int count_, const T* J0, const T* lm, const T* xt,
+               const T* xi, const T* floor, T* e0, T* en, T* rmax, T* prod, int32_t* rescales, int32_t* count,
+               int32_t* first, T* resn) const {
         constexpr int B = BLOCK;
         alignas(64) T tl[M][B], tv[M][B], tx[M][B];
         alignas(64) T te[B], tr[B], tp[B], tf[B], tn[B], tq[B];
         alignas(64) T tc[B], ts[B], t1[B];  // integer counters, exact in T: one vector width
         alignas(64) uint8_t tb[B];
-        alignas(64) T tj[SHARED ? 1 : M * M][SHARED ? 1 : B];
-        const int count_ = n - start < B ? static_cast<int>(n - start) : B;
-        const T never = static_cast<T>(iters + 1);
-        for (int i = 0; i < M; i++) {
-            for (int s = 0; s < count_; s++)
-                tl[i][s] = lm[i * n + start + s], tv[i][s] = xi[i * n + start + s], tx[i][s] = xt[i * n + start + s];
-            for (int s = count_; s < B; s++)  // pad with the batch's last sample
-                tl[i][s] = tl[i][count_ - 1], tv[i][s] = tv[i][count_ - 1], tx[i][s] = tx[i][count_ - 1];
+        alignas(64) int64_t at[B];  // the batch index of each lane
+        for (int s = 0; s < B; s++) {
+            const int u = s < count_ ? s : count_ - 1;
+            at[s] = rows ? rows[u] : start + u;
         }
-        for (int s = 0; s < B; s++) tf[s] = floor[start + (s < count_ ? s : count_ - 1)];
-        if (!SHARED)
-            for (int s = 0; s < B; s++) {
-                const T* J = jinv_of(start + (s < count_ ? s : count_ - 1));
-                for (int i = 0; i < M * M; i++) tj[i][s] = J[i];
-            }
-        const T* J0 = table;
+        const T never = static_cast<T>(iters + 1);
+        for (int i = 0; i < M; i++)
+            for (int s = 0; s < B; s++)
+                tl[i][s] = lm[i * n + at[s]], tv[i][s] = xi[i * n + at[s]], tx[i][s] = xt[i * n + at[s]];
+        for (int s = 0; s < B; s++) tf[s] = floor[at[s]];
 #pragma GCC ivdep
         for (int s = 0; s < B; s++) {
             T v[M], x[M];
@@ -565,8 +561,7 @@ struct Contract {
             t1[s] = e <= tol ? T(0) : never;
             tb[s] = Mech::exceptional(v);
         }
-        if (count_ == B) std::memcpy(e0 + start, te, sizeof(te));
-        else std::memcpy(e0 + start, te, count_ * sizeof(T));
+        for (int s = 0; s < count_; s++) e0[at[s]] = te[s];
         for (int64_t it = 0; it < iters; it++) {
 #pragma GCC ivdep
             for (int s = 0; s < B; s++) {
@@ -576,9 +571,9 @@ struct Contract {
                 Mech::residual(k, L, v, r);
                 #pragma GCC unroll 8
                 for (int i = 0; i < M; i++) {
-                    T acc = (SHARED ? J0[M * i] : tj[M * i][s]) * r[0];
+                    T acc = J0[M * i] * r[0];
                     #pragma GCC unroll 8
-                    for (int j = 1; j < M; j++) acc += (SHARED ? J0[M * i + j] : tj[M * i + j][s]) * r[j];
+                    for (int j = 1; j < M; j++) acc += J0[M * i + j] * r[j];
                     v[i] = v[i] + alpha * acc;
                     tv[i][s] = v[i];
                 }
@@ -601,14 +596,15 @@ struct Contract {
         for (int s = 0; s < count_; s++) {
             if (tb[s]) {  // rare: again with the exact residual
                 T L[M], v[M], x[M];
-                for (int i = 0; i < M; i++) L[i] = tl[i][s], x[i] = tx[i][s], v[i] = xi[i * n + start + s];
+                for (int i = 0; i < M; i++) L[i] = tl[i][s], x[i] = tx[i][s], v[i] = xi[i * n + at[s]];
                 te[s] = weighted_norm<M>(w, v, x), tr[s] = T(0), tp[s] = T(1), ts[s] = T(0), tc[s] = T(0);
                 t1[s] = te[s] <= tol ? T(0) : never;
-                one(L, x, v, jinv_of(start + s), tf[s], te[s], tr[s], tp[s], ts[s], tc[s], t1[s], &tn[s]);
+                one(L, x, v, J0, tf[s], te[s], tr[s], tp[s], ts[s], tc[s], t1[s], &tn[s]);
             }
-            en[start + s] = te[s], rmax[start + s] = tr[s], prod[start + s] = tp[s];
-            rescales[start + s] = static_cast<int32_t>(ts[s]), count[start + s] = static_cast<int32_t>(tc[s]);
-            first[start + s] = static_cast<int32_t>(t1[s]), resn[start + s] = tn[s];
+            const int64_t o = at[s];
+            en[o] = te[s], rmax[o] = tr[s], prod[o] = tp[s];
+            rescales[o] = static_cast<int32_t>(ts[s]), count[o] = static_cast<int32_t>(tc[s]);
+            first[o] = static_cast<int32_t>(t1[s]), resn[o] = tn[s];
         }
     }
 };
@@ -637,21 +633,40 @@ ffi::Error contract(ffi::Buffer<DT> params, ffi::Buffer<DT> table, ffi::Buffer<f
     if (n == 0) return ffi::Error::Success();
     Contract<Mech, T> c;
     Mech::constants(params.typed_data(), c.k);
-    c.table = table.typed_data(), c.tables = tdims[0], c.idx = idx.typed_data();
+    c.table = table.typed_data(), c.tables = tdims[0];
     for (int i = 0; i < M; i++) c.w[i] = weights.typed_data()[i];
     c.alpha = alpha.typed_data()[0], c.tol = tol.typed_data()[0], c.iters = iters;
     const int32_t* ix = idx.typed_data();
     for (int64_t s = 0; c.tables > 1 && s < n; s++)
         if (ix[s] < 0 || ix[s] >= c.tables) return ffi::Error::InvalidArgument("idx out of the table's range");
-    const int64_t nblocks = (n + BLOCK - 1) / BLOCK;
-    auto run = [&](int64_t b) {
-        auto f = c.tables > 1 ? &Contract<Mech, T>::template block<false> : &Contract<Mech, T>::template block<true>;
-        (c.*f)(n, b * BLOCK, lm.typed_data(), xt.typed_data(), xi.typed_data(), floor.typed_data(), e0->typed_data(),
-               en->typed_data(), rmax->typed_data(), prod->typed_data(), rescales->typed_data(), count->typed_data(),
-               first->typed_data(), resn->typed_data());
-    };
-#pragma omp parallel for schedule(dynamic, 8) if (parallel && nblocks > 16)
-    for (int64_t b = 0; b < nblocks; b++) run(b);
+    // With several inverse Jacobians the samples are grouped by their row (a stable counting
+    // sort), so that every block shares one and the vector loop reads it as constants.
+    std::vector<int64_t> order;
+    struct Span { int64_t begin; int count; int64_t row; };
+    std::vector<Span> spans;
+    if (c.tables > 1) {
+        std::vector<int64_t> off(c.tables + 1, 0);
+        for (int64_t s = 0; s < n; s++) off[ix[s] + 1]++;
+        for (int64_t t = 0; t < c.tables; t++) off[t + 1] += off[t];
+        order.resize(n);
+        std::vector<int64_t> next(off.begin(), off.end() - 1);
+        for (int64_t s = 0; s < n; s++) order[next[ix[s]]++] = s;
+        for (int64_t t = 0; t < c.tables; t++)
+            for (int64_t b = off[t]; b < off[t + 1]; b += BLOCK)
+                spans.push_back({b, static_cast<int>(std::min<int64_t>(BLOCK, off[t + 1] - b)), t});
+    } else {
+        for (int64_t b = 0; b < n; b += BLOCK) spans.push_back({b, static_cast<int>(std::min<int64_t>(BLOCK, n - b)), 0});
+    }
+    const int64_t* rows = c.tables > 1 ? order.data() : nullptr;
+    const int64_t nspans = static_cast<int64_t>(spans.size());
+#pragma omp parallel for schedule(dynamic, 8) if (parallel && nspans > 16)
+    for (int64_t b = 0; b < nspans; b++) {
+        const Span& sp = spans[b];
+        c.block(n, rows ? rows + sp.begin : nullptr, sp.begin, sp.count, c.table + sp.row * M * M, lm.typed_data(),
+                xt.typed_data(), xi.typed_data(), floor.typed_data(), e0->typed_data(), en->typed_data(),
+                rmax->typed_data(), prod->typed_data(), rescales->typed_data(), count->typed_data(),
+                first->typed_data(), resn->typed_data());
+    }
     return ffi::Error::Success();
 }
 
