@@ -219,3 +219,22 @@ def test_map_with_a_table_uses_the_cells_nominal():
     with pytest.raises(ValueError, match="not inside the table"):
         small = tb.NominalTable.uniform(g, _small_workspace(g), (1, 1, 2, 1, 1), assignment=[0, 1])
         hj.run_map(hj.MapSpec(samples=4000, bins=2, axes=("z",), table=small), g, noms)
+
+
+def test_same_table_compares_axes_edges_and_assignment():
+    """Two tables are the same only with equal axes, edges and assignment (the command line
+    reuses a held-out evaluation only then)."""
+    import dataclasses
+
+    from hapjax.design import _table as tb
+
+    g = hj.default_geometry()
+    a = hj.NominalTable.uniform(g, hj.default_workspace(), (2, 2, 1, 2, 2))
+    assert tb.same_table(a, dataclasses.replace(a))
+    moved = a.assignment.copy()
+    moved[3] = 1
+    assert not tb.same_table(a, dataclasses.replace(a, assignment=moved))
+    edges = list(a.edges)
+    edges[0] = edges[0] + 1.0
+    assert not tb.same_table(a, dataclasses.replace(a, edges=tuple(edges)))
+    assert not tb.same_table(a, hj.NominalTable.uniform(g, hj.default_workspace(), (2, 2, 1, 4, 1)))

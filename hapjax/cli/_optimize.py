@@ -444,7 +444,12 @@ def _run_nominals(args, folder, jax, plan) -> int:
                                 prefer=table_of(pick, chosen_nominals).assignment)
         certificate = cert.summary()
         certified["result"] = certificate["certified_workspace_rho"]
-        results["result (certified table)"] = de.evaluate_nominals(geometry, noms, held, ekey, table=cert.table)
+        sampled = table_of(pick, chosen_nominals)
+        if pick in results and tb.same_table(sampled, cert.table):
+            # The same nominals, poses, key and table as an evaluation above: the same figures.
+            results["result (certified table)"] = dict(results[pick])
+        else:
+            results["result (certified table)"] = de.evaluate_nominals(geometry, noms, held, ekey, table=cert.table)
         print(f"  result ({pick}), certified table: {_fmt(results['result (certified table)'])}")
         print(f"certified workspace-wide rho (d = {de.ERROR_MM:g} mm): {_rate(cert.value)}; sub-cell sigma(E) "
               f"found up to {certificate['max_lower']:.4f} with the assigned nominals, >= {cert.best_lower:.4f} "

@@ -65,13 +65,7 @@ def _chunk_figures(geometry, nominals, x, idx, key, d, iters, random_directions,
     idx = jnp.where(idx < 0, near, idx)
     r = obj.metric(geometry, x, nominals[idx])
     jinv_all = jnp.linalg.inv(geometry.jacobian(nominals))
-    jx = geometry.jacobian(x)
-    name = _native.error_matrix_target(x.dtype, x.shape[-1])
-    if name is None:
-        e = jnp.eye(x.shape[-1], dtype=x.dtype) - jinv_all[idx] @ jx
-    else:  # the same bits without XLA's batched dot (~0.3 µs per pose)
-        e = _native.error_matrix(name, jinv_all, idx, jx)
-    e = obj.weigh(geometry, e)
+    e = obj.error_matrix_rows(geometry, jinv_all, idx, geometry.jacobian(x))
     v = obj.held_top_vector(e)  # native Jacobi sweeps where they run: a batched eigh is 4x slower
     jinv = jnp.moveaxis(jinv_all[idx], 0, -1)
     w = obj.weights(geometry, x.dtype)

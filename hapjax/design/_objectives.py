@@ -73,6 +73,20 @@ def weigh(mechanism, e: jax.Array) -> jax.Array:
     return e if w is None else e * (w[:, None] / w[None, :])
 
 
+def error_matrix_rows(mechanism, table: jax.Array, idx: jax.Array, jx: jax.Array) -> jax.Array:
+    """``W (I - table[idx] J(x)) W^{-1}`` ``(s, n, n)`` from a table of inverse nominal
+    Jacobians ``(T, n, n)``, each pose's row ``idx (s,)`` and ``jx = J(x) (s, n, n)``: values
+    only, for the figures and screens that take no derivative. The native kernel forms it
+    where its bits are XLA's batched dot's (:func:`hapjax.estimator._native.error_matrix`),
+    without the dot's cost; elsewhere the dot."""
+    name = _native.error_matrix_target(jx.dtype, jx.shape[-1])
+    if name is None:
+        e = jnp.eye(jx.shape[-1], dtype=jx.dtype) - table[idx] @ jx
+    else:
+        e = _native.error_matrix(name, table, idx, jx)
+    return weigh(mechanism, e)
+
+
 def error_sigma(mechanism, jinv: jax.Array, jx: jax.Array) -> jax.Array:
     """``σ(W (I - J0^-1 J(x)) W^{-1})`` from rows of ``J0^-1`` and ``J(x)`` (``(..., n, n)``,
     broadcast against each other): the largest singular value of the error matrix in the

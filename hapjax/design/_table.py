@@ -504,6 +504,14 @@ def sampled_table(mechanism, nominals, x, table_shape, workspace=None, *, corner
     return dataclasses.replace(table, assignment=assignment)
 
 
+def same_table(a: NominalTable, b: NominalTable) -> bool:
+    """Whether two tables have the same axes, edges and assignment (so give every pose the
+    same nominal)."""
+    return (a.axes == b.axes and len(a.edges) == len(b.edges)
+            and all(np.array_equal(u, v) for u, v in zip(a.edges, b.edges))
+            and np.array_equal(a.assignment, b.assignment))
+
+
 @jax.jit  # one program per shape; the table's edges and assignment are arguments
 def _table_lookup(mechanism, edges, assignment, x):
     """:meth:`NominalTable.nominal_of` of the poses' map coordinates (``-1`` outside the box or
