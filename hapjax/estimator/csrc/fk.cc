@@ -27,7 +27,9 @@
 // schedule); a block is transposed to per-coordinate arrays and every iterate is one
 // vectorised pass over it, which stays in L1. The last block is padded by repeating the
 // batch's last sample, so every sample runs through the same vector code whatever the
-// batch size: a sample's result does not depend on the batch it is solved in.
+// batch size: a sample's result does not depend on the batch it is solved in. (The measured
+// contraction below first sorts its samples by inverse Jacobian and pads each block with the
+// block's last sample.)
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -503,9 +505,12 @@ struct Contract {
     typename Mech::template Consts<T> k;
     const T* table;
     int64_t tables;
+    const int32_t* idx;
     T w[M];
     T alpha, tol;
     int64_t iters;
+
+    inline const T* jinv_of(int64_t s) const { return table + (tables > 1 ? int64_t(idx[s]) * M * M : 0); }
 
     // One sample with the exact residual (the rare samples the vector path cannot take).
     void one(const T* L, const T* xt, T* v, const T* J, T floor, T& e, T& rmax, T& prod, T& rescales, T& count,
@@ -530,9 +535,12 @@ struct Contract {
         *resn = a;
     }
 
-    // A block of count_ samples (at most BLOCK) that share the inverse Jacobian J0: samples
-    // rows[0 .. count_) of the batch, or start .. start + count_ where rows is null. Padded by
-    // repeating the block's last sample; a sample's arithmetic depends on nothing else.
+    // A block of count_ samples (at most BLOCK): samples rows[0 .. count_) of the batch, or
+    // start .. start + count_ where rows is null. SHARED: they share the inverse Jacobian J0,
+    // which the vector loop reads as constants; otherwise each lane loads its sample's row
+    // (the same arithmetic, so the same bits). Padded by repeating the block's last sample; a
+    // sample's arithmetic depends on nothing else.
+    template <bool SHARED>
     void block(int64_t n, const int64_t* rows, int64_t start, int count_, const T* J0, const T* lm, const T* xt,
                const T* xi, const T* floor, T* e0, T* en, T* rmax, T* prod, int32_t* rescales, int32_t* count,
                int32_t* first, T* resn) const {
@@ -542,10 +550,16 @@ struct Contract {
         alignas(64) T tc[B], ts[B], t1[B];  // integer counters, exact in T: one vector width
         alignas(64) uint8_t tb[B];
         alignas(64) int64_t at[B];  // the batch index of each lane
+        alignas(64) T tj[SHARED ? 1 : M * M][SHARED ? 1 : B];
         for (int s = 0; s < B; s++) {
             const int u = s < count_ ? s : count_ - 1;
             at[s] = rows ? rows[u] : start + u;
         }
+        if (!SHARED)
+            for (int s = 0; s < B; s++) {
+                const T* J = jinv_of(at[s]);
+                for (int i = 0; i < M * M; i++) tj[i][s] = J[i];
+            }
         const T never = static_cast<T>(iters + 1);
         for (int i = 0; i < M; i++)
             for (int s = 0; s < B; s++)
@@ -571,9 +585,9 @@ struct Contract {
                 Mech::residual(k, L, v, r);
                 #pragma GCC unroll 8
                 for (int i = 0; i < M; i++) {
-                    T acc = J0[M * i] * r[0];
+                    T acc = (SHARED ? J0[M * i] : tj[M * i][s]) * r[0];
                     #pragma GCC unroll 8
-                    for (int j = 1; j < M; j++) acc += J0[M * i + j] * r[j];
+                    for (int j = 1; j < M; j++) acc += (SHARED ? J0[M * i + j] : tj[M * i + j][s]) * r[j];
                     v[i] = v[i] + alpha * acc;
                     tv[i][s] = v[i];
                 }
@@ -599,7 +613,7 @@ struct Contract {
                 for (int i = 0; i < M; i++) L[i] = tl[i][s], x[i] = tx[i][s], v[i] = xi[i * n + at[s]];
                 te[s] = weighted_norm<M>(w, v, x), tr[s] = T(0), tp[s] = T(1), ts[s] = T(0), tc[s] = T(0);
                 t1[s] = te[s] <= tol ? T(0) : never;
-                one(L, x, v, J0, tf[s], te[s], tr[s], tp[s], ts[s], tc[s], t1[s], &tn[s]);
+                one(L, x, v, SHARED ? J0 : jinv_of(at[s]), tf[s], te[s], tr[s], tp[s], ts[s], tc[s], t1[s], &tn[s]);
             }
             const int64_t o = at[s];
             en[o] = te[s], rmax[o] = tr[s], prod[o] = tp[s];
@@ -633,39 +647,37 @@ ffi::Error contract(ffi::Buffer<DT> params, ffi::Buffer<DT> table, ffi::Buffer<f
     if (n == 0) return ffi::Error::Success();
     Contract<Mech, T> c;
     Mech::constants(params.typed_data(), c.k);
-    c.table = table.typed_data(), c.tables = tdims[0];
+    c.table = table.typed_data(), c.tables = tdims[0], c.idx = idx.typed_data();
     for (int i = 0; i < M; i++) c.w[i] = weights.typed_data()[i];
     c.alpha = alpha.typed_data()[0], c.tol = tol.typed_data()[0], c.iters = iters;
     const int32_t* ix = idx.typed_data();
     for (int64_t s = 0; c.tables > 1 && s < n; s++)
         if (ix[s] < 0 || ix[s] >= c.tables) return ffi::Error::InvalidArgument("idx out of the table's range");
-    // With several inverse Jacobians the samples are grouped by their row (a stable counting
-    // sort), so that every block shares one and the vector loop reads it as constants.
+    // With several inverse Jacobians the samples are sorted by their row (a stable counting
+    // sort) and cut into blocks in that order: a block whose samples share one row reads it as
+    // constants, a block that spans rows (few samples per row, as with one row per sample)
+    // loads each lane's. Both give the same bits.
     std::vector<int64_t> order;
-    struct Span { int64_t begin; int count; int64_t row; };
-    std::vector<Span> spans;
     if (c.tables > 1) {
-        std::vector<int64_t> off(c.tables + 1, 0);
-        for (int64_t s = 0; s < n; s++) off[ix[s] + 1]++;
-        for (int64_t t = 0; t < c.tables; t++) off[t + 1] += off[t];
+        std::vector<int64_t> next(c.tables + 1, 0);
+        for (int64_t s = 0; s < n; s++) next[ix[s] + 1]++;
+        for (int64_t t = 0; t < c.tables; t++) next[t + 1] += next[t];
         order.resize(n);
-        std::vector<int64_t> next(off.begin(), off.end() - 1);
         for (int64_t s = 0; s < n; s++) order[next[ix[s]]++] = s;
-        for (int64_t t = 0; t < c.tables; t++)
-            for (int64_t b = off[t]; b < off[t + 1]; b += BLOCK)
-                spans.push_back({b, static_cast<int>(std::min<int64_t>(BLOCK, off[t + 1] - b)), t});
-    } else {
-        for (int64_t b = 0; b < n; b += BLOCK) spans.push_back({b, static_cast<int>(std::min<int64_t>(BLOCK, n - b)), 0});
     }
     const int64_t* rows = c.tables > 1 ? order.data() : nullptr;
-    const int64_t nspans = static_cast<int64_t>(spans.size());
-#pragma omp parallel for schedule(dynamic, 8) if (parallel && nspans > 16)
-    for (int64_t b = 0; b < nspans; b++) {
-        const Span& sp = spans[b];
-        c.block(n, rows ? rows + sp.begin : nullptr, sp.begin, sp.count, c.table + sp.row * M * M, lm.typed_data(),
-                xt.typed_data(), xi.typed_data(), floor.typed_data(), e0->typed_data(), en->typed_data(),
-                rmax->typed_data(), prod->typed_data(), rescales->typed_data(), count->typed_data(),
-                first->typed_data(), resn->typed_data());
+    const int64_t nblocks = (n + BLOCK - 1) / BLOCK;
+#pragma omp parallel for schedule(dynamic, 8) if (parallel && nblocks > 16)
+    for (int64_t b = 0; b < nblocks; b++) {
+        const int64_t begin = b * BLOCK;
+        const int cnt = static_cast<int>(std::min<int64_t>(BLOCK, n - begin));
+        const int64_t row0 = rows ? ix[rows[begin]] : 0;
+        const bool shared = !rows || ix[rows[begin + cnt - 1]] == row0;  // sorted: first == last
+        auto f = shared ? &Contract<Mech, T>::template block<true> : &Contract<Mech, T>::template block<false>;
+        (c.*f)(n, rows ? rows + begin : nullptr, begin, cnt, c.table + row0 * M * M, lm.typed_data(),
+               xt.typed_data(), xi.typed_data(), floor.typed_data(), e0->typed_data(), en->typed_data(),
+               rmax->typed_data(), prod->typed_data(), rescales->typed_data(), count->typed_data(),
+               first->typed_data(), resn->typed_data());
     }
     return ffi::Error::Success();
 }
@@ -869,10 +881,18 @@ ffi::Error top_vector(ffi::Buffer<DT> e, ffi::ResultBuffer<DT> v) {
 // over j = 0 .. k-1 in order and without fused multiply-adds, as XLA's batched dot on the CPU
 // sums it, so that E equals jnp.eye(k) - table[idx] @ jx bit for bit (tests/test_native.py).
 
+#if defined(__clang__)
+#define HAPJAX_NO_CONTRACT
+#else
+#define HAPJAX_NO_CONTRACT __attribute__((optimize("fp-contract=off")))
+#endif
+
 template <int K, typename T>
-__attribute__((optimize("fp-contract=off"))) void error_block(int64_t start, int64_t stop, const T* table,
-                                                              int64_t tables, const int32_t* idx, const T* jx,
-                                                              T* out) {
+HAPJAX_NO_CONTRACT void error_block(int64_t start, int64_t stop, const T* table, int64_t tables, const int32_t* idx,
+                                    const T* jx, T* out) {
+#if defined(__clang__)
+#pragma clang fp contract(off)
+#endif
     for (int64_t s = start; s < stop; s++) {
         const T* A = table + (tables > 1 ? int64_t(idx[s]) * K * K : 0);
         const T* J = jx + s * K * K;
