@@ -440,11 +440,11 @@ def _run_nominals(args, folder, jax, plan) -> int:
     noms = np.asarray(chosen_nominals, np.float64)
     certificate, certified = None, {}
     if table_rule:
+        sampled = table_of(pick, chosen_nominals)
         cert = tb.certify_table(geometry, noms, workspace, shape, d=de.ERROR_MM, budget=args.certify_budget,
-                                prefer=table_of(pick, chosen_nominals).assignment)
+                                prefer=sampled.assignment)
         certificate = cert.summary()
         certified["result"] = certificate["certified_workspace_rho"]
-        sampled = table_of(pick, chosen_nominals)
         if pick in results and tb.same_table(sampled, cert.table):
             # The same nominals, poses, key and table as an evaluation above: the same figures.
             results["result (certified table)"] = dict(results[pick])

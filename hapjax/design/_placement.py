@@ -483,7 +483,7 @@ def table_sigma_e(geometry, nominals, x, table: CellTable) -> jax.Array:
 def _pair_sigmas(mechanism, jinv, jx, i, j):
     """``(P,)`` ``σ(W (I - J(x0_j)^-1 J(x_i)) W^{-1})`` of the pairs ``(i, j)`` (pose rows of
     ``jx``, nominal rows of ``jinv``; a NaN counts as ``inf``). Values only."""
-    s = obj.top_singular_value(obj.error_matrix_rows(mechanism, jinv, j.astype(jnp.int32), jx[i]))
+    s = obj.top_singular_value(obj.error_matrix_rows(mechanism, jinv, j, jx[i]))
     return jnp.where(jnp.isnan(s), jnp.inf, s)
 
 

@@ -421,28 +421,10 @@ inline T big_scale() {  // the product's rescaling, 2^500 (float32: 2^60)
     else return T(0x1p60);
 }
 
-// One counted-or-not step of a sample's running metrics: the error e (updated to e_next), the
-// largest ratio, the rescaled product, its rescalings, the count and the first k with e <= tol.
-// Unconditional arithmetic and selects (as the JAX loop's `where`s), so that the loop
-// vectorises: a conditional division is not if-converted under trapping math.
-template <typename T, typename C>
-inline void metric_step(T& e, T& rmax, T& prod, C& rescales, C& count, C& first, T e_next, T floor, T tol, C k,
-                        C never) {
-    const bool use = (e > floor) & (std::fabs(e_next) <= std::numeric_limits<T>::max());
-    const T q = e_next / (use ? e : T(1));
-    const T ratio = use ? q : T(0);
-    rmax = ratio > rmax ? ratio : rmax;  // ratios are never NaN
-    prod = prod * ((use & (ratio > T(0))) ? ratio : T(1));
-    const bool small = prod < T(1) / big_scale<T>();
-    const T scaled = prod * big_scale<T>();
-    prod = small ? scaled : prod;
-    rescales = rescales + (small ? C(1) : C(0));
-    count = count + (use ? C(1) : C(0));
-    first = ((first == never) & (e_next <= tol)) ? k + C(1) : first;
-    e = e_next;
-}
-
-// metric_step over a block, bit for bit, in passes that vectorise. Under trapping math GCC
+// One counted-or-not step of the running metrics of B samples: the error te (updated to tq),
+// the largest ratio tr, the rescaled product tp, its rescalings ts, the count tc and the first
+// k with e <= tol t1, in unconditional arithmetic and selects (as the JAX loop's `where`s) and
+// in passes that vectorise (B = 1 for one sample). Under trapping math GCC
 // does not if-convert a select that it can fold into the arithmetic after it (e / (u ? e0 : 1)
 // becomes u ? e / e0 : e, a conditional division), nor one whose other arm is computed only for
 // it (the computation sinks into a branch). So each select is stored, and the arithmetic that
@@ -525,8 +507,9 @@ struct Contract {
                 for (int j = 1; j < M; j++) acc += J[M * i + j] * r[j];
                 v[i] = v[i] + alpha * acc;
             }
-            metric_step(e, rmax, prod, rescales, count, first, weighted_norm<M>(w, v, xt), floor, tol,
-                        static_cast<T>(it), static_cast<T>(iters + 1));
+            const T e_next = weighted_norm<M>(w, v, xt);
+            metric_steps<1>(&e, &rmax, &prod, &rescales, &count, &first, &e_next, &floor, tol, static_cast<T>(it),
+                            static_cast<T>(iters + 1));
         }
         Mech::residual_exact(k, L, v, r);
         T a = std::fabs(r[0]);
