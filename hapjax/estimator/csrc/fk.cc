@@ -256,10 +256,12 @@ struct Run {
 
     // One iterate over a block: the residual at tv (its max into t0 and the inputs'
     // finiteness into tf on the first pass; the max into tn and x_N's finiteness into tf on
-    // the last), then the step, except on the last pass. tb marks exceptional samples.
+    // the last), then the step, except on the last pass. tb marks exceptional samples: an
+    // int32_t, since the narrowest type in a loop sets GCC's lanes per vector iteration (a
+    // uint8_t made it 32, eight vectors per double, and the Gough-Stewart pass spilled).
     template <bool FIRST, bool LAST>
     void pass(T (&tl)[M][BLOCK], T (&tv)[M][BLOCK], T* __restrict t0, T* __restrict tn,
-              uint8_t* __restrict tb, uint8_t* __restrict tf) const {
+              int32_t* __restrict tb, uint8_t* __restrict tf) const {
 #pragma GCC ivdep
         for (int s = 0; s < BLOCK; s++) {
             T L[M], v[M], r[M];
@@ -300,7 +302,7 @@ struct Run {
     void block(int64_t n, int64_t start, const T* lm, const T* x0, T* x, T* res0, T* resn, uint8_t* flags) const {
         alignas(64) T tl[M][BLOCK];
         alignas(64) T tv[M][BLOCK];
-        alignas(64) uint8_t tb[BLOCK];
+        alignas(64) int32_t tb[BLOCK];
         const int count = n - start < BLOCK ? static_cast<int>(n - start) : BLOCK;
         const T* lb = lm + M * start;
         const T* xb = x0 + M * start;
@@ -531,7 +533,7 @@ struct Contract {
         alignas(64) T tl[M][B], tv[M][B], tx[M][B];
         alignas(64) T te[B], tr[B], tp[B], tf[B], tn[B], tq[B];
         alignas(64) T tc[B], ts[B], t1[B];  // integer counters, exact in T: one vector width
-        alignas(64) uint8_t tb[B];
+        alignas(64) int32_t tb[B];  // int32_t, not uint8_t: see Run::pass
         alignas(64) int64_t at[B];  // the batch index of each lane
         alignas(64) T tj[SHARED ? 1 : M * M][SHARED ? 1 : B];
         for (int s = 0; s < B; s++) {
