@@ -162,6 +162,7 @@ def test_row_feasibility_equals_the_closed_form(dtype):
     g, lm, _, _ = _problem(4000, dtype)
     # Lengths perturbed by up to ±60 mm each: about half of them reach no pose.
     lm = lm + jax.random.uniform(jax.random.key(7), lm.shape, dtype, -60.0, 60.0)
+    lm = lm.at[::10, 2].multiply(-1.0).at[5::10, 4].set(0.0)  # non-positive lengths reach nothing
     g = g.astype(dtype)
     rows = jax.jit(_closed_form.feasible_rows)(g.base_points, lm, g.nominal)
     aos = jax.jit(_solvers._feasible)(g, lm, jnp.broadcast_to(g.nominal, lm.shape))

@@ -140,14 +140,15 @@ def trilaterate_rows(c1, c2, c3, r1, r2, r3, reference):
 
 
 def feasible_rows(base_points, lm_b, reference):
-    """``(B,)`` bool: "real roots or a degenerate trilateration" for ``(B, 6)`` lengths, with
-    the centres as scalars; ``reference`` ``(6,)`` picks the roots."""
+    """``(B,)`` bool: :meth:`Geometry.feasible` for ``(B, 6)`` lengths ("real roots and
+    positive lengths, or a degenerate trilateration"), with the centres as scalars;
+    ``reference`` ``(6,)`` picks the roots."""
     c = [tuple(base_points[k, i] for i in range(3)) for k in range(5)]
     l = [lm_b[:, i] for i in range(6)]
     ref_p, ref_q = tuple(reference[i] for i in range(3)), tuple(reference[i] for i in range(3, 6))
     q, ok_q, deg_q = trilaterate_rows(c[2], c[3], c[4], l[3], l[4], l[5], ref_q)
     _, ok_p, deg_p = trilaterate_rows(c[0], c[1], q, l[1], l[2], l[0], ref_p)
-    return (ok_q & ok_p) | deg_q | deg_p
+    return (ok_q & ok_p & jnp.all(lm_b > 0, axis=-1)) | deg_q | deg_p
 
 
 def closed_form(base_points, lengths, reference):
@@ -376,7 +377,7 @@ class Geometry(Mechanism):
 
     def feasible_rows(self, q_b, reference):
         """:meth:`feasible` of a ``(B, 6)`` block with a shared ``(6,)`` reference, in rows."""
-        return feasible_rows(self.base_points, q_b, reference) & jnp.all(q_b > 0, axis=-1)
+        return feasible_rows(self.base_points, q_b, reference)
 
     # structure-of-arrays forms for the maps
     ball_words: ClassVar[int] = BALL_WORDS
