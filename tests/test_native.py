@@ -253,35 +253,52 @@ def test_fallbacks(monkeypatch):
     assert hj.kernel_info()["path"] == "native"
 
 
-# --- the delta's feasibility test ------------------------------------------------------------
+# --- the native feasibility tests (stylus, delta) --------------------------------------------
 
 
-@pytest.mark.parametrize("dtype", DTYPES)
-def test_delta_feasibility_equals_the_closed_form_test(dtype):
-    """The native feasibility test answers as Delta.feasible (its three-sphere closed form) on
-    angles inside and far outside the reachable set, and True for samples not asked about."""
-    m = hj.default_geometry("delta")
-    _, q, _, _ = _problem("delta", 4000, jnp.float64)
+def _infeasible_mix(name, n):
+    """Float64 actuator coordinates of which about half reach no pose: the delta's angles
+    scaled by up to 8 and a quarter drawn anywhere in (-pi, pi); the stylus's lengths moved by
+    up to +-60 mm, with a zero or negative length in one row of ten."""
     rng = np.random.default_rng(3)
-    q = np.asarray(q) * rng.uniform(0.0, 8.0, size=(4000, 1))  # about a third out of reach
-    q[:1000] = rng.uniform(-np.pi, np.pi, size=(1000, 3))
-    q = jnp.asarray(q, dtype)
-    md = m.astype(dtype)
+    _, q, _, _ = _problem(name, n, jnp.float64)
+    q = np.array(q)
+    if name == "delta":
+        q *= rng.uniform(0.0, 8.0, size=(n, 1))
+        q[: n // 4] = rng.uniform(-np.pi, np.pi, size=(n // 4, 3))
+    else:
+        q += rng.uniform(-60.0, 60.0, size=q.shape)
+        rows = np.arange(0, n, 10)
+        q[rows, rng.integers(0, 6, size=rows.size)] *= rng.choice([0.0, -1.0], size=rows.size)
+    return q
+
+
+@pytest.mark.parametrize("name", ("stylus", "delta"))
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_native_feasibility_equals_the_mechanisms_test(name, dtype):
+    """The native feasibility test answers as the mechanism's own ``feasible`` (the delta's
+    three-sphere closed form, the stylus's two trilaterations with positive lengths) on
+    coordinates inside and far outside the reachable set, and True for samples not asked
+    about; the stylus's row form (the estimator's JAX path) answers the same."""
+    n = 4000
+    md = hj.default_geometry(name).astype(dtype)
+    q = jnp.asarray(_infeasible_mix(name, n), dtype)
     ref = md.nominal.astype(dtype)
     want = np.asarray(md.feasible(q, jnp.broadcast_to(ref, q.shape)))
     assert 0.2 < want.mean() < 0.8
-    name = _native.feasible_target(_native.target(md, dtype), md)
-    assert name == f"hapjax_feasible_delta_{_native._DTYPES[np.dtype(dtype)]}"
-    asked = np.arange(4000) % 3 != 0
-    got = np.asarray(_native.feasible(name, md, q, ref, jnp.asarray(asked)))
+    name_ = _native.feasible_target(_native.target(md, dtype), md)
+    assert name_ == f"hapjax_feasible_{name}_{_native._DTYPES[np.dtype(dtype)]}"
+    asked = np.arange(n) % 3 != 0
+    got = np.asarray(_native.feasible(name_, md, q, ref, jnp.asarray(asked)))
     np.testing.assert_array_equal(got[asked], want[asked])
     assert got[~asked].all()
+    if name == "stylus":
+        assert not want[::10].all()  # the non-positive lengths are refused
+        np.testing.assert_array_equal(np.asarray(jax.jit(md.feasible_rows)(q, ref)), want)
 
 
-def test_delta_feasibility_falls_back_for_a_subclass():
-    """A delta subclass with its own closed form keeps the estimator's native kernel but
-    takes its feasibility test in JAX, and its statuses follow its own test."""
-    m, q, x_init, _ = _mixed("delta", 64, jnp.float64)
+def _strict_closed_form(m):
+    """An instance of a subclass of ``type(m)`` whose closed form reaches nothing."""
 
     @jax.tree_util.register_dataclass
     @dataclasses.dataclass(frozen=True)
@@ -290,7 +307,16 @@ def test_delta_feasibility_falls_back_for_a_subclass():
             x, ok, deg = super().closed_form(q, reference)
             return x, jnp.zeros_like(ok), jnp.zeros_like(deg)  # nothing is reachable
 
-    strict = Strict(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
+    return Strict(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
+
+
+@pytest.mark.parametrize("name", ("stylus", "delta"))
+def test_native_feasibility_falls_back_for_a_subclass(name):
+    """A subclass with its own closed form keeps the estimator's native kernel but takes its
+    feasibility test in JAX, and its statuses follow its own test."""
+    m, q, x_init, _ = _mixed(name, 64, jnp.float64)
+    strict = _strict_closed_form(m)
+    assert m.native_feasibility() == name
     assert _native.target(strict, np.float64) is not None and strict.native_feasibility() is None
     assert _native.feasible_target(_native.target(strict, np.float64), strict) is None
     a = _solve("native", strict, q, x_init, iters=8)

@@ -28,7 +28,7 @@ from .._errors import InputError
 KERNEL_ENV = "HAPJAX_KERNEL"
 _DTYPES = {np.dtype(np.float32): "f32", np.dtype(np.float64): "f64"}
 _MECHANISMS = ("stylus", "gough_stewart", "delta")
-_FEASIBLE = ("delta",)  # mechanisms whose feasibility test the library also holds
+_FEASIBLE = ("stylus", "delta")  # mechanisms whose feasibility test the library also holds
 
 
 def _library_path() -> str | None:

@@ -249,7 +249,7 @@ def _fixed_jacobian_native(name, iters, tol, geometry, lm, x, nominal, alpha):
     """:func:`_fixed_jacobian_fast` on the native kernel ``name`` (:mod:`._native`):
     ``(x_N (n, m), status (n,), residual (n,))``. The status table runs here in JAX, and
     the feasibility test (evaluated only when a sample did not converge) too, except the
-    delta's, which the native library holds; derivatives are those of the JAX kernel
+    stylus's and the delta's, which the native library holds; derivatives are those of the JAX kernel
     (:func:`_native_jvp`)."""
     jinv = jnp.linalg.inv(geometry.jacobian(nominal))
     x_n, res0, res, finite_input, finite_it = _native.solve(name, geometry, lm, x, jinv, alpha, iters)

@@ -340,7 +340,7 @@ class Mechanism:
 
     def native_feasibility(self) -> str | None:
         """The native test that evaluates this mechanism's :meth:`feasible` on the native
-        estimator path (``"delta"``), or ``None`` for the JAX test. A mechanism that returns
+        estimator path (``"stylus"``, ``"delta"``), or ``None`` for the JAX test. A mechanism that returns
         a name reads the constants of :meth:`native_params`; a subclass that changes
         :meth:`feasible` or :meth:`closed_form` gets ``None``."""
         return None

@@ -379,6 +379,11 @@ class Geometry(Mechanism):
         """:meth:`feasible` of a ``(B, 6)`` block with a shared ``(6,)`` reference, in rows."""
         return feasible_rows(self.base_points, q_b, reference)
 
+    def native_feasibility(self) -> str | None:
+        cls = type(self)
+        own = all(getattr(cls, f) is getattr(Geometry, f) for f in ("feasible", "closed_form", "feasible_rows"))
+        return "stylus" if own and self.native_kernel() == "stylus" else None
+
     # structure-of-arrays forms for the maps
     ball_words: ClassVar[int] = BALL_WORDS
 

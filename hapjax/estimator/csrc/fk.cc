@@ -724,24 +724,88 @@ bool delta_feasible(const T* p, const T* ref, const T* q) {
     return ok || degenerate;
 }
 
-template <ffi::DataType DT>
-ffi::Error delta_feasibility(ffi::Buffer<DT> params, ffi::Buffer<DT> reference, ffi::Buffer<DT> lm,
-                             ffi::Buffer<ffi::U8> undecided, ffi::ResultBuffer<ffi::U8> ok) {
+// The feasibility handlers: params, reference (m,), lm (n, m), undecided (n,) in; ok (n,) out,
+// the test where a sample is undecided and 1 elsewhere.
+template <typename Mech, ffi::DataType DT, bool (*TEST)(const ffi::NativeType<DT>*, const ffi::NativeType<DT>*,
+                                                       const ffi::NativeType<DT>*)>
+ffi::Error feasibility(ffi::Buffer<DT> params, ffi::Buffer<DT> reference, ffi::Buffer<DT> lm,
+                       ffi::Buffer<ffi::U8> undecided, ffi::ResultBuffer<ffi::U8> ok) {
     using T = ffi::NativeType<DT>;
-    if (params.element_count() != Delta::P) return ffi::Error::InvalidArgument("wrong number of mechanism constants");
-    if (reference.element_count() != 3) return ffi::Error::InvalidArgument("reference must be (3,)");
+    constexpr int M = Mech::M;
+    if (params.element_count() != Mech::P) return ffi::Error::InvalidArgument("wrong number of mechanism constants");
+    if (reference.element_count() != M) return ffi::Error::InvalidArgument("reference must be (m,)");
     const auto dims = lm.dimensions();
-    if (dims.size() != 2 || dims[1] != 3 || undecided.element_count() != dims[0])
-        return ffi::Error::InvalidArgument("lm must be (n, 3) and undecided (n,)");
+    if (dims.size() != 2 || dims[1] != M || undecided.element_count() != dims[0])
+        return ffi::Error::InvalidArgument("lm must be (n, m) and undecided (n,)");
     const int64_t n = dims[0];
     const T* p = params.typed_data();
     const T* r = reference.typed_data();
     const T* q = lm.typed_data();
     const uint8_t* u = undecided.typed_data();
     uint8_t* out = ok->typed_data();
-#pragma omp parallel for schedule(static) if (n > 65536)
-    for (int64_t s = 0; s < n; s++) out[s] = u[s] ? static_cast<uint8_t>(delta_feasible(p, r, q + 3 * s)) : uint8_t(1);
+#pragma omp parallel for schedule(dynamic, 4096) if (n > 65536)
+    for (int64_t s = 0; s < n; s++) out[s] = u[s] ? static_cast<uint8_t>(TEST(p, r, q + M * s)) : uint8_t(1);
     return ffi::Error::Success();
+}
+
+// --- the stylus's feasibility test --------------------------------------------------------
+//
+// Geometry.feasible's test (hapjax/mechanisms/_stylus.py, trilaterate_rows), one sample at a
+// time in the same operations and order: q from the spheres about c_4, c_5, c_6 (radii
+// L_3 .. L_5), then p from those about c_2, c_3 and q (radii L_1, L_2, L_0), each root nearest
+// the reference; feasible when both discriminants reach zero to round-off and every length is
+// positive, or when either trilateration is degenerate (collinear centres).
+
+template <typename T>
+struct Trilateration {
+    T point[3];
+    bool ok, degenerate;
+};
+
+template <typename T>
+Trilateration<T> trilaterate(const T* c1, const T* c2, const T* c3, T r1, T r2, T r3, const T* ref) {
+    const T eps = std::numeric_limits<T>::epsilon();
+    auto dot = [](const T* a, const T* b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; };
+    auto unit = [&](const T* v, T* u) {  // u = v / |v| (0 where |v| = 0); returns |v|
+        const T s = dot(v, v);
+        const T n = s > 0 ? std::sqrt(s) : T(0);
+        const T safe = n > 0 ? n : T(1);
+        for (int k = 0; k < 3; k++) u[k] = v[k] / safe;
+        return n;
+    };
+    T v[3], ex[3], ey[3], ez[3], w[3];
+    for (int k = 0; k < 3; k++) v[k] = c2[k] - c1[k];
+    const T d = unit(v, ex);
+    T v3[3];
+    for (int k = 0; k < 3; k++) v3[k] = c3[k] - c1[k];
+    const T i = dot(ex, v3);
+    for (int k = 0; k < 3; k++) w[k] = v3[k] - i * ex[k];
+    const T j = unit(w, ey);
+    ez[0] = ex[1] * ey[2] - ex[2] * ey[1], ez[1] = ex[2] * ey[0] - ex[0] * ey[2], ez[2] = ex[0] * ey[1] - ex[1] * ey[0];
+    const T e3 = T(1e3) * eps;
+    Trilateration<T> out;
+    out.degenerate = (d <= eps * (r1 + r2)) | (std::fabs(j) <= e3 * nan_max(d, std::fabs(i)));
+    const T ds = out.degenerate ? T(1) : d, js = out.degenerate ? T(1) : j;
+    const T X = (r1 * r1 - r2 * r2 + ds * ds) / (T(2) * ds);
+    const T Y = (r1 * r1 - r3 * r3 + i * i + js * js) / (T(2) * js) - i * X / js;
+    const T z2 = r1 * r1 - X * X - Y * Y;
+    out.ok = z2 >= -T(256) * eps * (r1 * r1 + ds * ds + i * i + js * js);
+    const T Z = z2 > 0 ? std::sqrt(z2) : T(0);
+    T base[3], dr[3];
+    for (int k = 0; k < 3; k++) base[k] = c1[k] + X * ex[k] + Y * ey[k], dr[k] = ref[k] - base[k];
+    const T sd = dot(dr, ez);  // jnp.sign, with 0 -> 1 (NaN stays NaN)
+    const T side = sd > 0 ? T(1) : sd < 0 ? T(-1) : sd == 0 ? T(1) : sd;
+    for (int k = 0; k < 3; k++) out.point[k] = base[k] + side * Z * ez[k];
+    return out;
+}
+
+template <typename T>
+bool stylus_feasible(const T* c, const T* ref, const T* L) {
+    const Trilateration<T> q = trilaterate(c + 6, c + 9, c + 12, L[3], L[4], L[5], ref + 3);
+    const Trilateration<T> p = trilaterate(c, c + 3, q.point, L[1], L[2], L[0], ref);
+    bool positive = true;
+    for (int i = 0; i < 6; i++) positive = positive & (L[i] > 0);
+    return (q.ok & p.ok & positive) | q.degenerate | p.degenerate;
 }
 
 // --- the top right singular vector of small matrices --------------------------------------
@@ -985,8 +1049,8 @@ HAPJAX_CONTRACT(hapjax_contract_gough_stewart_f64, GoughStewart, ffi::F64)
 HAPJAX_CONTRACT(hapjax_contract_delta_f32, Delta, ffi::F32)
 HAPJAX_CONTRACT(hapjax_contract_delta_f64, Delta, ffi::F64)
 
-#define HAPJAX_FEASIBLE(name, DT)                                                          \
-    XLA_FFI_DEFINE_HANDLER_SYMBOL(name, (delta_feasibility<DT>),                           \
+#define HAPJAX_FEASIBLE(name, Mech, DT, TEST)                                              \
+    XLA_FFI_DEFINE_HANDLER_SYMBOL(name, (feasibility<Mech, DT, TEST>),                      \
                                   ffi::Ffi::Bind()                                         \
                                       .Arg<ffi::Buffer<DT>>()   /* params */               \
                                       .Arg<ffi::Buffer<DT>>()   /* reference */            \
@@ -994,8 +1058,10 @@ HAPJAX_CONTRACT(hapjax_contract_delta_f64, Delta, ffi::F64)
                                       .Arg<ffi::Buffer<ffi::U8>>() /* undecided */         \
                                       .Ret<ffi::Buffer<ffi::U8>>() /* ok */);
 
-HAPJAX_FEASIBLE(hapjax_feasible_delta_f32, ffi::F32)
-HAPJAX_FEASIBLE(hapjax_feasible_delta_f64, ffi::F64)
+HAPJAX_FEASIBLE(hapjax_feasible_delta_f32, Delta, ffi::F32, delta_feasible<float>)
+HAPJAX_FEASIBLE(hapjax_feasible_delta_f64, Delta, ffi::F64, delta_feasible<double>)
+HAPJAX_FEASIBLE(hapjax_feasible_stylus_f32, Stylus, ffi::F32, stylus_feasible<float>)
+HAPJAX_FEASIBLE(hapjax_feasible_stylus_f64, Stylus, ffi::F64, stylus_feasible<double>)
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(hapjax_top_vector_f32, top_vector<ffi::F32>,
                               ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>());
