@@ -293,8 +293,52 @@ def test_native_feasibility_equals_the_mechanisms_test(name, dtype):
     np.testing.assert_array_equal(got[asked], want[asked])
     assert got[~asked].all()
     if name == "stylus":
-        assert not want[::10].all()  # the non-positive lengths are refused
+        assert not want[::10].any()  # the non-positive lengths are refused
         np.testing.assert_array_equal(np.asarray(jax.jit(md.feasible_rows)(q, ref)), want)
+
+
+def _stylus_variant(base_points):
+    g = hj.default_geometry()
+    return hj.Geometry(jnp.asarray(base_points), g.stylus_length, g.nominal)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_stylus_native_feasibility_picks_the_referenced_roots(dtype):
+    """On pivots off one plane the root each trilateration keeps changes the answer: the
+    native test follows the reference to either root of q, as Geometry.feasible does."""
+    bp = np.array(hj.default_geometry().base_points)
+    bp[:, 2] += [0.0, 30.0, -20.0, 50.0, 10.0]
+    md = _stylus_variant(bp).astype(dtype)
+    assert md.native_feasibility() == "stylus"
+    n = 4000
+    x = hj.sample_poses(jax.random.key(5), md.astype(jnp.float64), n)
+    q = np.asarray(md.astype(jnp.float64).lengths(x))
+    q = jnp.asarray(q + np.random.default_rng(6).uniform(-60.0, 60.0, size=q.shape), dtype)
+    name = _native.feasible_target(_native.target(md, dtype), md)
+    asked = jnp.ones((n,), bool)
+    answers = []
+    for flip in (1.0, -1.0):  # the reference above the pivots, then mirrored below them
+        ref = (md.nominal * jnp.asarray([1, 1, flip, 1, 1, flip], dtype)).astype(dtype)
+        want = np.asarray(md.feasible(q, jnp.broadcast_to(ref, q.shape)))
+        np.testing.assert_array_equal(np.asarray(_native.feasible(name, md, q, ref, asked)), want)
+        answers.append(want)
+    assert 0.2 < answers[0].mean() < 0.8
+    assert (answers[0] != answers[1]).sum() > 20  # the roots matter on this geometry
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_stylus_native_feasibility_keeps_degenerate_trilaterations(dtype):
+    """Collinear pivots c_4, c_5, c_6 make the first trilateration degenerate: every sample
+    counts as feasible then, zero and negative lengths included, natively as in JAX."""
+    bp = np.array(hj.default_geometry().base_points)
+    bp[4] = (bp[2] + bp[3]) / 2
+    md = _stylus_variant(bp).astype(dtype)
+    q = jnp.asarray(_infeasible_mix("stylus", 1000), dtype)
+    ref = md.nominal.astype(dtype)
+    want = np.asarray(md.feasible(q, jnp.broadcast_to(ref, q.shape)))
+    assert want.all()
+    name = _native.feasible_target(_native.target(md, dtype), md)
+    np.testing.assert_array_equal(np.asarray(_native.feasible(name, md, q, ref, jnp.ones((1000,), bool))), want)
 
 
 def _strict_closed_form(m):
@@ -313,8 +357,9 @@ def _strict_closed_form(m):
 @pytest.mark.parametrize("name", ("stylus", "delta"))
 def test_native_feasibility_falls_back_for_a_subclass(name):
     """A subclass with its own closed form keeps the estimator's native kernel but takes its
-    feasibility test in JAX, and its statuses follow its own test."""
-    m, q, x_init, _ = _mixed(name, 64, jnp.float64)
+    feasibility test in JAX (in rows too: more than a few samples), and its statuses follow
+    its own test."""
+    m, q, x_init, _ = _mixed(name, 256, jnp.float64)
     strict = _strict_closed_form(m)
     assert m.native_feasibility() == name
     assert _native.target(strict, np.float64) is not None and strict.native_feasibility() is None

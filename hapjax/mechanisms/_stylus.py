@@ -124,7 +124,7 @@ def trilaterate_rows(c1, c2, c3, r1, r2, r3, reference):
     i = dot(ex, v3)
     ey, j = unit(tuple(v3[k] - i * ex[k] for k in range(3)))
     ez = (ex[1] * ey[2] - ex[2] * ey[1], ex[2] * ey[0] - ex[0] * ey[2], ex[0] * ey[1] - ex[1] * ey[0])
-    eps = jnp.finfo(r1.dtype).eps
+    eps = jnp.asarray(jnp.finfo(r1.dtype).eps, r1.dtype)  # a float32 threshold stays float32 under NumPy 1
     degenerate = (d <= eps * (r1 + r2)) | (jnp.abs(j) <= 1e3 * eps * jnp.maximum(d, jnp.abs(i)))
     d_safe = jnp.where(degenerate, 1.0, d)
     j_safe = jnp.where(degenerate, 1.0, j)
@@ -375,13 +375,22 @@ class Geometry(Mechanism):
         x, ok, deg = closed_form(self.base_points, q, reference)
         return x, ok & jnp.all(q > 0, axis=-1), deg
 
+    def _own_feasibility(self) -> bool:
+        """Whether :meth:`feasible` is this class's two trilaterations (no subclass changed
+        ``feasible``, ``closed_form`` or ``has_closed_form``)."""
+        cls = type(self)
+        return (cls.feasible is Geometry.feasible and cls.closed_form is Geometry.closed_form
+                and cls.has_closed_form is Geometry.has_closed_form)
+
     def feasible_rows(self, q_b, reference):
-        """:meth:`feasible` of a ``(B, 6)`` block with a shared ``(6,)`` reference, in rows."""
+        """:meth:`feasible` of a ``(B, 6)`` block with a shared ``(6,)`` reference, in rows
+        (a subclass's own :meth:`feasible` where it changes the test)."""
+        if not self._own_feasibility():
+            return self.feasible(q_b, jnp.broadcast_to(reference, q_b.shape))
         return feasible_rows(self.base_points, q_b, reference)
 
     def native_feasibility(self) -> str | None:
-        cls = type(self)
-        own = all(getattr(cls, f) is getattr(Geometry, f) for f in ("feasible", "closed_form", "feasible_rows"))
+        own = self._own_feasibility() and type(self).feasible_rows is Geometry.feasible_rows
         return "stylus" if own and self.native_kernel() == "stylus" else None
 
     # structure-of-arrays forms for the maps

@@ -258,7 +258,9 @@ struct Run {
     // finiteness into tf on the first pass; the max into tn and x_N's finiteness into tf on
     // the last), then the step, except on the last pass. tb marks exceptional samples: an
     // int32_t, since the narrowest type in a loop sets GCC's lanes per vector iteration (a
-    // uint8_t made it 32, eight vectors per double, and the Gough-Stewart pass spilled).
+    // uint8_t made it 32, eight 256-bit vectors per double, and the Gough-Stewart pass
+    // spilled). tf, written on the first and last passes only, stays uint8_t: as an int32_t
+    // block array narrowed afterwards, whole calls ran slower.
     template <bool FIRST, bool LAST>
     void pass(T (&tl)[M][BLOCK], T (&tv)[M][BLOCK], T* __restrict t0, T* __restrict tn,
               int32_t* __restrict tb, uint8_t* __restrict tf) const {
@@ -755,6 +757,8 @@ ffi::Error feasibility(ffi::Buffer<DT> params, ffi::Buffer<DT> reference, ffi::B
 // L_3 .. L_5), then p from those about c_2, c_3 and q (radii L_1, L_2, L_0), each root nearest
 // the reference; feasible when both discriminants reach zero to round-off and every length is
 // positive, or when either trilateration is degenerate (collinear centres).
+// The compiler may fuse a multiply-add that JAX rounds twice, so a sample within round-off
+// of a threshold could be answered otherwise; the tests' samples are answered alike.
 
 template <typename T>
 struct Trilateration {
