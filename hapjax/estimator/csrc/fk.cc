@@ -254,34 +254,22 @@ struct Run {
 
     static inline bool finite(T a) { return std::fabs(a) <= std::numeric_limits<T>::max(); }  // vectorises
 
-    // One iterate over a block: the residual at tv (its max into t0 and the inputs'
-    // finiteness into tf on the first pass; the max into tn and x_N's finiteness into tf on
-    // the last), then the step, except on the last pass. tb marks exceptional samples: an
-    // int32_t, since the narrowest type in a loop sets GCC's lanes per vector iteration (a
-    // uint8_t made it 32, eight 256-bit vectors per double, and the Gough-Stewart pass
-    // spilled). tf, written on the first and last passes only, stays uint8_t: as an int32_t
-    // block array narrowed afterwards, whole calls ran slower.
+    // One iterate over a block: the residual at tv (its max into t0 on the first pass, into
+    // tn on the last), then the step, except on the last pass. tb marks exceptional samples:
+    // an int32_t, and the byte-wide finiteness flags are found in loops of their own (block),
+    // since the narrowest type in a loop sets GCC's lanes per vector iteration (a uint8_t
+    // made it 32, eight 256-bit vectors per double, 64 with AVX-512, and the passes
+    // spilled). Not inlined: inlined into block without the flags, GCC 12 left the middle
+    // pass scalar ("control flow in loop").
     template <bool FIRST, bool LAST>
-    void pass(T (&tl)[M][BLOCK], T (&tv)[M][BLOCK], T* __restrict t0, T* __restrict tn,
-              int32_t* __restrict tb, uint8_t* __restrict tf) const {
+    __attribute__((noinline)) void pass(T (&tl)[M][BLOCK], T (&tv)[M][BLOCK], T* __restrict t0,
+                                        T* __restrict tn, int32_t* __restrict tb) const {
 #pragma GCC ivdep
         for (int s = 0; s < BLOCK; s++) {
             T L[M], v[M], r[M];
             #pragma GCC unroll 8
             for (int i = 0; i < M; i++) L[i] = tl[i][s], v[i] = tv[i][s];
             tb[s] |= Mech::exceptional(v);
-            if (FIRST) {
-                bool f = true;
-                #pragma GCC unroll 8
-                for (int i = 0; i < M; i++) f = f & finite(L[i]) & finite(v[i]);
-                tf[s] = f;
-            }
-            if (LAST) {
-                bool f = true;
-                #pragma GCC unroll 8
-                for (int i = 0; i < M; i++) f = f & finite(v[i]);
-                tf[s] |= static_cast<uint8_t>(f << 1);
-            }
             Mech::residual(k, L, v, r);
             T a = std::fabs(r[0]);
             #pragma GCC unroll 8
@@ -317,18 +305,29 @@ struct Run {
             for (int i = 0; i < M; i++) tl[i][s] = tl[i][count - 1], tv[i][s] = tv[i][count - 1];
         }
         std::memset(tb, 0, sizeof(tb));
+        uint8_t* tf = flags + start;
+        for (int s = 0; s < count; s++) {  // bit 0: every input finite
+            bool f = true;
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) f = f & finite(tl[i][s]) & finite(tv[i][s]);
+            tf[s] = f;
+        }
         T* t0 = res0 + start;  // the residuals go straight to the outputs (padding: below)
         T* tn = resn + start;
-        uint8_t* tf = flags + start;
         alignas(64) T p0[BLOCK], pn[BLOCK];
-        alignas(64) uint8_t pf[BLOCK];
-        if (count < BLOCK) t0 = p0, tn = pn, tf = pf;
+        if (count < BLOCK) t0 = p0, tn = pn;
         if (iters == 0) {
-            pass<true, true>(tl, tv, t0, tn, tb, tf);
+            pass<true, true>(tl, tv, t0, tn, tb);
         } else {
-            pass<true, false>(tl, tv, t0, tn, tb, tf);
-            for (int64_t it = 1; it < iters; it++) pass<false, false>(tl, tv, t0, tn, tb, tf);
-            pass<false, true>(tl, tv, t0, tn, tb, tf);
+            pass<true, false>(tl, tv, t0, tn, tb);
+            for (int64_t it = 1; it < iters; it++) pass<false, false>(tl, tv, t0, tn, tb);
+            pass<false, true>(tl, tv, t0, tn, tb);
+        }
+        for (int s = 0; s < count; s++) {  // bit 1: x_N finite
+            bool f = true;
+            #pragma GCC unroll 8
+            for (int i = 0; i < M; i++) f = f & finite(tv[i][s]);
+            tf[s] |= static_cast<uint8_t>(f << 1);
         }
         T* xo = x + M * start;
         for (int s = 0; s < count; s++) {
@@ -338,7 +337,6 @@ struct Run {
         if (count < BLOCK) {
             std::memcpy(res0 + start, p0, count * sizeof(T));
             std::memcpy(resn + start, pn, count * sizeof(T));
-            std::memcpy(flags + start, pf, count);
         }
         for (int s = 0; s < count; s++) {
             if (!tb[s]) continue;  // rare: re-solve with the exact residual
