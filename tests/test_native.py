@@ -364,6 +364,10 @@ def test_native_feasibility_falls_back_for_a_subclass(name):
     assert m.native_feasibility() == name
     assert _native.target(strict, np.float64) is not None and strict.native_feasibility() is None
     assert _native.feasible_target(_native.target(strict, np.float64), strict) is None
+    # A subclass without the closed form (feasible: finite coordinates) loses it too.
+    no_form = type("NoClosedForm", (type(m),), {"has_closed_form": False})
+    no_form = jax.tree_util.register_dataclass(dataclasses.dataclass(frozen=True)(no_form))
+    assert no_form(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)}).native_feasibility() is None
     a = _solve("native", strict, q, x_init, iters=8)
     b = _solve("jax", strict, q, x_init, iters=8)
     np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))

@@ -342,7 +342,8 @@ class Mechanism:
         """The native test that evaluates this mechanism's :meth:`feasible` on the native
         estimator path (``"stylus"``, ``"delta"``), or ``None`` for the JAX test. A mechanism that returns
         a name reads the constants of :meth:`native_params`; a subclass that changes
-        :meth:`feasible` or :meth:`closed_form` (the stylus: also ``feasible_rows``) gets ``None``."""
+        :meth:`feasible` or :meth:`closed_form` or sets ``has_closed_form`` (the stylus: also
+        ``feasible_rows``) gets ``None``."""
         return None
 
     def jacobian_lipschitz(self, x0, radius) -> float:

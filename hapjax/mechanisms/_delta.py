@@ -220,7 +220,8 @@ class Delta(Mechanism):
 
     def native_feasibility(self) -> str | None:
         cls = type(self)
-        own = cls.feasible is Delta.feasible and cls.closed_form is Delta.closed_form
+        own = (cls.feasible is Delta.feasible and cls.closed_form is Delta.closed_form
+               and cls.has_closed_form is Delta.has_closed_form)
         return "delta" if own and self.native_kernel() == "delta" else None
 
     def native_params(self, dtype) -> jax.Array:
