@@ -341,6 +341,11 @@ def test_stylus_native_feasibility_keeps_degenerate_trilaterations(dtype):
     np.testing.assert_array_equal(np.asarray(_native.feasible(name, md, q, ref, jnp.ones((1000,), bool))), want)
 
 
+def _as(cls, m):
+    """``m``'s fields in an instance of ``cls``."""
+    return cls(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
+
+
 def _strict_closed_form(m):
     """An instance of a subclass of ``type(m)`` whose closed form reaches nothing."""
 
@@ -351,7 +356,7 @@ def _strict_closed_form(m):
             x, ok, deg = super().closed_form(q, reference)
             return x, jnp.zeros_like(ok), jnp.zeros_like(deg)  # nothing is reachable
 
-    return Strict(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)})
+    return _as(Strict, m)
 
 
 @pytest.mark.parametrize("name", ("stylus", "delta"))
@@ -367,7 +372,7 @@ def test_native_feasibility_falls_back_for_a_subclass(name):
     # A subclass without the closed form (feasible: finite coordinates) loses it too.
     no_form = type("NoClosedForm", (type(m),), {"has_closed_form": False})
     no_form = jax.tree_util.register_dataclass(dataclasses.dataclass(frozen=True)(no_form))
-    assert no_form(**{f.name: getattr(m, f.name) for f in dataclasses.fields(m)}).native_feasibility() is None
+    assert _as(no_form, m).native_feasibility() is None
     a = _solve("native", strict, q, x_init, iters=8)
     b = _solve("jax", strict, q, x_init, iters=8)
     np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))

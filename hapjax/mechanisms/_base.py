@@ -352,10 +352,27 @@ class Mechanism:
         raise NotImplementedError
 
 
+def _owns(mechanism, owner: type, names) -> bool:
+    """Whether ``mechanism``'s class takes every attribute in ``names`` from ``owner`` (no
+    subclass replaced one)."""
+    return all(getattr(type(mechanism), a) is getattr(owner, a) for a in names)
+
+
 def _native_kind(mechanism, owner: type, kind: str) -> str | None:
     """``kind`` when ``mechanism`` evaluates ``owner``'s inverse kinematics (a subclass that
     overrides ``lengths_soa`` gets the JAX kernel), else ``None``."""
-    return kind if type(mechanism).lengths_soa is owner.lengths_soa else None
+    return kind if _owns(mechanism, owner, ("lengths_soa",)) else None
+
+
+#: What a native feasibility test reproduces: a subclass that changes one keeps the JAX test.
+_FEASIBILITY = ("feasible", "closed_form", "has_closed_form")
+
+
+def _native_feasibility_kind(mechanism, owner: type, kind: str, also=()) -> str | None:
+    """``kind`` when ``mechanism`` runs ``owner``'s native kernel and its ``_FEASIBILITY``
+    (and ``also``) are ``owner``'s, else ``None``."""
+    own = _owns(mechanism, owner, _FEASIBILITY + tuple(also))
+    return kind if own and mechanism.native_kernel() == kind else None
 
 
 @jax.jit

@@ -46,7 +46,7 @@ import numpy as np
 
 from .. import _strict
 from .._errors import InputError
-from ._base import Box, Mechanism, _native_kind, register
+from ._base import Box, Mechanism, _native_feasibility_kind, _native_kind, register
 
 #: Motor azimuths ``φ_i`` of arms 1, 2, 3, degrees from +x towards +y.
 ARM_ANGLES_DEG = (0.0, 120.0, 240.0)
@@ -219,10 +219,7 @@ class Delta(Mechanism):
         return _native_kind(self, Delta, "delta")
 
     def native_feasibility(self) -> str | None:
-        cls = type(self)
-        own = (cls.feasible is Delta.feasible and cls.closed_form is Delta.closed_form
-               and cls.has_closed_form is Delta.has_closed_form)
-        return "delta" if own and self.native_kernel() == "delta" else None
+        return _native_feasibility_kind(self, Delta, "delta")
 
     def native_params(self, dtype) -> jax.Array:
         """``(R_b, R_e, l_a, l_f)``, ``(4,)`` mm."""

@@ -19,7 +19,7 @@ import numpy as np
 from .. import _soa
 from .._errors import InputError
 from .._strict import check_keys, number_array, real_array
-from ._base import Mechanism, _native_kind, register, safe_norm
+from ._base import _FEASIBILITY, Mechanism, _native_feasibility_kind, _native_kind, _owns, register, safe_norm
 
 # --- inverse kinematics (array and structure-of-arrays forms) ---------------------------
 
@@ -375,23 +375,15 @@ class Geometry(Mechanism):
         x, ok, deg = closed_form(self.base_points, q, reference)
         return x, ok & jnp.all(q > 0, axis=-1), deg
 
-    def _own_feasibility(self) -> bool:
-        """Whether :meth:`feasible` is this class's two trilaterations (no subclass changed
-        ``feasible``, ``closed_form`` or ``has_closed_form``)."""
-        cls = type(self)
-        return (cls.feasible is Geometry.feasible and cls.closed_form is Geometry.closed_form
-                and cls.has_closed_form is Geometry.has_closed_form)
-
     def feasible_rows(self, q_b, reference):
         """:meth:`feasible` of a ``(B, 6)`` block with a shared ``(6,)`` reference, in rows
         (a subclass's own :meth:`feasible` where it changes the test)."""
-        if not self._own_feasibility():
+        if not _owns(self, Geometry, _FEASIBILITY):
             return self.feasible(q_b, jnp.broadcast_to(reference, q_b.shape))
         return feasible_rows(self.base_points, q_b, reference)
 
     def native_feasibility(self) -> str | None:
-        own = self._own_feasibility() and type(self).feasible_rows is Geometry.feasible_rows
-        return "stylus" if own and self.native_kernel() == "stylus" else None
+        return _native_feasibility_kind(self, Geometry, "stylus", also=("feasible_rows",))
 
     # structure-of-arrays forms for the maps
     ball_words: ClassVar[int] = BALL_WORDS
